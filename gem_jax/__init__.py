@@ -1,0 +1,45 @@
+"""gem_jax: relative pose of non-central and multi-camera systems in JAX, built on the
+generalized essential matrix and its closed-form SVD (Miraldo & Araujo).
+
+Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a pose
+``(R, t)`` maps frame 1 to frame 2, ``X2 = R X1 + t``; then ``l2ᵀ 𝓔(R, t) l1 = 0``.
+"""
+
+from ._errors import RESULTS as RESULTS
+from ._gem import (
+    essential_matrix as essential_matrix,
+    from_svd_params as from_svd_params,
+    gem_eigh as gem_eigh,
+    gem_matrix as gem_matrix,
+    gem_residuals as gem_residuals,
+    gem_svd as gem_svd,
+    pose_from_gem as pose_from_gem,
+    pose_from_svd_params as pose_from_svd_params,
+    sigma_plus as sigma_plus,
+    svd_params as svd_params,
+    translation_frame as translation_frame,
+)
+from ._manifold import (
+    GEMPoint as GEMPoint,
+    GEMProjection as GEMProjection,
+    local as local,
+    pose_retract as pose_retract,
+    project_to_gem as project_to_gem,
+    retract as retract,
+)
+from ._plucker import (
+    lines_from_points as lines_from_points,
+    lines_from_rig as lines_from_rig,
+    transform_lines as transform_lines,
+)
+from ._so3 import (
+    frame_from_direction as frame_from_direction,
+    nearest_rotation as nearest_rotation,
+    rotation_angle as rotation_angle,
+    skew as skew,
+    so3_exp as so3_exp,
+    so3_log as so3_log,
+    vee as vee,
+)
+
+__version__ = "0.1.0"

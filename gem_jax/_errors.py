@@ -1,0 +1,86 @@
+"""Result codes and argument checks shared by the whole library.
+
+Two layers of errors, as in optimistix:
+
+- structural problems (shapes, dtypes, too few correspondences) raise ``ValueError``
+  in Python, naming the argument; shapes are static, so this also fires under ``jax.jit``;
+- value problems (NaN, degenerate geometry, no convergence) are returned as a
+  :class:`RESULTS` code; with ``throw=True`` the estimators raise through
+  ``eqx.error_if`` (also under ``jit``), with ``throw=False`` the code is returned per
+  problem so that one bad problem cannot abort a vmapped batch.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+import optimistix as optx
+
+
+class RESULTS(optx.RESULTS):  # pyright: ignore
+    """Outcome of an estimator. Extends ``optimistix.RESULTS``.
+
+    - ``successful``: the estimate is valid.
+    - ``nonfinite_input``: the input lines (or weights, or the initial pose) hold NaN or
+      inf; the returned pose is NaN.
+    - ``degenerate_lines``: a line has a (near) zero-length direction.
+    - ``rank_deficient``: the correspondences do not determine the pose (too many
+      lines are degenerate, or the linear system has too large a null space).
+    - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
+    - inherited from optimistix: ``max_steps_reached``, ``nonlinear_divergence``, ...
+    """
+
+    degenerate_lines = "A line has a zero-length direction."
+    rank_deficient = "The correspondences do not determine the relative pose."
+    nonfinite_estimate = "The estimate is not finite."
+
+
+def check_array(x, name: str, shape: tuple, *, floating: bool = True):
+    """Raise ``ValueError`` unless ``x`` has the given shape (``None`` = any size).
+
+    Returns ``x`` as a JAX array. Called at trace time, so it also fires under jit.
+    """
+    x = jnp.asarray(x)
+    expected = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    if x.ndim != len(shape) or any(
+        s is not None and s != xs for s, xs in zip(shape, x.shape)
+    ):
+        raise ValueError(
+            f"`{name}` must have shape {expected}, got shape {tuple(x.shape)}."
+        )
+    if floating and not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"`{name}` must be a floating-point array, got dtype {x.dtype}.")
+    return x
+
+
+def check_lines_pair(lines1, lines2, weights=None, *, min_count: int = 17):
+    """Validate two (N, 6) Plücker arrays (and optional (N,) weights); return them."""
+    lines1 = check_array(lines1, "lines1", (None, 6))
+    lines2 = check_array(lines2, "lines2", (None, 6))
+    if lines1.shape[0] != lines2.shape[0]:
+        raise ValueError(
+            f"`lines1` and `lines2` must hold the same number of lines, got "
+            f"{lines1.shape[0]} and {lines2.shape[0]}."
+        )
+    if lines1.shape[0] < min_count:
+        raise ValueError(
+            f"`lines1` must hold at least {min_count} correspondences, got "
+            f"{lines1.shape[0]}."
+        )
+    dtype = jnp.result_type(lines1, lines2)
+    if weights is not None:
+        weights = check_array(weights, "weights", (lines1.shape[0],)).astype(dtype)
+    return lines1.astype(dtype), lines2.astype(dtype), weights
+
+
+def all_finite(*xs):
+    """Scalar bool: every element of every array is finite."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
+
+
+def maybe_throw(token, result: RESULTS, throw: bool):
+    """Raise ``result``'s message (also under jit) when ``throw`` and not successful.
+
+    ``token`` is threaded through (returned), as for ``equinox.error_if``.
+    """
+    if throw:
+        return result.error_if(token, result != RESULTS.successful)
+    return token

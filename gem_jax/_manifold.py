@@ -1,0 +1,170 @@
+"""The GEM manifold: points ``(σ+, Γ, Δ)`` (Theorem 3) with a gauge-free 6-dof chart.
+
+Theorem 3 uses seven parameters (1 for σ+, 3 for Γ, 3 for Δ) for six degrees of
+freedom: rotating ``Γ`` about its own first axis (angle φ, eq. 44) leaves ``𝓔``
+unchanged. The chart used here removes that gauge. A tangent vector is
+``xi = (xi_t, xi_R)`` (6,):
+
+- ``xi_t`` (3,): a displacement of ``t = τ γ1`` written in the frame ``Γ``. Its first
+  coordinate changes ``τ`` (hence σ+); the other two move ``γ1`` on the sphere
+  (rotations of ``Γ`` about its own 2nd and 3rd axes, the gauge-free part of Γ);
+- ``xi_R`` (3,): a rotation vector applied on the right of ``Δ``.
+
+``retract`` gives ``t' = t + Γ xi_t`` and ``Δ' = Δ exp(xi_R)``, a chart that is smooth
+and of full rank through ``t = 0`` (a polar chart ``(ρ, angles)`` is smooth there too
+but loses rank 2, which breaks Gauss-Newton on pure rotations). The new ``Γ'`` is the
+parallel transport of ``Γ`` (the minimal rotation taking ``γ1`` to ``γ1'``), so the
+gauge never drifts.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from ._errors import check_array
+from ._gem import gem_matrix, pose_from_svd_params, svd_params
+from ._so3 import _align, nearest_rotation, safe_normalize, so3_exp, so3_log, vee
+
+
+class GEMPoint(eqx.Module):
+    """A generalized essential matrix given by its SVD parameters (Theorem 3).
+
+    ``sigma_plus`` (scalar, ≥ 1), ``Gamma`` and ``Delta`` (3, 3) rotations:
+    ``R = Δ`` and ``t = (σ+ − 1/σ+) γ1`` with ``X2 = R X1 + t``.
+    """
+
+    sigma_plus: Float[Array, ""]
+    Gamma: Float[Array, "3 3"]
+    Delta: Float[Array, "3 3"]
+
+    @classmethod
+    def from_pose(cls, R: Float[Array, "3 3"], t: Float[Array, "3"]) -> "GEMPoint":
+        """The point of the pose ``(R, t)`` (``X2 = R X1 + t``)."""
+        return cls(*svd_params(R, t))
+
+    def to_pose(self):
+        """``(R, t)`` with ``X2 = R X1 + t``."""
+        return pose_from_svd_params(self.sigma_plus, self.Gamma, self.Delta)
+
+    def to_matrix(self) -> Float[Array, "6 6"]:
+        """The 6×6 GEM (equal to ``from_svd_params(σ+, Γ, Δ)``, computed directly)."""
+        return gem_matrix(*self.to_pose())
+
+
+def retract(point: GEMPoint, xi: Float[Array, "6"]) -> GEMPoint:
+    """Move ``point`` along the tangent vector ``xi = (xi_t, xi_R)`` (module docstring)."""
+    xi = check_array(xi, "xi", (6,))
+    xi_t, xi_R = xi[:3], xi[3:]
+    tau = point.sigma_plus - 1.0 / point.sigma_plus
+    w = xi_t.at[0].add(tau)  # new t in the frame Γ
+    sgn = jnp.where(w[0] >= 0, 1.0, -1.0).astype(w.dtype)
+    e1 = jnp.zeros_like(w).at[0].set(1.0)
+    u, tau_new = safe_normalize(sgn * w, e1)
+    Gamma = point.Gamma @ _align(e1, u)  # u[0] >= 0: well conditioned
+    # Where t passed through the origin, the first axis flips: rotate Γ by π about γ3.
+    flip = jnp.stack([sgn, sgn, jnp.ones_like(sgn)])
+    Gamma = Gamma * flip
+    sp = 0.5 * (tau_new + jnp.sqrt(tau_new * tau_new + 4.0))
+    return GEMPoint(sp, Gamma, point.Delta @ so3_exp(xi_R))
+
+
+def local(point: GEMPoint, other: GEMPoint) -> Float[Array, "6"]:
+    """Inverse of :func:`retract`: ``retract(point, local(point, other)) == other``
+    (as matrices), for rotations ``ΔᵀΔ'`` of angle below π."""
+    _, t = point.to_pose()
+    _, t2 = other.to_pose()
+    xi_t = point.Gamma.T @ (t2 - t)
+    return jnp.concatenate([xi_t, so3_log(point.Delta.T @ other.Delta)])
+
+
+def pose_retract(R, t, Gamma, xi):
+    """``(R', t')`` of ``retract`` at the pose ``(R, t)`` with frame ``Γ``, without
+    rebuilding ``Γ'``: the chart the solvers differentiate. (Differentiating through
+    a :class:`GEMPoint` at exactly ``σ+ = 1`` loses the derivative of ``t``, whose
+    norm/direction split is singular there; this form is linear in ``xi_t``.)"""
+    return R @ so3_exp(xi[3:]), t + Gamma @ xi[:3]
+
+
+class GEMProjection(eqx.Module):
+    """Result of :func:`project_to_gem`: ``scale * gem_matrix(R, t) ≈ M``."""
+
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+    scale: Float[Array, ""]
+    distance: Float[Array, ""]
+    naive_distance: Float[Array, ""]
+
+    def __iter__(self):  # allows ``R, t, scale = project_to_gem(M)``
+        return iter((self.R, self.t, self.scale))
+
+
+def _best_scale(M, R, t):
+    """Optimal ``s`` for ``min_s ‖M − s 𝓔‖``: ``<M, 𝓔> / ‖𝓔‖²`` with
+    ``‖𝓔‖² = Σ σi² = 2σ+² + 2 + 2σ+⁻² = 6 + 2τ²`` (Theorem 2)."""
+    E = gem_matrix(R, t)
+    return jnp.sum(M * E) / (6.0 + 2.0 * (t @ t)), E
+
+
+def _naive_block_projection(M):
+    """Rotation from the nearest rotation to ``±(M12 + M21)``, scale from those blocks,
+    ``t`` from the skew part of ``M11 Rᵀ / scale``."""
+    P = M[:3, 3:] + M[3:, :3]
+    Rp, Rm = nearest_rotation(P), nearest_rotation(-P)
+    cp, cm = jnp.sum(P * Rp), -jnp.sum(P * Rm)
+    R = jnp.where(cp >= cm, Rp, Rm)
+    s0 = jnp.maximum(cp, cm) / 6.0 * jnp.where(cp >= cm, 1.0, -1.0)
+    s0 = jnp.where(s0 == 0, 1.0, s0)
+    t = vee(M[:3, :3] @ R.T) / s0
+    return R, t
+
+
+def _projection_residual(xi, args):
+    M, R0, t0, Gamma0 = args
+    R, t = pose_retract(R0, t0, Gamma0, xi)
+    s, E = _best_scale(M, R, t)
+    return (M - s * E).reshape(-1)
+
+
+def project_to_gem(M: Float[Array, "6 6"], *, max_steps: int = 20) -> GEMProjection:
+    """Nearest scaled GEM to a 6×6 matrix in the Frobenius norm.
+
+    Minimizes ``‖M − s 𝓔(R, t)‖_F`` over the scale ``s`` (either sign) and the pose,
+    i.e. over the 6-dof manifold of Theorem 3 times a scale. The scale is eliminated in
+    closed form (variable projection, with ``‖𝓔‖² = 6 + 2τ²`` from the spectrum of
+    Theorem 2); the pose starts from the naive block projection and is refined by
+    Gauss-Newton (optimistix) in the gauge-free chart of :func:`retract`. The better of
+    the refined and the naive projection is returned, so the result is never farther
+    from ``M`` than the naive block projection; on an exact scaled GEM it is exact.
+
+    Compared with Miraldo & Cardoso (JMIV 2020), who pose the closest-GEM problem with
+    the 33 quadratic constraints of the GEM recast as orthogonality constraints on
+    Stiefel-type variables, this works in 6 unconstrained coordinates and also frees
+    the scale, since a linear 17-point estimate is only defined up to scale.
+
+    Note: for estimation from lines, projecting a linear estimate this way was
+    measured to *hurt* accuracy (``experiments/projection_start.py``); use
+    :func:`gem_jax.constrained_17pt` instead.
+    """
+    M = check_array(M, "M", (6, 6))
+    R0, t0 = _naive_block_projection(M)
+    Gamma0 = svd_params(R0, t0)[1]
+    s_naive, E_naive = _best_scale(M, R0, t0)
+    naive = jnp.sqrt(jnp.sum((M - s_naive * E_naive) ** 2))
+    sol = optx.least_squares(
+        _projection_residual,
+        optx.GaussNewton(rtol=1e-10, atol=1e-12),
+        jnp.zeros(6, M.dtype),
+        args=(M, R0, t0, Gamma0),
+        max_steps=max_steps,
+        throw=False,
+    )
+    R, t = pose_retract(R0, t0, Gamma0, sol.value)
+    s, E = _best_scale(M, R, t)
+    dist = jnp.sqrt(jnp.sum((M - s * E) ** 2))
+    better = jnp.isfinite(dist) & (dist <= naive)
+    pick = lambda a, b: jnp.where(better, a, b)
+    return GEMProjection(
+        pick(R, R0), pick(t, t0), pick(s, s_naive), pick(dist, naive), naive
+    )

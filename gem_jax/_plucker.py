@@ -1,0 +1,88 @@
+"""Plücker lines ``l = (d, m)``: unit direction ``d``, moment ``m = c × d`` for any
+point ``c`` on the line. Lengths are in the units of the rig (metres in ``gem_jax.sim``).
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._errors import check_array
+
+
+def lines_from_points(
+    origins: Float[Array, "n 3"], directions: Float[Array, "n 3"]
+) -> Float[Array, "n 6"]:
+    """Plücker lines ``(d, c × d)`` through ``origins`` along ``directions``.
+
+    Directions are normalized; a zero direction gives a NaN line (never a plausible
+    one), which the estimators report as ``RESULTS.degenerate_lines``.
+    """
+    origins = check_array(origins, "origins", (None, 3))
+    directions = check_array(directions, "directions", (origins.shape[0], 3))
+    d = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
+    return jnp.concatenate([d, jnp.cross(origins, d)], axis=-1)
+
+
+def lines_from_rig(
+    centers: Float[Array, "k 3"],
+    rotations: Float[Array, "k 3 3"],
+    camera_index: Int[Array, " n"],
+    bearings: Float[Array, "n 3"],
+) -> Float[Array, "n 6"]:
+    """Plücker lines, in the rig frame, of bearings seen by the cameras of a rig.
+
+    ``centers[k]`` is camera ``k``'s centre in the rig frame and ``rotations[k]`` maps
+    camera-frame vectors to the rig frame (``X_rig = rotations[k] X_cam + centers[k]``);
+    ``bearings[i]`` is a direction in the frame of camera ``camera_index[i]``.
+    """
+    centers = check_array(centers, "centers", (None, 3))
+    rotations = check_array(rotations, "rotations", (centers.shape[0], 3, 3))
+    bearings = check_array(bearings, "bearings", (None, 3))
+    camera_index = check_array(
+        camera_index, "camera_index", (bearings.shape[0],), floating=False
+    )
+    d = jnp.einsum("nij,nj->ni", rotations[camera_index], bearings)
+    return lines_from_points(centers[camera_index], d)
+
+
+def transform_lines(
+    R: Float[Array, "3 3"], t: Float[Array, "3"], lines: Float[Array, "n 6"]
+) -> Float[Array, "n 6"]:
+    """Lines of frame 1 written in frame 2, for ``X2 = R X1 + t``:
+    ``(d, m) -> (R d, R m + t × R d)``."""
+    R = check_array(R, "R", (3, 3))
+    t = check_array(t, "t", (3,))
+    lines = check_array(lines, "lines", (None, 6))
+    d = lines[:, :3] @ R.T
+    m = lines[:, 3:] @ R.T + jnp.cross(t, d)
+    return jnp.concatenate([d, m], axis=-1)
+
+
+def closest_point_to_origin(lines: Float[Array, "n 6"]) -> Float[Array, "n 3"]:
+    """The point ``d × m / ‖d‖²`` of each line nearest to the origin."""
+    d, m = lines[:, :3], lines[:, 3:]
+    return jnp.cross(d, m) / jnp.sum(d * d, axis=-1, keepdims=True)
+
+
+def line_points_near_each_other(
+    lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"]
+) -> tuple[Float[Array, "n 3"], Float[Array, "n 3"]]:
+    """For each pair, the points of ``lines1[i]`` and ``lines2[i]`` (overlaid in one
+    frame) where they come closest; the lines' foot points where they are (near)
+    parallel. For a locally central rig both are the camera centre."""
+
+    def one(l1, l2):
+        d1, d2 = l1[:3], l2[:3]
+        p1 = jnp.cross(d1, l1[3:])
+        p2 = jnp.cross(d2, l2[3:])
+        # Minimize |p1 + a d1 - p2 - b d2|² over a, b.
+        b11, b12, b22 = d1 @ d1, d1 @ d2, d2 @ d2
+        w = p1 - p2
+        det = b11 * b22 - b12 * b12
+        ok = det > 1e-8 * b11 * b22
+        dets = jnp.where(ok, det, 1.0)
+        a = jnp.where(ok, (b12 * (d2 @ w) - b22 * (d1 @ w)) / dets, 0.0)
+        b = jnp.where(ok, (b11 * (d2 @ w) - b12 * (d1 @ w)) / dets, 0.0)
+        return p1 + a * d1, p2 + b * d2
+
+    return jax.vmap(one)(lines1, lines2)

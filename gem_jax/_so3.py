@@ -1,0 +1,146 @@
+"""SO(3) helpers: skew matrices, exp/log maps, nearest rotation, orthonormal frames.
+
+All functions act on one rotation (3, 3) or one vector (3,); batch with ``jax.vmap``.
+Angles are in radians. Small-angle branches use the "double where" pattern so that
+values *and* gradients stay finite at the identity.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._errors import check_array
+
+# Below this squared angle the Taylor branches are used. Their truncation error is
+# O(theta^6) < 1e-14 relative, so the same threshold serves float32 and float64.
+_SMALL_SQ = 1e-4
+
+
+def skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """Cross-product matrix ``[v]x`` with ``[v]x w = v x w`` (paper's ``s(t)``, eq. 1)."""
+    v = check_array(v, "v", (3,))
+    x, y, z = v[0], v[1], v[2]
+    o = jnp.zeros_like(x)
+    return jnp.stack(
+        [jnp.stack([o, -z, y]), jnp.stack([z, o, -x]), jnp.stack([-y, x, o])]
+    )
+
+
+def vee(S: Float[Array, "3 3"]) -> Float[Array, "3"]:
+    """Inverse of :func:`skew` applied to the skew part of ``S``: ``vee(skew(v)) = v``."""
+    S = check_array(S, "S", (3, 3))
+    return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
+
+
+def _safe_sqrt(x2):
+    """sqrt with a zero gradient (not inf/NaN) at 0; NaN propagates."""
+    pos = x2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x2, 1.0)), 0.0 * x2)
+
+
+def so3_exp(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """Rotation matrix ``exp([w]x)`` of the rotation vector ``w`` (axis * angle, rad).
+
+    Rodrigues' formula ``I + A [w]x + B [w]x^2`` with ``A = sin θ / θ`` and
+    ``B = (1 - cos θ) / θ² = 2 sin²(θ/2) / θ²`` (no cancellation); Taylor series near
+    ``θ = 0`` keep values and gradients finite at the identity.
+    """
+    w = check_array(w, "w", (3,))
+    th2 = w @ w
+    small = th2 < _SMALL_SQ
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0 + th2**2 / 120.0, jnp.sin(th) / th)
+    b = jnp.where(
+        small, 0.5 - th2 / 24.0 + th2**2 / 720.0, 2.0 * jnp.sin(0.5 * th) ** 2 / th2s
+    )
+    K = skew(w)
+    return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
+
+
+def so3_log(R: Float[Array, "3 3"]) -> Float[Array, "3"]:
+    """Rotation vector ``w`` with ``so3_exp(w) = R`` and angle ``‖w‖ ∈ [0, π]``.
+
+    The angle comes from ``atan2(sin θ, cos θ)`` (accurate everywhere). For
+    ``cos θ > 0`` the axis is the skew part scaled by ``θ / sin θ`` (Taylor near 0);
+    otherwise (towards π, where the skew part vanishes) the axis is read from the
+    symmetric part ``(R + Rᵀ)/2 - cos θ I = (1 - cos θ) n nᵀ`` and its sign from the
+    skew part. Values and gradients are finite at the identity and near π.
+    """
+    R = check_array(R, "R", (3, 3))
+    v = vee(R)  # sin θ n
+    c = 0.5 * (jnp.trace(R) - 1.0)
+    s2 = v @ v
+    s = _safe_sqrt(s2)
+    th = jnp.arctan2(s, c)
+    # Branch 1: cos θ > 0, w = v θ / sin θ.
+    small = s2 < _SMALL_SQ
+    ss = jnp.where(small, 1.0, s)
+    ths = jnp.where(small, 1.0, th)
+    # θ / sin θ as a series in s² = sin² θ: 1 + s²/6 + 3 s⁴/40.
+    f = jnp.where(small, 1.0 + s2 / 6.0 + 3.0 * s2**2 / 40.0, ths / ss)
+    w_near0 = f * v
+    # Branch 2: cos θ <= 0.
+    S = 0.5 * (R + R.T) - c * jnp.eye(3, dtype=R.dtype)
+    k = jnp.argmax(jnp.diagonal(S))
+    col = S[:, k]
+    n = col / _safe_sqrt(col @ col + jnp.where(c > 0, 1.0, 0.0))
+    n = jnp.where(n @ v < 0, -n, n)
+    w_far = th * n
+    return jnp.where(c > 0, w_near0, w_far)
+
+
+def rotation_angle(R: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """Angle (rad, in [0, π]) of the rotation ``R``, computed as ``atan2`` (accurate)."""
+    R = check_array(R, "R", (3, 3))
+    v = vee(R)
+    return jnp.arctan2(jnp.sqrt(v @ v), 0.5 * (jnp.trace(R) - 1.0))
+
+
+def nearest_rotation(M: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
+    """The rotation closest to ``M`` in the Frobenius norm: ``U diag(1, 1, det UVᵀ) Vᵀ``.
+
+    Uses ``jnp.linalg.svd``; its derivative is undefined where ``M`` has repeated
+    singular values, so do not differentiate through this function there.
+    """
+    M = check_array(M, "M", (3, 3))
+    U, _, Vt = jnp.linalg.svd(M)
+    d = jnp.sign(jnp.linalg.det(U @ Vt))
+    d = jnp.where(d == 0, 1.0, d)
+    return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ Vt
+
+
+def _align(a, b):
+    """Minimal rotation taking unit ``a`` to unit ``b``: ``I + [v]× + [v]×² / (1 + a·b)``,
+    ``v = a × b`` (well conditioned for ``a·b ≥ −1/2``)."""
+    K = skew(jnp.cross(a, b))
+    return jnp.eye(3, dtype=a.dtype) + K + (K @ K) / (1.0 + a @ b)
+
+
+def frame_from_direction(n: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """A rotation ``Γ = [n, γ2, γ3]`` whose first column is the unit vector ``n``.
+
+    ``Γ`` is the minimal rotation taking ``e1`` to ``n`` where ``n1 ≥ −1/2``, and the
+    minimal rotation taking ``−e1`` to ``n`` composed with a half-turn about ``e3``
+    elsewhere; it is smooth except on the circle ``n1 = −1/2`` (some discontinuity is
+    unavoidable, by the hairy-ball theorem) and exactly ``I`` at ``n = e1``. This fixes
+    the gauge ``φ`` of the paper's eq. (44) for a given direction.
+    """
+    n = check_array(n, "n", (3,))
+    e1 = jnp.zeros_like(n).at[0].set(1.0)
+    near = n[0] >= -0.5
+    a = jnp.where(near, e1, -e1)
+    G = _align(a, n)
+    flip = jnp.where(near, 1.0, -1.0).astype(n.dtype)
+    return G * jnp.stack([flip, flip, jnp.ones_like(flip)])
+
+
+def safe_normalize(v: Float[Array, "3"], fallback: Float[Array, "3"]):
+    """``(v / ‖v‖, ‖v‖)``; ``fallback`` where ``v = 0``, with finite gradients there.
+
+    NaN in ``v`` propagates to both outputs (never replaced by the fallback).
+    """
+    n2 = v @ v
+    pos = n2 > 0
+    nrm = jnp.sqrt(jnp.where(pos, n2, 1.0))
+    u = jnp.where(pos, v / nrm, fallback + 0.0 * n2)
+    return u, jnp.where(pos, nrm, 0.0 * n2)
