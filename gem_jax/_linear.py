@@ -1,0 +1,271 @@
+"""The linear 17-point estimate of the GEM (Pless 2003; Li, Hartley & Kim 2008)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._errors import RESULTS, check_lines_pair, maybe_throw
+from ._gem import gem_matrix
+from ._so3 import skew
+from ._solution import PoseEstimate, nan_if, prepare_lines
+
+
+def _rtol(dtype):
+    return jnp.sqrt(jnp.finfo(dtype).eps) * 0.1
+
+
+def lines_center(lines: Float[Array, "n 6"]):
+    """Least-squares meeting point ``p`` of lines (minimizes ``Σ ‖d × p + m‖²``, the
+    squared distances for unit ``d``) and the RMS distance of the lines from it.
+
+    The RMS distance is 0 exactly when all lines pass through one point (central)."""
+    d, m = lines[:, :3], lines[:, 3:]
+    A = jnp.eye(3, dtype=d.dtype) * d.shape[0] - d.T @ d
+    p = jnp.linalg.solve(A, jnp.sum(jnp.cross(d, m), 0))
+    r = jnp.cross(d, jnp.broadcast_to(p, d.shape)) + m
+    return p, jnp.sqrt(jnp.mean(jnp.sum(r * r, -1)))
+
+
+def is_central(lines1, lines2):
+    """True when the lines of either frame all meet in one point (scale unobservable)."""
+    _, r1 = lines_center(lines1)
+    _, r2 = lines_center(lines2)
+    p1, _ = lines_center(lines1)
+    tol = 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(p1))
+    return (r1 <= tol) | (r2 <= tol)
+
+
+def is_axial(lines):
+    """True when one line meets all ``lines`` (the smallest singular value of the N×6
+    matrix ``[m | d]``, whose null vector ``(a, m_a)`` is that line, vanishes)."""
+    Q = jnp.concatenate([lines[:, 3:], lines[:, :3]], -1)
+    w = jnp.linalg.eigvalsh(Q.T @ Q)
+    return w[0] <= 10 * jnp.finfo(lines.dtype).eps ** 0.75 * w[-1]
+
+
+def pairs_meet(lines1, lines2):
+    """True when each ``lines1[i]`` meets ``lines2[i]`` overlaid in one frame (locally
+    central data: both pass through the same camera centre). Then ``(0, I)`` solves
+    the linear system; with an axial rig the system loses two more ranks (14)."""
+    rec = jnp.sum(lines1[:, :3] * lines2[:, 3:] + lines1[:, 3:] * lines2[:, :3], -1)
+    return jnp.max(jnp.abs(rec)) <= jnp.sqrt(jnp.finfo(lines1.dtype).eps) * 1e-2
+
+
+class Conditioning(eqx.Module):
+    """The similarity ``X' = k (X − c)``, the same in both frames.
+
+    The same map in both frames keeps the structure of rigs: the identity pose stays
+    ``(E, R) = (0, I)``, the spurious solution of locally central data, whose E-part
+    the Li-Hartley-Kim elimination then discards."""
+
+    c: Float[Array, "3"]
+    k: Float[Array, ""]
+
+    def lines(self, lines):
+        d, m = lines[:, :3], lines[:, 3:]
+        c = jnp.broadcast_to(self.c, d.shape)
+        return jnp.concatenate([d, self.k * (m - jnp.cross(c, d))], -1)
+
+    def pose_to_conditioned(self, R, t):
+        return R, self.k * (R @ self.c + t - self.c)
+
+    def pose_from_conditioned(self, R, t):
+        return R, t / self.k - R @ self.c + self.c
+
+    def line_transform(self):
+        """``T`` with ``l' = T l`` (6, 6)."""
+        Z = jnp.zeros((3, 3), self.c.dtype)
+        I = jnp.eye(3, dtype=self.c.dtype)
+        return jnp.block([[I, Z], [-self.k * skew(self.c), self.k * I]])
+
+
+def condition(lines1, lines2) -> Conditioning:
+    """Move the origin to the lines' least-squares meeting point and scale so that the
+    RMS distance of the lines from it is 1 (``k = 1`` for central data)."""
+    both = jnp.concatenate([lines1, lines2], 0)
+    c, r = lines_center(both)
+    ok = r > 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(c))
+    k = jnp.where(ok, 1.0 / jnp.where(ok, r, 1.0), 1.0)
+    return Conditioning(c, k)
+
+
+def design_matrix(lines1, lines2):
+    """Rows ``a_i`` (N, 18) with ``a_i · (vec E, vec R) = l2ᵀ [[E, R], [R, 0]] l1``
+    (row-major ``vec``)."""
+    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
+    aE = jnp.einsum("ni,nj->nij", d2, d1).reshape(-1, 9)
+    aR = (jnp.einsum("ni,nj->nij", d2, m1) + jnp.einsum("ni,nj->nij", m2, d1)).reshape(-1, 9)
+    return jnp.concatenate([aE, aR], -1)
+
+
+def _pinv_psd(P, rtol):
+    w, V = jnp.linalg.eigh(P)
+    keep = w > rtol * jnp.max(w)
+    winv = jnp.where(keep, 1.0 / jnp.where(keep, w, 1.0), 0.0)
+    return (V * winv) @ V.T
+
+
+def _rotations_from_essential(E):
+    """The two rotations of an essential matrix and the unit translation direction
+    (Hartley & Zisserman, result 9.19), with ``det U = det V = +1``."""
+    U, _, Vt = jnp.linalg.svd(E)
+    U = U * jnp.sign(jnp.linalg.det(U))
+    Vt = Vt * jnp.sign(jnp.linalg.det(Vt))
+    W = jnp.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], E.dtype)
+    return U @ W @ Vt, U @ W.T @ Vt, U[:, 2]
+
+
+def translation_given_rotation(R, lines1, lines2, weights):
+    """Least-squares ``t`` given ``R`` from ``t·(R d1 × d2) = −(d2ᵀ R m1 + m2ᵀ R d1)``
+    (the constraint is linear in ``t``). Returns ``(t, H)`` with ``H = Σ w a aᵀ``."""
+    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
+    Rd1 = d1 @ R.T
+    a = jnp.cross(Rd1, d2)
+    b = jnp.sum(d2 * (m1 @ R.T), -1) + jnp.sum(m2 * Rd1, -1)
+    H = (a * weights[:, None]).T @ a
+    g = -(a * weights[:, None]).T @ b
+    reg = jnp.finfo(H.dtype).eps * jnp.trace(H)
+    return jnp.linalg.solve(H + reg * jnp.eye(3, dtype=H.dtype), g), H
+
+
+def _depth_votes(R, t, lines1, lines2):
+    """Number of correspondences with positive depth in both frames (central rays)."""
+    d1, d2 = lines1[:, :3], lines2[:, :3]
+    Rd1 = d1 @ R.T
+    c = jnp.cross(Rd1, d2)
+    lam1 = -jnp.sum(jnp.cross(t, d2) * c, -1)  # λ2 d2 = λ1 R d1 + t, times ‖c‖²
+    lam2 = -jnp.sum(jnp.cross(t, Rd1) * c, -1)
+    return jnp.sum((lam1 > 0) & (lam2 > 0))
+
+
+def _real_cubic_roots(c):
+    """Three real candidates for the roots of ``c0 + c1 x + c2 x² + c3 x³``
+    (trigonometric / Cardano; a repeated candidate where only one root is real)."""
+    c0, c1, c2, c3 = c[0], c[1], c[2], c[3]
+    c3 = jnp.where(c3 == 0, jnp.finfo(c.dtype).tiny, c3)
+    a, b, cc = c2 / c3, c1 / c3, c0 / c3
+    Q = (a * a - 3 * b) / 9
+    Rr = (2 * a**3 - 9 * a * b + 27 * cc) / 54
+    three = Rr * Rr < Q**3
+    Qs = jnp.where(three, Q, 1.0)
+    th = jnp.arccos(jnp.clip(Rr / jnp.sqrt(Qs**3), -1.0, 1.0))
+    k = jnp.arange(3, dtype=c.dtype)
+    trig = -2 * jnp.sqrt(Qs) * jnp.cos((th + 2 * jnp.pi * k) / 3) - a / 3
+    disc = jnp.where(three, 0.0, Rr * Rr - Q**3)
+    A = -jnp.sign(Rr) * jnp.cbrt(jnp.abs(Rr) + jnp.sqrt(disc))
+    B = jnp.where(A == 0, 0.0, Q / jnp.where(A == 0, 1.0, A))
+    one = (A + B - a / 3) * jnp.ones(3, c.dtype)
+    return jnp.where(three, trig, one)
+
+
+def _essential_candidates(E1, E2):
+    """``E1``, ``E2`` and the members ``E1 + λ E2`` with ``det = 0`` (unit norm)."""
+    lam = jnp.array([-1.0, 0.0, 1.0, 2.0], E1.dtype)
+    dets = jax.vmap(lambda x: jnp.linalg.det(E1 + x * E2))(lam)
+    V = lam[:, None] ** jnp.arange(4, dtype=E1.dtype)[None, :]
+    coef = jnp.linalg.solve(V, dets)
+    roots = _real_cubic_roots(coef)
+    Es = jnp.concatenate([jnp.stack([E1, E2]), E1 + roots[:, None, None] * E2], 0)
+    Es = Es / jnp.linalg.norm(Es, axis=(1, 2), keepdims=True)
+    return jnp.where(jnp.all(jnp.isfinite(Es), axis=(1, 2), keepdims=True), Es, E1)
+
+
+def linear_17pt(
+    lines1: Float[Array, "n 6"],
+    lines2: Float[Array, "n 6"],
+    weights: Float[Array, " n"] | None = None,
+    *,
+    throw: bool = True,
+) -> PoseEstimate:
+    """The unconstrained linear (17-point) estimate of the GEM and the pose from it.
+
+    ``lines1`` (N, 6) in frame 1 and ``lines2`` (N, 6) in frame 2, ``N ≥ 17``,
+    ``X2 = R X1 + t``; optional per-correspondence ``weights`` (N,).
+
+    Stacks ``l2ᵀ [[E, R], [R, 0]] l1 = 0`` as ``A (vec E, vec R) = 0`` (N × 18) on
+    conditioned lines (each frame's origin at its lines' meeting point, unit RMS
+    distance). Following Li, Hartley & Kim (CVPR 2008), ``R`` is eliminated,
+    ``min ‖A_E e + A_R r‖`` over ``r`` with a pseudo-inverse, and ``e`` is the least
+    eigenvector of the reduced 9×9 system subject to ``‖e‖ = 1``. This handles the
+    2-dimensional null space of locally central rigs (``(E, R) = (0, I)`` always
+    solves the system). The pose: the two rotations of the essential matrix ``E``;
+    for each, ``t`` by linear least squares (metric, from the moments); the rotation
+    with the smaller algebraic residual wins. For central data the scale of ``t`` is
+    unobservable: ``t`` is the unit direction from ``E``, chosen with its rotation by
+    positive depths, and ``scale_observable`` is False. ``result`` is
+    ``rank_deficient`` when the reduced system has three or more null directions
+    (two or more for central data), and for axial rigs with locally central
+    correspondences (rank 14: the linear system cannot determine the pose; use a
+    minimal solver or another start, then :func:`refine`).
+    """
+    lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
+    l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
+    dtype = l1.dtype
+    cond = condition(l1, l2)
+    c1l, c2l = cond.lines(l1), cond.lines(l2)
+    central = is_central(l1, l2)
+
+    A = design_matrix(c1l, c2l)
+    P = (A * w[:, None]).T @ A
+    Pee, Per, Prr = P[:9, :9], P[:9, 9:], P[9:, 9:]
+    Prr_pinv = _pinv_psd(Prr, _rtol(dtype))
+    S = Pee - Per @ Prr_pinv @ Per.T
+    S = 0.5 * (S + S.T)
+    sw, sV = jnp.linalg.eigh(S)
+    E1, E2 = sV[:, 0].reshape(3, 3), sV[:, 1].reshape(3, 3)
+
+    # Non-central: candidates E (the least eigenvector, and the essential matrices in
+    # the span of the two least, which resolves a 2-dimensional null space such as an
+    # axial rig's); two rotations each; t by least squares; least residual wins.
+    Es = _essential_candidates(E1, E2)
+    Ra, Rb, tdirs = jax.vmap(_rotations_from_essential)(Es)
+    Rs = jnp.concatenate([Ra, Rb], 0)
+
+    def fit(R):
+        t, _ = translation_given_rotation(R, c1l, c2l, w)
+        x = jnp.concatenate([(skew(t) @ R).reshape(-1), R.reshape(-1)])
+        return t, x @ P @ x
+
+    ts, res = jax.vmap(fit)(Rs)
+    i = jnp.argmin(jnp.where(jnp.isfinite(res), res, jnp.inf))
+    R_nc, t_nc = Rs[i], ts[i]
+    # Central: four (R, ±t̂) from the least eigenvector, chosen by positive depths.
+    cands_R = jnp.stack([Ra[0], Ra[0], Rb[0], Rb[0]])
+    cands_t = jnp.stack([tdirs[0], -tdirs[0], tdirs[0], -tdirs[0]])
+    votes = jax.vmap(_depth_votes, (0, 0, None, None))(cands_R, cands_t, c1l, c2l)
+    best = jnp.argmax(votes)
+    R = jnp.where(central, cands_R[best], R_nc)
+    t_cond = jnp.where(central, cands_t[best], t_nc)
+    _, t = cond.pose_from_conditioned(R, t_cond)  # k = 1 for central data
+
+    e = sV[:, 0]
+    E3 = E1
+    r = -Prr_pinv @ Per.T @ e
+    # The linear 6×6 in input coordinates, unit Frobenius norm.
+    Rm = r.reshape(3, 3)
+    M_cond = jnp.block([[E3, Rm], [Rm, jnp.zeros_like(Rm)]])
+    T = cond.line_transform()
+    M = T.T @ M_cond @ T
+    M = M / jnp.linalg.norm(M)
+
+    eps = jnp.finfo(dtype).eps
+    tol = 10 * eps**0.75
+    null_dim_bad = jnp.where(central, sw[1], sw[2])
+    rank_def = (null_dim_bad <= tol * jnp.maximum(sw[-1], eps)) | (
+        ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
+    )
+    code = RESULTS.where(ok & rank_def, RESULTS.rank_deficient, code)
+    finite_out = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    code = RESULTS.where(ok & ~finite_out, RESULTS.nonfinite_estimate, code)
+    bad = ~ok
+    cost = jnp.sum(w * gem_residuals_batch(gem_matrix(R, t), l1, l2) ** 2)
+    out = PoseEstimate(
+        nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, M), ~central,
+        jnp.asarray(0), nan_if(bad, cost),
+    )
+    return maybe_throw(out, code, throw)
+
+
+def gem_residuals_batch(E, lines1, lines2):
+    return jnp.einsum("ni,ij,nj->n", lines2, E, lines1)

@@ -1,0 +1,259 @@
+"""Synthetic generalized-camera problems (OpenGV's non-central benchmark protocol).
+
+Single-problem functions keyed by a PRNG key; batch with ``jax.vmap`` over keys::
+
+    keys = jax.random.split(jax.random.key(0), 1000)
+    probs = jax.vmap(lambda k: gem_jax.sim.make_problem(k, noise_px=1.0))(keys)
+
+Frames: the rig frame at time 1 ("frame 1") and at time 2 ("frame 2"), with
+``X2 = R X1 + t``; camera ``k`` sits at ``rig.centers[k]`` with orientation
+``rig.rotations[k]`` (camera-to-rig) in both. Units: metres and radians; noise in
+pixels of a camera with focal length ``focal`` (px).
+"""
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from ._plucker import lines_from_rig
+from ._so3 import rotation_angle, so3_exp
+
+
+class Rig(eqx.Module):
+    """Cameras of a rig: centres (k, 3) and camera-to-rig rotations (k, 3, 3)."""
+
+    centers: Float[Array, "k 3"]
+    rotations: Float[Array, "k 3 3"]
+
+
+class Problem(eqx.Module):
+    """A relative-pose problem with its ground truth.
+
+    ``lines1[i]`` (frame 1) and ``lines2[i]`` (frame 2) are Plücker lines of the same
+    point when ``inliers[i]``; ``R, t`` is the true pose (``X2 = R X1 + t``);
+    ``cam1``/``cam2`` the camera indices; ``points1`` the points in frame 1.
+    """
+
+    lines1: Float[Array, "n 6"]
+    lines2: Float[Array, "n 6"]
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+    inliers: Bool[Array, " n"]
+    rig: Rig
+    cam1: Int[Array, " n"]
+    cam2: Int[Array, " n"]
+    points1: Float[Array, "n 3"]
+
+
+def _unit(key, shape, dtype):
+    v = jax.random.normal(key, shape + (3,), dtype)
+    return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def random_rotation(key: PRNGKeyArray, dtype=jnp.float64) -> Float[Array, "3 3"]:
+    """A rotation uniform on SO(3) (normalized Gaussian quaternion)."""
+    q = jax.random.normal(key, (4,), dtype)
+    w, x, y, z = q / jnp.linalg.norm(q)
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ],
+        dtype,
+    )
+
+
+def rotation_from_rpy(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` for ``rpy = (roll, pitch, yaw)`` in radians."""
+    o = jnp.zeros_like(rpy)
+    return (
+        so3_exp(jnp.stack([o[0], o[0], rpy[2]]))
+        @ so3_exp(jnp.stack([o[0], rpy[1], o[0]]))
+        @ so3_exp(jnp.stack([rpy[0], o[0], o[0]]))
+    )
+
+
+RigKind = Literal["multi", "axial", "central", "generic"]
+
+
+def make_rig(
+    key: PRNGKeyArray,
+    kind: RigKind = "multi",
+    num_cameras: int = 4,
+    offset: float = 0.5,
+    dtype=jnp.float64,
+) -> Rig:
+    """A rig of ``num_cameras`` cameras with random orientations.
+
+    - ``"multi"``: centres at distance ``offset`` from the rig origin in random
+      directions (OpenGV's ``generateRandomCameraSystem``);
+    - ``"axial"``: centres on one random line through the origin, within ``offset``;
+    - ``"central"``: all centres at the origin (scale of ``t`` unobservable);
+    - ``"generic"``: like ``"multi"``; :func:`make_problem` then gives every ray its
+      own origin (a generic non-central camera).
+    """
+    kc, kr, ka = jax.random.split(key, 3)
+    if kind in ("multi", "generic"):
+        centers = offset * _unit(kc, (num_cameras,), dtype)
+    elif kind == "axial":
+        axis = _unit(ka, (), dtype)
+        s = jax.random.uniform(kc, (num_cameras,), dtype, -1.0, 1.0)
+        centers = offset * s[:, None] * axis
+    elif kind == "central":
+        centers = jnp.zeros((num_cameras, 3), dtype)
+    else:
+        raise ValueError(f"`kind` must be one of {RigKind.__args__}, got {kind!r}.")
+    rotations = jax.vmap(lambda k: random_rotation(k, dtype))(
+        jax.random.split(kr, num_cameras)
+    )
+    return Rig(centers, rotations)
+
+
+def _tangent_noise(key, f, noise_px, focal, noise):
+    """Perturb bearings ``f`` (n, 3) along two tangent axes by ``noise_px / focal``."""
+    a = jnp.cross(f, jnp.array([0.0, 0.0, 1.0], f.dtype) + 0 * f)
+    a = jnp.where(jnp.linalg.norm(a, axis=-1, keepdims=True) < 1e-6,
+                  jnp.cross(f, jnp.array([0.0, 1.0, 0.0], f.dtype) + 0 * f), a)
+    a = a / jnp.linalg.norm(a, axis=-1, keepdims=True)
+    b = jnp.cross(f, a)
+    if noise == "uniform":
+        uv = jax.random.uniform(key, f.shape[:-1] + (2,), f.dtype, -1.0, 1.0)
+    elif noise == "gaussian":
+        uv = jax.random.normal(key, f.shape[:-1] + (2,), f.dtype)
+    else:
+        raise ValueError(f"`noise` must be 'uniform' or 'gaussian', got {noise!r}.")
+    uv = uv * (noise_px / focal)
+    g = f + uv[..., :1] * a + uv[..., 1:] * b
+    return g / jnp.linalg.norm(g, axis=-1, keepdims=True)
+
+
+def make_problem(
+    key: PRNGKeyArray,
+    *,
+    num_points: int = 100,
+    noise_px: float | Float[Array, ""] = 0.0,
+    noise: Literal["uniform", "gaussian"] = "uniform",
+    focal: float = 800.0,
+    fov_deg: float | None = None,
+    rig: RigKind | Rig = "multi",
+    num_cameras: int = 4,
+    offset: float = 0.5,
+    mode: Literal["locally_central", "cross_camera", "mixed"] = "locally_central",
+    outlier_fraction: float = 0.0,
+    max_rotation: float = 0.5,
+    max_translation: float = 2.0,
+    depth_range: tuple[float, float] = (4.0, 8.0),
+    dtype=jnp.float64,
+) -> Problem:
+    """One synthetic problem; defaults follow OpenGV's non-central protocol.
+
+    The pose: roll/pitch/yaw uniform in ``±max_rotation`` rad, ``t`` uniform in
+    ``[−max_translation, max_translation]³`` (metres). Points at distance
+    ``depth_range`` (m) from the rig origin in frame 1 (OpenGV's shell); with
+    ``fov_deg`` they are instead drawn inside the viewing cone (full angle ``fov_deg``)
+    of their frame-1 camera, at that distance from the camera, and redrawn (up to 8
+    tries) until they also lie in the cone of their frame-2 camera. Bearings get noise
+    of ``noise_px`` pixels (uniform in ``[−n, n]`` or Gaussian of standard deviation
+    ``n``) along two tangent axes. ``mode``: each point seen by the same camera in both
+    frames (``"locally_central"``), by another camera (``"cross_camera"``), or each
+    half (``"mixed"``). A fraction ``outlier_fraction`` of frame-2 bearings is replaced
+    by random directions (``inliers`` is False there).
+    """
+    dtype = jnp.dtype(dtype)
+    k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
+    if isinstance(rig, str):
+        rig_kind = rig
+        rig = make_rig(k_rig, rig, num_cameras, offset, dtype)
+    else:
+        rig_kind = "multi"
+    k = rig.centers.shape[0]
+    n = num_points
+    rpy = jax.random.uniform(k_pose, (3,), dtype, -max_rotation, max_rotation)
+    R = rotation_from_rpy(rpy)
+    t = jax.random.uniform(k_t, (3,), dtype, -max_translation, max_translation)
+
+    cam1 = jnp.arange(n) % k
+    if mode == "locally_central" or k == 1:
+        cam2 = cam1
+    elif mode in ("cross_camera", "mixed"):
+        shift = jax.random.randint(k_cross, (n,), 1, k)
+        cam2 = (cam1 + shift) % k
+        if mode == "mixed":
+            cam2 = jnp.where(jnp.arange(n) % 2 == 0, cam1, cam2)
+    else:
+        raise ValueError(
+            f"`mode` must be 'locally_central', 'cross_camera' or 'mixed', got {mode!r}."
+        )
+
+    lo, hi = depth_range
+    tries = 8 if fov_deg is not None else 1
+    kd, kr_ = jax.random.split(k_pts)
+    dirs = _unit(kd, (tries, n), dtype)
+    dist = jax.random.uniform(kr_, (tries, n), dtype, lo, hi)
+    if fov_deg is None:
+        cand = dist[..., None] * dirs  # shell around the rig origin
+    else:
+        # Uniform in the cone of half-angle fov/2 about each frame-1 camera's z axis.
+        half = jnp.deg2rad(fov_deg) / 2
+        ku, kphi = jax.random.split(kd)
+        cos_t = 1 - jax.random.uniform(ku, (tries, n), dtype) * (1 - jnp.cos(half))
+        phi = jax.random.uniform(kphi, (tries, n), dtype, 0, 2 * jnp.pi)
+        sin_t = jnp.sqrt(1 - cos_t**2)
+        local = jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t], -1)
+        world = jnp.einsum("nij,tnj->tni", rig.rotations[cam1], local)
+        cand = rig.centers[cam1] + dist[..., None] * world
+    cand2 = jnp.einsum("ij,tnj->tni", R, cand) + t
+    f1 = jnp.einsum("nji,tnj->tni", rig.rotations[cam1], cand - rig.centers[cam1])
+    f2 = jnp.einsum("nji,tnj->tni", rig.rotations[cam2], cand2 - rig.centers[cam2])
+    f1 = f1 / jnp.linalg.norm(f1, axis=-1, keepdims=True)
+    f2 = f2 / jnp.linalg.norm(f2, axis=-1, keepdims=True)
+    if fov_deg is not None:
+        ok = f2[..., 2] >= jnp.cos(jnp.deg2rad(fov_deg) / 2)
+        pick = jnp.argmax(ok, axis=0)  # first try visible in frame 2 (else the first)
+    else:
+        pick = jnp.zeros((n,), jnp.int32)
+    sel = lambda a: jnp.take_along_axis(a, pick[None, :, None], 0)[0]
+    X1, f1, f2 = sel(cand), sel(f1), sel(f2)
+
+    f1 = _tangent_noise(k_n1, f1, noise_px, focal, noise)
+    f2 = _tangent_noise(k_n2, f2, noise_px, focal, noise)
+    ko1, ko2 = jax.random.split(k_out)
+    outlier = jax.random.uniform(ko1, (n,), dtype) < outlier_fraction
+    f2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), f2)
+
+    lines1 = lines_from_rig(rig.centers, rig.rotations, cam1, f1)
+    lines2 = lines_from_rig(rig.centers, rig.rotations, cam2, f2)
+    if rig_kind == "generic":
+        # Every ray gets its own origin: slide the camera centre off the ray.
+        kg1, kg2 = jax.random.split(k_cross)
+        o1 = offset * jax.random.normal(kg1, (n, 3), dtype)
+        X2 = X1 @ R.T + t
+        o2 = offset * jax.random.normal(kg2, (n, 3), dtype)
+        d1 = X1 - o1
+        d2 = X2 - o2
+        d1 = d1 / jnp.linalg.norm(d1, axis=-1, keepdims=True)
+        d2 = d2 / jnp.linalg.norm(d2, axis=-1, keepdims=True)
+        d1 = _tangent_noise(k_n1, d1, noise_px, focal, noise)
+        d2 = _tangent_noise(k_n2, d2, noise_px, focal, noise)
+        d2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), d2)
+        lines1 = jnp.concatenate([d1, jnp.cross(o1, d1)], -1)
+        lines2 = jnp.concatenate([d2, jnp.cross(o2, d2)], -1)
+    return Problem(lines1, lines2, R, t, ~outlier, rig, cam1, cam2, X1)
+
+
+def rotation_error_deg(R_est: Float[Array, "3 3"], R_true: Float[Array, "3 3"]):
+    """Angle of ``R_trueᵀ R_est`` in degrees."""
+    return jnp.rad2deg(rotation_angle(R_true.T @ R_est))
+
+
+def translation_errors(t_est: Float[Array, "3"], t_true: Float[Array, "3"]):
+    """``(absolute, relative, angular_deg)``: ``‖t_true − t‖`` (m),
+    ``‖t_true − t‖ / ‖t_true‖`` and the angle between the two directions (deg)."""
+    err = jnp.linalg.norm(t_true - t_est)
+    nt = jnp.linalg.norm(t_true)
+    ang = jnp.rad2deg(jnp.arctan2(jnp.linalg.norm(jnp.cross(t_est, t_true)), t_est @ t_true))
+    return err, err / nt, ang

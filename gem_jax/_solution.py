@@ -1,0 +1,80 @@
+"""The value every estimator returns, and the input preparation they share."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._errors import RESULTS, all_finite
+
+
+class PoseEstimate(eqx.Module):
+    """A relative pose estimate, ``X2 = R X1 + t`` (frame 1 to frame 2).
+
+    - ``R`` (3, 3), ``t`` (3,): the pose; NaN when ``result`` reports bad input.
+    - ``result``: a :class:`gem_jax.RESULTS` code (``RESULTS.successful`` if valid).
+    - ``matrix`` (6, 6): the estimated GEM. For ``linear_17pt`` the unconstrained
+      linear solution (unit Frobenius norm, in the input coordinates); otherwise
+      ``gem_matrix(R, t)``.
+    - ``scale_observable``: False for central data (all lines of a frame through one
+      point): then only the direction of ``t`` is determined and ``‖t‖ = 1`` is
+      returned.
+    - ``steps``: iterations of the nonlinear solver (0 for the linear estimate).
+    - ``cost``: the final cost (sum of squared residuals of the method's cost).
+    """
+
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+    result: RESULTS
+    matrix: Float[Array, "6 6"]
+    scale_observable: Bool[Array, ""]
+    steps: Int[Array, ""]
+    cost: Float[Array, ""]
+
+
+def _dummy_lines(n, dtype):
+    """A fixed, well-posed, noise-free problem (identity pose) of ``n`` lines, used in
+    place of a bad input so that solvers run a normal short course on it."""
+    rng = np.random.default_rng(12345)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = rng.normal(size=(n, 3))
+    lines = np.concatenate([d, np.cross(c, d)], 1)
+    return jnp.asarray(lines, dtype)
+
+
+def prepare_lines(lines1, lines2, weights, *extra):
+    """Normalize directions (and moments with them) and screen the input.
+
+    Returns ``(lines1, lines2, weights, code)`` where bad problems (non-finite values,
+    zero-length directions) are replaced by a fixed well-posed dummy, and ``code``
+    says why (``RESULTS.successful`` when the input is good). ``extra`` arrays (an
+    initial pose) are included in the finiteness check.
+    """
+    n, dtype = lines1.shape[0], lines1.dtype
+    if weights is None:
+        weights = jnp.ones((n,), dtype)
+    finite = all_finite(lines1, lines2, weights, *extra)
+    n1 = jnp.linalg.norm(lines1[:, :3], axis=-1)
+    n2 = jnp.linalg.norm(lines2[:, :3], axis=-1)
+    tiny = jnp.sqrt(jnp.finfo(dtype).eps) * 1e-4
+    nondegenerate = jnp.all(n1 > tiny) & jnp.all(n2 > tiny)
+    code = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite_input)
+    code = RESULTS.where(finite & ~nondegenerate, RESULTS.degenerate_lines, code)
+    ok = finite & nondegenerate
+    safe = lambda x, n_: jnp.where(ok, x / jnp.where(ok, n_, 1.0)[:, None], 0.0)
+    dummy = _dummy_lines(n, dtype)
+    l1 = jnp.where(ok, safe(lines1, n1), dummy)
+    l2 = jnp.where(ok, safe(lines2, n2), dummy)
+    w = jnp.where(ok, weights, jnp.ones_like(weights))
+    return l1, l2, w, ok, code
+
+
+def nan_if(bad, x):
+    """``x`` with NaN where ``bad`` (a scalar bool)."""
+    return jnp.where(bad, jnp.nan, x)
+
+
+def stop_gradient_tree(tree):
+    return jax.tree_util.tree_map(jax.lax.stop_gradient, tree)
