@@ -43,3 +43,13 @@ from ._so3 import (
 )
 
 __version__ = "0.1.0"
+from ._linear import linear_17pt as linear_17pt
+from ._refine import (
+    algebraic_residuals as algebraic_residuals,
+    constrained_17pt as constrained_17pt,
+    estimate_relative_pose as estimate_relative_pose,
+    geometric_residuals as geometric_residuals,
+    refine as refine,
+)
+from ._solution import PoseEstimate as PoseEstimate
+from . import sim as sim

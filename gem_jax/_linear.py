@@ -160,13 +160,13 @@ def _real_cubic_roots(c):
 
 
 def _essential_candidates(E1, E2):
-    """``E1``, ``E2`` and the members ``E1 + λ E2`` with ``det = 0`` (unit norm)."""
+    """``E1`` and the members ``E1 + λ E2`` with ``det = 0`` (unit norm)."""
     lam = jnp.array([-1.0, 0.0, 1.0, 2.0], E1.dtype)
     dets = jax.vmap(lambda x: jnp.linalg.det(E1 + x * E2))(lam)
     V = lam[:, None] ** jnp.arange(4, dtype=E1.dtype)[None, :]
     coef = jnp.linalg.solve(V, dets)
     roots = _real_cubic_roots(coef)
-    Es = jnp.concatenate([jnp.stack([E1, E2]), E1 + roots[:, None, None] * E2], 0)
+    Es = jnp.concatenate([E1[None], E1 + roots[:, None, None] * E2], 0)
     Es = Es / jnp.linalg.norm(Es, axis=(1, 2), keepdims=True)
     return jnp.where(jnp.all(jnp.isfinite(Es), axis=(1, 2), keepdims=True), Es, E1)
 
@@ -215,10 +215,13 @@ def linear_17pt(
     sw, sV = jnp.linalg.eigh(S)
     E1, E2 = sV[:, 0].reshape(3, 3), sV[:, 1].reshape(3, 3)
 
-    # Non-central: candidates E (the least eigenvector, and the essential matrices in
-    # the span of the two least, which resolves a 2-dimensional null space such as an
-    # axial rig's); two rotations each; t by least squares; least residual wins.
-    Es = _essential_candidates(E1, E2)
+    # Non-central: candidates E (the least eigenvector and, only where the reduced
+    # system has a second near-null direction as for an axial rig, the essential
+    # matrices in the span of the two least); two rotations each; t by least squares;
+    # least residual wins. (Offering span members when the second direction is mere
+    # noise was measured to over-fit: wrong rotations with lower residuals.)
+    two_dim = sw[1] <= 100.0 * jnp.abs(sw[0]) + 10 * jnp.finfo(dtype).eps ** 0.75 * sw[-1]
+    Es = jnp.where(two_dim, _essential_candidates(E1, E2), E1)
     Ra, Rb, tdirs = jax.vmap(_rotations_from_essential)(Es)
     Rs = jnp.concatenate([Ra, Rb], 0)
 

@@ -147,6 +147,8 @@ def make_problem(
     max_rotation: float = 0.5,
     max_translation: float = 2.0,
     depth_range: tuple[float, float] = (4.0, 8.0),
+    rotation: Float[Array, "3 3"] | None = None,
+    translation: Float[Array, "3"] | None = None,
     dtype=jnp.float64,
 ) -> Problem:
     """One synthetic problem; defaults follow OpenGV's non-central protocol.
@@ -161,7 +163,8 @@ def make_problem(
     ``n``) along two tangent axes. ``mode``: each point seen by the same camera in both
     frames (``"locally_central"``), by another camera (``"cross_camera"``), or each
     half (``"mixed"``). A fraction ``outlier_fraction`` of frame-2 bearings is replaced
-    by random directions (``inliers`` is False there).
+    by random directions (``inliers`` is False there). ``rotation``/``translation``
+    override the random pose.
     """
     dtype = jnp.dtype(dtype)
     k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
@@ -175,6 +178,10 @@ def make_problem(
     rpy = jax.random.uniform(k_pose, (3,), dtype, -max_rotation, max_rotation)
     R = rotation_from_rpy(rpy)
     t = jax.random.uniform(k_t, (3,), dtype, -max_translation, max_translation)
+    if rotation is not None:
+        R = jnp.asarray(rotation, dtype)
+    if translation is not None:
+        t = jnp.asarray(translation, dtype)
 
     cam1 = jnp.arange(n) % k
     if mode == "locally_central" or k == 1:

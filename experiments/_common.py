@@ -1,0 +1,132 @@
+"""Shared pieces of the experiments: the methods, batched runs sharded over devices,
+and the PoseLib peer (optional)."""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+import gem_jax as gj
+from gem_jax import sim
+
+METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric")
+
+
+def method_fn(method, *, solver="gauss_newton", max_steps=30):
+    """A function of one problem's lines returning a PoseEstimate."""
+    if method == "linear":
+        return lambda l1, l2: gj.linear_17pt(l1, l2, throw=False)
+    if method == "constrained":
+        return lambda l1, l2: gj.constrained_17pt(l1, l2, throw=False)
+    if method in ("refined_algebraic", "refined_geometric"):
+        cost = method.split("_")[1]
+        return lambda l1, l2: gj.estimate_relative_pose(
+            l1, l2, cost=cost, solver=solver, max_steps=max_steps, throw=False)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def batch_sharding():
+    """A 1-D mesh over all devices; the batch axis is split across it."""
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    return NamedSharding(mesh, P("batch"))
+
+
+def shard_keys(seed, level_index, trials):
+    """PRNG keys for the trials of one noise level, padded to a multiple of the
+    device count and sharded over the batch axis."""
+    nd = len(jax.devices())
+    padded = -(-trials // nd) * nd
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), level_index), padded)
+    return jax.device_put(keys, batch_sharding()), padded
+
+
+def make_problems_fn(problem_kwargs):
+    return jax.jit(jax.vmap(lambda k, n: sim.make_problem(k, noise_px=n, **problem_kwargs),
+                            in_axes=(0, None)))
+
+
+def errors_fn():
+    def one(R, t, Rg, tg):
+        re = sim.rotation_error_deg(R, Rg)
+        ta, tr, tang = sim.translation_errors(t, tg)
+        return re, ta, tr, tang
+
+    return jax.jit(jax.vmap(one))
+
+
+def timed(f, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    return out, time.perf_counter() - t0
+
+
+# --- PoseLib peer ---------------------------------------------------------------
+
+def poselib_available():
+    try:
+        import poselib  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+def poselib_refine(prob_np, R0, t0, max_iterations=100):
+    """PoseLib's refine_generalized_relative_pose from (R0, t0) on one problem.
+
+    Conventions: PoseLib's CameraPose maps world to camera, ``x_cam = R X + t``. The
+    camera extrinsics are camera-from-rig: ``R_k = Rc_kᵀ``, ``t_k = −Rc_kᵀ c_k``;
+    the relative pose maps rig 1 to rig 2 like ours (checked on noise-free data in
+    ``tests/test_experiments.py``). Bearings enter as normalized pinhole points
+    (focal 1), which requires them in front of the camera.
+    Returns ``(R, t, seconds)``.
+    """
+    import poselib
+
+    centers, rots = prob_np["centers"], prob_np["rotations"]
+    exts, cams = [], []
+    for c, Rc in zip(centers, rots):
+        pose = poselib.CameraPose()
+        pose.R = Rc.T
+        pose.t = -Rc.T @ c
+        exts.append(pose)
+        cams.append({"model": "PINHOLE", "width": 2, "height": 2, "params": [1.0, 1.0, 0.0, 0.0]})
+    matches = []
+    k = len(centers)
+    for a in range(k):
+        for b in range(k):
+            sel = (prob_np["cam1"] == a) & (prob_np["cam2"] == b)
+            if not np.any(sel):
+                continue
+            m = poselib.PairwiseMatches()
+            m.cam_id1, m.cam_id2 = a, b
+            f1, f2 = prob_np["f1"][sel], prob_np["f2"][sel]
+            m.x1 = f1[:, :2] / f1[:, 2:]
+            m.x2 = f2[:, :2] / f2[:, 2:]
+            matches.append(m)
+    init = poselib.CameraPose()
+    init.R = np.asarray(R0, np.float64)
+    init.t = np.asarray(t0, np.float64)
+    t_start = time.perf_counter()
+    pose, info = poselib.refine_generalized_relative_pose(
+        matches, init, exts, cams, exts, cams,
+        {"loss_type": "TRIVIAL", "max_iterations": max_iterations})
+    dt = time.perf_counter() - t_start
+    return np.asarray(pose.R), np.asarray(pose.t), dt
+
+
+def camera_bearings(probs):
+    """Per-problem numpy dicts with the camera-frame bearings PoseLib needs."""
+    d1 = np.asarray(probs.lines1[..., :3])
+    d2 = np.asarray(probs.lines2[..., :3])
+    rots = np.asarray(probs.rig.rotations)
+    cam1, cam2 = np.asarray(probs.cam1), np.asarray(probs.cam2)
+    centers = np.asarray(probs.rig.centers)
+    out = []
+    for i in range(d1.shape[0]):
+        f1 = np.einsum("nji,nj->ni", rots[i][cam1[i]], d1[i])
+        f2 = np.einsum("nji,nj->ni", rots[i][cam2[i]], d2[i])
+        out.append(dict(centers=centers[i], rotations=rots[i], cam1=cam1[i], cam2=cam2[i],
+                        f1=f1, f2=f2))
+    return out

@@ -1,0 +1,220 @@
+"""Throughput and per-problem latency of each stage, with PoseLib's refinement as the
+baseline timed in the same run on the same problems, and a comparison of refinement
+back ends (optimistix Gauss-Newton, optimistix Levenberg-Marquardt, jaxopt's
+Levenberg-Marquardt) on identical problems.
+
+    python experiments/benchmark.py                       # batches 1..4096, f32 + f64
+    python experiments/benchmark.py --batch-sizes 1 64 --dtypes float64
+
+Compile time (first call) is reported separately from the steady-state time (best of
+--repeats calls). Stages: linear (linear_17pt), constrained (constrained_17pt, which
+includes the linear start), refine (geometric refinement from the constrained
+estimate), pipeline (estimate_relative_pose: all three).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as C  # noqa: E402
+import gem_jax as gj  # noqa: E402
+from gem_jax import sim  # noqa: E402
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="gem_jax benchmark")
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 256, 4096])
+    ap.add_argument("--points", type=int, default=100)
+    ap.add_argument("--noise-px", type=float, default=1.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
+    ap.add_argument("--poselib-problems", type=int, default=200)
+    ap.add_argument("--backend-problems", type=int, default=256)
+    ap.add_argument("--no-poselib", action="store_true")
+    ap.add_argument("--no-backends", action="store_true")
+    ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
+        os.path.abspath(__file__))), "results", "benchmark.json"))
+    return ap.parse_args(argv)
+
+
+def _stage_fns():
+    def refine_stage(l1, l2, R0, t0):
+        return gj.refine(l1, l2, R0, t0, throw=False)
+
+    return {
+        "linear": lambda l1, l2, R0, t0: gj.linear_17pt(l1, l2, throw=False),
+        "constrained": lambda l1, l2, R0, t0: gj.constrained_17pt(l1, l2, throw=False),
+        "refine": refine_stage,
+        "pipeline": lambda l1, l2, R0, t0: gj.estimate_relative_pose(l1, l2, throw=False),
+    }
+
+
+def problems(n, points, noise, dtype, seed=0):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.jit(jax.vmap(lambda k: sim.make_problem(
+        k, num_points=points, noise_px=noise, fov_deg=120.0, dtype=dtype)))(keys)
+
+
+def time_fn(f, args, repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out
+
+
+def stage_table(args):
+    rows = []
+    for dname in args.dtypes:
+        dtype = jnp.dtype(dname)
+        big = problems(max(args.batch_sizes), args.points, args.noise_px, dtype)
+        con_all = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+            big.lines1, big.lines2)
+        for stage, fn in _stage_fns().items():
+            f = jax.jit(jax.vmap(fn))
+            for b in args.batch_sizes:
+                sl = lambda a: a[:b]
+                a = (sl(big.lines1), sl(big.lines2), sl(con_all.R), sl(con_all.t))
+                first, best, out = time_fn(f, a, args.repeats)
+                ok = float(np.mean(np.asarray(out.result._value) == 0))
+                rows.append(dict(stage=stage, dtype=dname, batch=b, compile_s=first - best,
+                                 per_problem_us=best / b * 1e6, problems_per_s=b / best,
+                                 success_rate=ok))
+                print(f"{stage:12s} {dname:8s} batch {b:5d}: {best / b * 1e6:9.1f} us/problem "
+                      f"{b / best:10.0f} problems/s  compile {first - best:6.2f} s  ok {ok:.3f}",
+                      flush=True)
+    return rows
+
+
+def poselib_baseline(args):
+    if args.no_poselib or not C.poselib_available():
+        return None
+    n = args.poselib_problems
+    probs = problems(n, args.points, args.noise_px, jnp.float64, seed=1)
+    con = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+        probs.lines1, probs.lines2)
+    host = C.camera_bearings(probs)
+    solver_s, wall_s, rot = 0.0, 0.0, []
+    Rs = np.asarray(con.R)
+    ts = np.asarray(con.t)
+    for i in range(n):
+        t0 = time.perf_counter()
+        R, t, dt = C.poselib_refine(host[i], Rs[i], ts[i])
+        wall_s += time.perf_counter() - t0
+        solver_s += dt
+        rot.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
+    ours = jax.jit(jax.vmap(lambda a, b, R0, t0: gj.refine(a, b, R0, t0, throw=False)))
+    first, best, out = time_fn(ours, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
+    rot_ours = np.asarray(jax.vmap(sim.rotation_error_deg)(out.R, probs.R))
+    pipe = jax.jit(jax.vmap(lambda a, b: gj.estimate_relative_pose(a, b, throw=False)))
+    _, best_pipe, _ = time_fn(pipe, (probs.lines1, probs.lines2), args.repeats)
+    res = dict(problems=n, poselib_refine_us=solver_s / n * 1e6,
+               poselib_refine_with_python_us=wall_s / n * 1e6,
+               gem_jax_refine_us=best / n * 1e6, gem_jax_pipeline_us=best_pipe / n * 1e6,
+               poselib_median_rot_deg=float(np.median(rot)),
+               gem_jax_median_rot_deg=float(np.median(rot_ours)))
+    print(f"\nPoseLib baseline on the same {n} problems (float64, from the same constrained start):")
+    print(f"  PoseLib refine_generalized_relative_pose: {res['poselib_refine_us']:.1f} us/problem "
+          f"(solver call only; {res['poselib_refine_with_python_us']:.1f} us with Python setup), "
+          f"median rot. error {res['poselib_median_rot_deg']:.4g} deg")
+    print(f"  gem_jax refine (batch {n}):               {res['gem_jax_refine_us']:.1f} us/problem, "
+          f"median rot. error {res['gem_jax_median_rot_deg']:.4g} deg")
+    print(f"  gem_jax whole pipeline (batch {n}):       {res['gem_jax_pipeline_us']:.1f} us/problem")
+    return res
+
+
+def backends(args):
+    if args.no_backends:
+        return None
+    from gem_jax._linear import is_central
+    from gem_jax._plucker import line_points_near_each_other
+    from gem_jax._refine import _RESIDUALS
+    from gem_jax._gem import translation_frame
+    from gem_jax._manifold import pose_retract
+
+    n = args.backend_problems
+    probs = problems(n, args.points, args.noise_px, jnp.float64, seed=2)
+    con = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+        probs.lines1, probs.lines2)
+    out = []
+    for solver in ("gauss_newton", "levenberg_marquardt"):
+        f = jax.jit(jax.vmap(lambda a, b, R0, t0: gj.refine(
+            a, b, R0, t0, solver=solver, max_steps=100, throw=False)))
+        first, best, est = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
+        re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
+        out.append(dict(backend=f"optimistix {solver}", mean_steps=float(np.mean(est.steps)),
+                        max_steps=int(np.max(est.steps)), per_problem_us=best / n * 1e6,
+                        compile_s=first - best, median_cost=float(np.median(est.cost)),
+                        median_rot_deg=float(np.median(re)),
+                        converged=float(np.mean(np.asarray(est.result._value) == 0))))
+    try:
+        import jaxopt
+    except ImportError:
+        jaxopt = None
+    if jaxopt is not None:
+        fn = _RESIDUALS["geometric"]
+
+        def one(l1, l2, R0, t0):
+            p1, p2 = line_points_near_each_other(l1, l2)
+            G0, _ = translation_frame(t0)
+            gauge = jnp.where(is_central(l1, l2), 1.0, 0.0)
+            a = (l1, l2, jnp.ones(l1.shape[0]), p1, p2, R0, t0, G0, gauge)
+            lm = jaxopt.LevenbergMarquardt(lambda xi: fn(xi, a), maxiter=100, tol=1e-10,
+                                           xtol=1e-12, gtol=1e-12)
+            sol = lm.run(jnp.zeros(6))
+            R, t = pose_retract(R0, t0, G0, sol.params)
+            r = fn(sol.params, a)
+            return R, t, sol.state.iter_num, jnp.sum(r * r)
+
+        f = jax.jit(jax.vmap(one))
+        first, best, (R, t, it, cost) = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t),
+                                                args.repeats)
+        re = np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R))
+        out.append(dict(backend="jaxopt LevenbergMarquardt", mean_steps=float(np.mean(it)),
+                        max_steps=int(np.max(it)), per_problem_us=best / n * 1e6,
+                        compile_s=first - best, median_cost=float(np.median(cost)),
+                        median_rot_deg=float(np.median(re)), converged=float("nan")))
+    print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}):")
+    print("| back end | mean steps | max steps | us/problem | compile (s) | median cost | median rot. err (deg) |")
+    print("|---|---|---|---|---|---|---|")
+    for r in out:
+        print(f"| {r['backend']} | {r['mean_steps']:.1f} | {r['max_steps']} | {r['per_problem_us']:.1f} | "
+              f"{r['compile_s']:.1f} | {r['median_cost']:.4e} | {r['median_rot_deg']:.4g} |")
+    return out
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    print(f"backend {jax.default_backend()}, devices {jax.devices()}, {args.points} points, "
+          f"{args.noise_px} px noise\n")
+    rows = stage_table(args)
+    base = poselib_baseline(args)
+    back = backends(args)
+    print("\n| stage | dtype | batch | us/problem | problems/s | compile (s) |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['stage']} | {r['dtype']} | {r['batch']} | {r['per_problem_us']:.1f} | "
+              f"{r['problems_per_s']:.0f} | {r['compile_s']:.2f} |")
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as fh:
+        json.dump(dict(backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
+                       config=vars(args), rows=rows, poselib=base, backends=back), fh, indent=2)
+    print(f"\nwritten {args.json}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""Noise sweep: constrained against unconstrained linear estimates, refinement, and
+PoseLib's refinement as a peer, on OpenGV's non-central protocol (gem_jax.sim).
+
+Every method sees the same problems. Each batch of trials is one vmapped, jitted call,
+sharded over all JAX devices along the batch axis. Failures are counted from the
+result codes, never fatal. Writes to --out: trials.csv (per trial), summary.md,
+rotation.png / translation.png, run.json (configuration, seed, versions, device,
+timings).
+
+    python experiments/noise_sweep.py                 # the default sweep
+    python experiments/noise_sweep.py --trials 200 --noise-levels 0.5 1 2
+"""
+
+import argparse
+import csv
+import importlib.metadata as md
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="gem_jax noise sweep")
+    ap.add_argument("--noise-levels", type=float, nargs="+",
+                    default=[0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0],
+                    help="noise levels in pixels (focal 800 px)")
+    ap.add_argument("--trials", type=int, default=1000, help="trials per noise level")
+    ap.add_argument("--points", type=int, default=100)
+    ap.add_argument("--cameras", type=int, default=4)
+    ap.add_argument("--mode", default="locally_central",
+                    choices=["locally_central", "cross_camera", "mixed"])
+    ap.add_argument("--rig", default="multi", choices=["multi", "axial", "central", "generic"])
+    ap.add_argument("--fov-deg", type=float, default=120.0,
+                    help="field of view in degrees (0: OpenGV's all-direction shell)")
+    ap.add_argument("--outlier-fraction", type=float, default=0.0)
+    ap.add_argument("--noise", default="uniform", choices=["uniform", "gaussian"])
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", nargs="+",
+                    default=["linear", "constrained", "refined_algebraic",
+                             "refined_geometric", "poselib"])
+    ap.add_argument("--poselib-trials", type=int, default=None,
+                    help="trials per level for PoseLib (default: all)")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "noise_sweep"))
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+def _versions():
+    out = {"python": platform.python_version()}
+    for p in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "poselib", "gem_jax"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def summarize(rows, methods, levels):
+    """Median / mean / 90th percentile of the errors of successful trials and the
+    failure rate, per method and level."""
+    table = []
+    for m in methods:
+        for lv in levels:
+            sel = [r for r in rows if r["method"] == m and r["noise_px"] == lv]
+            if not sel:
+                continue
+            ok = [r for r in sel if r["result"] == 0]
+            re = np.array([r["rot_err_deg"] for r in ok])
+            te = np.array([r["t_err"] for r in ok])
+            stat = lambda a, f: float(f(a)) if a.size else float("nan")
+            table.append(dict(
+                method=m, noise_px=lv, trials=len(sel), failures=len(sel) - len(ok),
+                failure_rate=(len(sel) - len(ok)) / len(sel),
+                rot_median=stat(re, np.median), rot_mean=stat(re, np.mean),
+                rot_p90=stat(re, lambda a: np.percentile(a, 90)),
+                t_median=stat(te, np.median), t_mean=stat(te, np.mean),
+                t_p90=stat(te, lambda a: np.percentile(a, 90)),
+            ))
+    return table
+
+
+def markdown(table, note):
+    lines = [note, "",
+             "| method | noise (px) | rot. median (deg) | rot. mean | rot. p90 | t median (m) | t mean | t p90 | failures |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in table:
+        lines.append(
+            f"| {r['method']} | {r['noise_px']:g} | {r['rot_median']:.4g} | {r['rot_mean']:.4g} | "
+            f"{r['rot_p90']:.4g} | {r['t_median']:.4g} | {r['t_mean']:.4g} | {r['t_p90']:.4g} | "
+            f"{r['failures']}/{r['trials']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(table, methods, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for key, label, fname in [("rot_median", "median rotation error (deg)", "rotation.png"),
+                              ("t_median", "median translation error (m)", "translation.png")]:
+        fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=90)
+        for m in methods:
+            rs = [r for r in table if r["method"] == m and r["noise_px"] > 0]
+            if rs:
+                ax.plot([r["noise_px"] for r in rs], [r[key] for r in rs], marker="o", ms=3, label=m)
+        ax.set_yscale("log")
+        ax.set_xlabel("noise (px, focal 800 px)")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = os.path.join(out, fname)
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def run(args):
+    import jax
+
+    jax.config.update("jax_enable_x64", args.dtype == "float64")
+    import jax.numpy as jnp
+
+    import _common as C
+
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    os.makedirs(args.out, exist_ok=True)
+    problem_kwargs = dict(num_points=args.points, num_cameras=args.cameras, mode=args.mode,
+                          rig=args.rig, fov_deg=args.fov_deg or None,
+                          outlier_fraction=args.outlier_fraction, noise=args.noise, dtype=dtype)
+    gen = C.make_problems_fn(problem_kwargs)
+    errs = C.errors_fn()
+    jax_methods = [m for m in args.methods if m in C.METHODS]
+    want_poselib = "poselib" in args.methods
+    have_poselib = want_poselib and C.poselib_available()
+    fns = {m: jax.jit(jax.vmap(C.method_fn(m))) for m in jax_methods}
+    if have_poselib and "constrained" not in fns:
+        fns["constrained"] = jax.jit(jax.vmap(C.method_fn("constrained")))
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        tqdm = None
+    total = len(args.noise_levels) * (len(jax_methods) + int(have_poselib))
+    bar = tqdm(total=total, disable=args.no_progress or tqdm is None, desc="sweep")
+    rows, timings = [], {m: {"compile_and_first_s": None, "run_s": 0.0} for m in fns}
+    if have_poselib:
+        timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
+    t_start = time.perf_counter()
+    for li, lv in enumerate(args.noise_levels):
+        keys, padded = C.shard_keys(args.seed, li, args.trials)
+        probs = jax.block_until_ready(gen(keys, jnp.asarray(lv, dtype)))
+        results = {}
+        for m, f in fns.items():
+            est, dt = C.timed(f, probs.lines1, probs.lines2)
+            if timings[m]["compile_and_first_s"] is None:
+                timings[m]["compile_and_first_s"] = dt
+            else:
+                timings[m]["run_s"] += dt
+            results[m] = est
+            if m in jax_methods:
+                bar.update(1)
+        for m in jax_methods:
+            est = results[m]
+            re, ta, tr, tang = (np.asarray(a) for a in errs(est.R, est.t, probs.R, probs.t))
+            code = np.asarray(est.result._value)
+            steps = np.asarray(est.steps)
+            for i in range(args.trials):
+                rows.append(dict(noise_px=lv, trial=i, method=m, rot_err_deg=float(re[i]),
+                                 t_err=float(ta[i]), t_err_rel=float(tr[i]),
+                                 t_err_ang_deg=float(tang[i]), result=int(code[i]),
+                                 steps=int(steps[i])))
+        if have_poselib:
+            con = results["constrained"]
+            n_pl = min(args.trials, args.poselib_trials or args.trials)
+            t0 = time.perf_counter()
+            host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_pl], probs))
+            R0, t0_, Rg, tg = (np.asarray(a) for a in (con.R, con.t, probs.R, probs.t))
+            ok0 = np.asarray(con.result._value) == 0
+            Rp, tp, code = [], [], []
+            for i in range(n_pl):
+                if not ok0[i] or np.any(host[i]["f1"][:, 2] <= 0) or np.any(host[i]["f2"][:, 2] <= 0):
+                    # no valid start, or a ray behind its camera (pinhole input)
+                    Rp.append(np.full((3, 3), np.nan)); tp.append(np.full(3, np.nan)); code.append(-1)
+                    continue
+                R_, t_, sdt = C.poselib_refine(host[i], R0[i], t0_[i])
+                timings["poselib"]["solver_s"] += sdt
+                ok = np.all(np.isfinite(R_)) and np.all(np.isfinite(t_))
+                Rp.append(R_); tp.append(t_); code.append(0 if ok else -2)
+            timings["poselib"]["run_s"] += time.perf_counter() - t0
+            re, ta, tr, tang = (np.asarray(a) for a in errs(jnp.asarray(np.stack(Rp), dtype),
+                                                             jnp.asarray(np.stack(tp), dtype),
+                                                             jnp.asarray(Rg[:n_pl]), jnp.asarray(tg[:n_pl])))
+            for i in range(n_pl):
+                rows.append(dict(noise_px=lv, trial=i, method="poselib", rot_err_deg=float(re[i]),
+                                 t_err=float(ta[i]), t_err_rel=float(tr[i]),
+                                 t_err_ang_deg=float(tang[i]), result=int(code[i]), steps=-1))
+            bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - t_start
+    methods_out = jax_methods + (["poselib"] if have_poselib else [])
+    table = summarize(rows, methods_out, args.noise_levels)
+    scale_note = ("metric scale of t is unobservable (central rig): translation errors "
+                  "compare unit directions" if args.rig == "central" else
+                  "non-central rig: the metric scale of t is observable")
+    note = (f"{args.trials} trials per level, {args.points} points, {args.cameras} cameras, "
+            f"{args.rig} rig, {args.mode}, field of view {args.fov_deg or 'all directions'} deg, "
+            f"{args.noise} noise, outliers {args.outlier_fraction}, {args.dtype}, seed {args.seed}; "
+            f"{scale_note}. Errors over successful trials; failures counted from result codes."
+            + ("" if have_poselib or not want_poselib else " PoseLib not installed: skipped."))
+    with open(os.path.join(args.out, "trials.csv"), "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    md_text = markdown(table, note)
+    with open(os.path.join(args.out, "summary.md"), "w") as fh:
+        fh.write(md_text)
+    pngs = plot(table, methods_out, args.out)
+    n_problems = args.trials * len(args.noise_levels)
+    for m in fns:
+        timings[m]["per_problem_us_after_compile"] = (
+            timings[m]["run_s"] / max(1, n_problems - args.trials) * 1e6)
+    if have_poselib:
+        n_pl = min(args.trials, args.poselib_trials or args.trials) * len(args.noise_levels)
+        timings["poselib"]["solver_per_problem_us"] = timings["poselib"]["solver_s"] / n_pl * 1e6
+    meta = dict(config=vars(args), versions=_versions(),
+                devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
+                platform=platform.platform(), wall_time_s=wall, timings=timings,
+                summary=table, files=["trials.csv", "summary.md"] + [os.path.basename(p) for p in pngs])
+    with open(os.path.join(args.out, "run.json"), "w") as fh:
+        json.dump(meta, fh, indent=2, default=str)
+    print(md_text)
+    print(f"wall time {wall:.1f} s on {len(jax.devices())} {jax.default_backend()} device(s); "
+          f"outputs in {args.out}")
+    return meta
+
+
+if __name__ == "__main__":
+    run(parse_args())

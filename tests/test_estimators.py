@@ -1,0 +1,190 @@
+"""Estimators: noise-free recovery in every observable mode, accuracy under noise,
+gradients through the solution, bad input and degenerate geometry."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gem_jax as gj
+from gem_jax import sim
+
+N = 40
+
+
+def _pipeline(l1, l2):
+    lin = gj.linear_17pt(l1, l2, throw=False)
+    con = gj.constrained_17pt(l1, l2, throw=False)
+    ref = gj.estimate_relative_pose(l1, l2, throw=False)
+    return lin, con, ref
+
+
+pipeline = jax.jit(jax.vmap(_pipeline))
+
+
+def _problems(n, seed=0, **kw):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.vmap(lambda k: sim.make_problem(k, **kw))(keys)
+
+
+def _errors(est, probs):
+    re = jax.vmap(sim.rotation_error_deg)(est.R, probs.R)
+    te = jnp.linalg.norm(est.t - probs.t, axis=1)
+    return np.asarray(re), np.asarray(te)
+
+
+def _codes(est):
+    return np.asarray(est.result._value)
+
+
+MODES = {
+    "locally_central": dict(),
+    "fov120": dict(fov_deg=120.0),
+    "cross_camera": dict(mode="cross_camera"),
+    "mixed": dict(mode="mixed"),
+    "axial_cross_camera": dict(rig="axial", mode="cross_camera"),
+    "generic": dict(rig="generic"),
+    "pure_rotation": dict(translation=jnp.zeros(3)),
+    "large_translation": dict(translation=jnp.array([60.0, -48.0, 64.0])),  # ‖t‖ = 100
+}
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_noise_free_recovery(mode):
+    probs = _problems(3, num_points=N, **MODES[mode])
+    for i, est in enumerate(pipeline(probs.lines1, probs.lines2)):
+        re, te = _errors(est, probs)
+        assert np.all(_codes(est) == 0)
+        assert np.all(est.scale_observable)
+        tnorm = np.linalg.norm(np.asarray(probs.t), axis=1)
+        # The linear estimate at ‖t‖ = 100 m: frame-2 rays are nearly parallel and the
+        # least-squares t is ill-conditioned (measured ~6e-9 relative); the
+        # constrained and refined estimates reach 1e-9.
+        rel_tol = 1e-8 if (mode == "large_translation" and i == 0) else 1e-9
+        assert re.max() < 1e-9 * 180 / np.pi and np.all(te < rel_tol * (1 + tnorm))
+
+
+def test_central_rig_reports_unobservable_scale():
+    probs = _problems(3, num_points=N, rig="central")
+    for est in pipeline(probs.lines1, probs.lines2):
+        assert np.all(_codes(est) == 0)
+        assert not np.any(est.scale_observable)
+        re, _ = _errors(est, probs)
+        assert re.max() < 1e-8
+        tdir = np.asarray(probs.t) / np.linalg.norm(np.asarray(probs.t), axis=1, keepdims=True)
+        est_dir = np.asarray(est.t) / np.linalg.norm(np.asarray(est.t), axis=1, keepdims=True)
+        assert np.abs(est_dir - tdir).max() < 1e-8
+
+
+def test_exactly_17_points():
+    probs = _problems(2, num_points=17)
+    est = jax.vmap(lambda a, b: gj.linear_17pt(a, b, throw=False))(probs.lines1, probs.lines2)
+    re, te = _errors(est, probs)
+    assert np.all(_codes(est) == 0) and re.max() < 1e-8 and te.max() < 1e-8
+
+
+def test_accuracy_under_noise_constrained_beats_linear():
+    """1 px, 120° field of view: the constrained estimate beats the unconstrained one
+    and the geometric refinement beats both (medians over 24 problems)."""
+    probs = _problems(24, seed=1, num_points=N, noise_px=1.0, fov_deg=120.0)
+    lin, con, ref = pipeline(probs.lines1, probs.lines2)
+    med = [np.median(_errors(e, probs)[0]) for e in (lin, con, ref)]
+    assert all(np.all(_codes(e) == 0) for e in (lin, con, ref))
+    assert med[1] < med[0] and med[2] < med[1]
+
+
+def test_eager_jit_vmap_agree():
+    probs = _problems(2, seed=2, num_points=N, noise_px=1.0)
+    batched = pipeline(probs.lines1, probs.lines2)
+    eager = _pipeline(probs.lines1[1], probs.lines2[1])
+    for b, e in zip(batched, eager):
+        np.testing.assert_allclose(b.R[1], e.R, atol=1e-10)
+        np.testing.assert_allclose(b.t[1], e.t, atol=1e-10)
+
+
+def test_levenberg_marquardt_reaches_the_same_minimum():
+    p = sim.make_problem(jax.random.key(3), num_points=N, noise_px=1.0)
+    con = gj.constrained_17pt(p.lines1, p.lines2)
+    f = jax.jit(lambda a, b, R, t, s: gj.refine(a, b, R, t, solver=s, max_steps=60, throw=False),
+                static_argnums=4)
+    gn = f(p.lines1, p.lines2, con.R, con.t, "gauss_newton")
+    lm = f(p.lines1, p.lines2, con.R, con.t, "levenberg_marquardt")
+    assert int(gn.result._value) == 0
+    np.testing.assert_allclose(lm.R, gn.R, atol=1e-7)
+    np.testing.assert_allclose(lm.t, gn.t, atol=1e-6)
+    np.testing.assert_allclose(lm.cost, gn.cost, rtol=1e-6)
+
+
+def _loss_refined(l1, l2, R0, t0):
+    est = gj.refine(l1, l2, R0, t0, throw=False)
+    return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+
+
+def test_gradients_through_the_solution_match_finite_differences():
+    p = sim.make_problem(jax.random.key(4), num_points=20, noise_px=1.0)
+    con = gj.constrained_17pt(p.lines1, p.lines2)
+    R0, t0 = con.R, con.t
+    g = jax.jit(jax.grad(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
+        v2 = jnp.asarray(rng.normal(size=p.lines2.shape))
+        h = 1e-6
+        fd = (_loss_refined(p.lines1 + h * v1, p.lines2 + h * v2, R0, t0)
+              - _loss_refined(p.lines1 - h * v1, p.lines2 - h * v2, R0, t0)) / (2 * h)
+        vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
+        _, jvp = jax.jvp(lambda a, b: _loss_refined(a, b, R0, t0), (p.lines1, p.lines2), (v1, v2))
+        assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
+        assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
+    J = jax.jacfwd(lambda a: gj.refine(a, p.lines2, R0, t0, throw=False).t)(p.lines1)
+    assert J.shape == (3, 20, 6) and np.all(np.isfinite(J))
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_bad_shapes_raise_value_error(jit):
+    wrap = jax.jit if jit else (lambda f: f)
+    p = sim.make_problem(jax.random.key(5), num_points=20)
+    with pytest.raises(ValueError, match="at least 17"):
+        wrap(gj.linear_17pt)(p.lines1[:16], p.lines2[:16])
+    with pytest.raises(ValueError, match="same number"):
+        wrap(gj.constrained_17pt)(p.lines1, p.lines2[:18])
+    with pytest.raises(ValueError, match=r"`lines1` must have shape \(N, 6\)"):
+        wrap(gj.estimate_relative_pose)(p.lines1[:, :5], p.lines2)
+    with pytest.raises(ValueError, match="`weights`"):
+        wrap(gj.linear_17pt)(p.lines1, p.lines2, jnp.ones(3))
+    with pytest.raises(ValueError, match="`t0`"):
+        wrap(gj.refine)(p.lines1, p.lines2, jnp.eye(3), jnp.zeros(2))
+    with pytest.raises(ValueError, match="`method`"):
+        gj.estimate_relative_pose(p.lines1, p.lines2, method="magic")
+
+
+def test_bad_values_give_result_codes_and_do_not_abort_a_batch():
+    probs = _problems(4, seed=6, num_points=N)
+    l1 = probs.lines1.at[1, 3, 2].set(jnp.nan)  # NaN in problem 1
+    l1 = l1.at[2, 5, :3].set(0.0)  # zero-length direction in problem 2
+    l2 = probs.lines2
+    for est in pipeline(l1, l2):
+        codes = _codes(est)
+        assert codes[0] == 0 and codes[3] == 0
+        assert codes[1] == gj.RESULTS.nonfinite_input._value
+        assert codes[2] == gj.RESULTS.degenerate_lines._value
+        assert np.all(np.isnan(np.asarray(est.R[1:3])))
+        re, _ = _errors(est, probs)
+        assert re[[0, 3]].max() < 1e-8
+    with pytest.raises(eqx.EquinoxRuntimeError, match="NaN or inf"):
+        gj.estimate_relative_pose(l1[1], l2[1])
+
+
+def test_rank_deficient_axial_locally_central_is_reported():
+    probs = _problems(2, seed=7, num_points=N, rig="axial", noise_px=1.0)
+    lin, con, ref = pipeline(probs.lines1, probs.lines2)
+    for est in (lin, con, ref):
+        assert np.all(_codes(est) == gj.RESULTS.rank_deficient._value)
+
+
+def test_max_steps_reached_is_reported():
+    p = sim.make_problem(jax.random.key(8), num_points=N, noise_px=2.0)
+    est = gj.refine(p.lines1, p.lines2, p.R @ gj.so3_exp(jnp.array([0.05, 0.0, 0.0])),
+                    p.t + 0.3, max_steps=1, throw=False)
+    assert int(est.result._value) != 0
