@@ -1,6 +1,7 @@
 """Shared pieces of the experiments: the methods, batched runs sharded over devices,
 and the PoseLib peer (optional)."""
 
+import functools
 import time
 
 import jax
@@ -12,6 +13,13 @@ import gem_jax as gj
 from gem_jax import sim
 
 METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric")
+
+
+@functools.lru_cache(maxsize=None)
+def batched_method(method, solver="gauss_newton", max_steps=30):
+    """``jax.jit(jax.vmap(method_fn(...)))``, memoized so that repeated runs in one
+    process reuse the compiled code."""
+    return jax.jit(jax.vmap(method_fn(method, solver=solver, max_steps=max_steps)))
 
 
 def method_fn(method, *, solver="gauss_newton", max_steps=30):

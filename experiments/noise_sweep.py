@@ -144,9 +144,9 @@ def run(args):
     jax_methods = [m for m in args.methods if m in C.METHODS]
     want_poselib = "poselib" in args.methods
     have_poselib = want_poselib and C.poselib_available()
-    fns = {m: jax.jit(jax.vmap(C.method_fn(m))) for m in jax_methods}
+    fns = {m: C.batched_method(m) for m in jax_methods}
     if have_poselib and "constrained" not in fns:
-        fns["constrained"] = jax.jit(jax.vmap(C.method_fn("constrained")))
+        fns["constrained"] = C.batched_method("constrained")
     try:
         from tqdm import tqdm
     except ImportError:

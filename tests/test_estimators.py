@@ -11,6 +11,7 @@ import gem_jax as gj
 from gem_jax import sim
 
 N = 40
+B = 8  # every batched pipeline call uses this batch size: one compilation
 
 
 def _pipeline(l1, l2):
@@ -52,7 +53,7 @@ MODES = {
 
 @pytest.mark.parametrize("mode", list(MODES))
 def test_noise_free_recovery(mode):
-    probs = _problems(3, num_points=N, **MODES[mode])
+    probs = _problems(B, num_points=N, **MODES[mode])
     for i, est in enumerate(pipeline(probs.lines1, probs.lines2)):
         re, te = _errors(est, probs)
         assert np.all(_codes(est) == 0)
@@ -66,7 +67,7 @@ def test_noise_free_recovery(mode):
 
 
 def test_central_rig_reports_unobservable_scale():
-    probs = _problems(3, num_points=N, rig="central")
+    probs = _problems(B, num_points=N, rig="central")
     for est in pipeline(probs.lines1, probs.lines2):
         assert np.all(_codes(est) == 0)
         assert not np.any(est.scale_observable)
@@ -87,15 +88,18 @@ def test_exactly_17_points():
 def test_accuracy_under_noise_constrained_beats_linear():
     """1 px, 120° field of view: the constrained estimate beats the unconstrained one
     and the geometric refinement beats both (medians over 24 problems)."""
-    probs = _problems(24, seed=1, num_points=N, noise_px=1.0, fov_deg=120.0)
-    lin, con, ref = pipeline(probs.lines1, probs.lines2)
-    med = [np.median(_errors(e, probs)[0]) for e in (lin, con, ref)]
+    ests = []
+    for seed in (1, 2, 3):
+        probs = _problems(B, seed=seed, num_points=N, noise_px=1.0, fov_deg=120.0)
+        ests.append((probs, pipeline(probs.lines1, probs.lines2)))
+    med = [np.median(np.concatenate([_errors(e[i], p)[0] for p, e in ests])) for i in range(3)]
+    lin, con, ref = ests[0][1]
     assert all(np.all(_codes(e) == 0) for e in (lin, con, ref))
     assert med[1] < med[0] and med[2] < med[1]
 
 
 def test_eager_jit_vmap_agree():
-    probs = _problems(2, seed=2, num_points=N, noise_px=1.0)
+    probs = _problems(B, seed=2, num_points=N, noise_px=1.0)
     batched = pipeline(probs.lines1, probs.lines2)
     eager = _pipeline(probs.lines1[1], probs.lines2[1])
     for b, e in zip(batched, eager):
@@ -160,24 +164,24 @@ def test_bad_shapes_raise_value_error(jit):
 
 
 def test_bad_values_give_result_codes_and_do_not_abort_a_batch():
-    probs = _problems(4, seed=6, num_points=N)
+    probs = _problems(B, seed=6, num_points=N)
     l1 = probs.lines1.at[1, 3, 2].set(jnp.nan)  # NaN in problem 1
     l1 = l1.at[2, 5, :3].set(0.0)  # zero-length direction in problem 2
     l2 = probs.lines2
     for est in pipeline(l1, l2):
         codes = _codes(est)
-        assert codes[0] == 0 and codes[3] == 0
+        assert codes[0] == 0 and np.all(codes[3:] == 0)
         assert codes[1] == gj.RESULTS.nonfinite_input._value
         assert codes[2] == gj.RESULTS.degenerate_lines._value
         assert np.all(np.isnan(np.asarray(est.R[1:3])))
         re, _ = _errors(est, probs)
-        assert re[[0, 3]].max() < 1e-8
+        assert re[[0, 3, 4, 5, 6, 7]].max() < 1e-8
     with pytest.raises(eqx.EquinoxRuntimeError, match="NaN or inf"):
         gj.estimate_relative_pose(l1[1], l2[1])
 
 
 def test_rank_deficient_axial_locally_central_is_reported():
-    probs = _problems(2, seed=7, num_points=N, rig="axial", noise_px=1.0)
+    probs = _problems(B, seed=7, num_points=N, rig="axial", noise_px=1.0)
     lin, con, ref = pipeline(probs.lines1, probs.lines2)
     for est in (lin, con, ref):
         assert np.all(_codes(est) == gj.RESULTS.rank_deficient._value)

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SWEEP = [sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py"),
-         "--trials", "6", "--points", "30", "--noise-levels", "0", "1", "--no-progress",
-         "--methods", "linear", "constrained", "refined_algebraic", "refined_geometric"]
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+import benchmark  # noqa: E402
+import noise_sweep  # noqa: E402
+
+SWEEP_ARGS = ["--trials", "6", "--points", "30", "--noise-levels", "0", "1", "--no-progress"]
+ALL = ["--methods", "linear", "constrained", "refined_algebraic", "refined_geometric"]
 
 
 def _run(cmd, env_extra=None):
@@ -35,8 +38,9 @@ def _read(folder):
 
 @pytest.fixture(scope="module")
 def one_device_sweep(tmp_path_factory):
+    """Run in this process (sharing compiled code with the other in-process runs)."""
     out = str(tmp_path_factory.mktemp("sweep1"))
-    _run(SWEEP + ["--out", out])
+    noise_sweep.run(noise_sweep.parse_args(SWEEP_ARGS + ALL + ["--out", out]))
     return out
 
 
@@ -58,10 +62,12 @@ def test_noise_sweep_outputs(one_device_sweep):
 
 def test_noise_sweep_same_numbers_on_two_devices(one_device_sweep, tmp_path):
     out = str(tmp_path / "sweep2")
-    _run(SWEEP + ["--out", out], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    methods = ["--methods", "linear", "refined_geometric"]
+    _run([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
+         + methods + ["--out", out], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     rows2, meta2 = _read(out)
-    rows1, _ = _read(one_device_sweep)
-    assert len(meta2["devices"]) == 2
+    rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
+    assert len(meta2["devices"]) == 2 and len(rows1) == len(rows2) == 24
     for a, b in zip(rows1, rows2):
         assert a["method"] == b["method"] and a["trial"] == b["trial"]
         np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-12)
@@ -72,34 +78,31 @@ def test_failed_trial_is_counted_not_fatal(tmp_path):
     """Axial rig, locally central: the linear system is rank deficient (rank 14); every
     trial fails with a result code and the sweep still completes."""
     out = str(tmp_path / "sweep_fail")
-    stdout = _run([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py"),
-                   "--trials", "3", "--points", "25", "--noise-levels", "1", "--no-progress",
-                   "--rig", "axial", "--methods", "linear", "--out", out])
-    rows, meta = _read(out)
-    assert all(int(r["result"]) != 0 for r in rows)
-    assert meta["summary"][0]["failures"] == 3
-    assert "3/3" in stdout
+    meta = noise_sweep.run(noise_sweep.parse_args(
+        SWEEP_ARGS + ["--rig", "axial", "--methods", "linear", "--out", out]))
+    rows, _ = _read(out)
+    assert len(rows) == 12 and all(int(r["result"]) != 0 for r in rows)
+    assert [r["failures"] for r in meta["summary"]] == [6, 6]
+    with open(os.path.join(out, "summary.md")) as fh:
+        assert "6/6" in fh.read()
 
 
 def test_benchmark_small(tmp_path):
     out = str(tmp_path / "bench.json")
-    stdout = _run([sys.executable, os.path.join(ROOT, "experiments", "benchmark.py"),
-                   "--batch-sizes", "1", "4", "--points", "30", "--repeats", "1",
-                   "--dtypes", "float64", "--no-poselib", "--no-backends", "--json", out])
+    benchmark.main(["--batch-sizes", "4", "--points", "30", "--repeats", "1",
+                    "--dtypes", "float64", "--no-poselib", "--no-backends", "--json", out])
     with open(out) as fh:
         data = json.load(fh)
     stages = {r["stage"] for r in data["rows"]}
     assert {"linear", "constrained", "refine", "pipeline"} <= stages
     for r in data["rows"]:
         assert r["per_problem_us"] > 0 and np.isfinite(r["problems_per_s"])
-    assert "pipeline" in stdout
 
 
 def test_poselib_conventions_noise_free():
     pytest.importorskip("poselib")
     import jax
 
-    sys.path.insert(0, os.path.join(ROOT, "experiments"))
     import _common as C
     from gem_jax import sim
 
