@@ -5,7 +5,6 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
@@ -26,11 +25,12 @@ def _tolerances(dtype):
 
 
 def make_solver(solver: Solver, dtype):
-    """The optimistix solver: Gauss-Newton on the 6×6 normal equations (Cholesky),
-    or Levenberg-Marquardt (optimistix's default QR)."""
+    """The optimistix solver: Gauss-Newton or Levenberg-Marquardt, both with QR on the
+    N×6 Jacobian (optimistix's default; ``lx.Normal(lx.Cholesky())`` on the 6×6 normal
+    equations was measured 17× slower under ``jax.vmap`` with jax 0.8)."""
     rtol, atol = _tolerances(dtype)
     if solver == "gauss_newton":
-        return optx.GaussNewton(rtol, atol, linear_solver=lx.Normal(lx.Cholesky()))
+        return optx.GaussNewton(rtol, atol)
     if solver == "levenberg_marquardt":
         return optx.LevenbergMarquardt(rtol, atol)
     raise ValueError(
@@ -137,7 +137,7 @@ def refine(
 
     Minimizes ``Σ w_i r_i²`` over the gauge-free 6-dimensional chart at the start
     (``t = t0 + Γ0 xi_t``, ``R = R0 exp(xi_R)``, see :func:`gem_jax.retract`) with
-    optimistix Gauss-Newton (default; Cholesky on the 6×6 normal equations) or
+    optimistix Gauss-Newton (default) or
     Levenberg-Marquardt. Costs: ``"algebraic"``, ``r_i = l2ᵀ 𝓔 l1`` in the input
     coordinates; ``"geometric"``, the first-order bearing error of
     :func:`geometric_residuals` (radians; the recommended cost).

@@ -80,7 +80,8 @@ def test_central_rig_reports_unobservable_scale():
 
 def test_exactly_17_points():
     probs = _problems(2, num_points=17)
-    est = jax.vmap(lambda a, b: gj.linear_17pt(a, b, throw=False))(probs.lines1, probs.lines2)
+    est = jax.jit(jax.vmap(lambda a, b: gj.linear_17pt(a, b, throw=False)))(
+        probs.lines1, probs.lines2)
     re, te = _errors(est, probs)
     assert np.all(_codes(est) == 0) and re.max() < 1e-8 and te.max() < 1e-8
 
@@ -130,18 +131,21 @@ def test_gradients_through_the_solution_match_finite_differences():
     con = gj.constrained_17pt(p.lines1, p.lines2)
     R0, t0 = con.R, con.t
     g = jax.jit(jax.grad(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
+    loss = jax.jit(_loss_refined)
+    jvp_fn = jax.jit(lambda a, b, va, vb: jax.jvp(
+        lambda x, y: _loss_refined(x, y, R0, t0), (a, b), (va, vb))[1])
     rng = np.random.default_rng(0)
     for _ in range(2):
         v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
         v2 = jnp.asarray(rng.normal(size=p.lines2.shape))
         h = 1e-6
-        fd = (_loss_refined(p.lines1 + h * v1, p.lines2 + h * v2, R0, t0)
-              - _loss_refined(p.lines1 - h * v1, p.lines2 - h * v2, R0, t0)) / (2 * h)
+        fd = (loss(p.lines1 + h * v1, p.lines2 + h * v2, R0, t0)
+              - loss(p.lines1 - h * v1, p.lines2 - h * v2, R0, t0)) / (2 * h)
         vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
-        _, jvp = jax.jvp(lambda a, b: _loss_refined(a, b, R0, t0), (p.lines1, p.lines2), (v1, v2))
+        jvp = jvp_fn(p.lines1, p.lines2, v1, v2)
         assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
         assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
-    J = jax.jacfwd(lambda a: gj.refine(a, p.lines2, R0, t0, throw=False).t)(p.lines1)
+    J = jax.jit(jax.jacfwd(lambda a: gj.refine(a, p.lines2, R0, t0, throw=False).t))(p.lines1)
     assert J.shape == (3, 20, 6) and np.all(np.isfinite(J))
 
 
