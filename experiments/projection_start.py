@@ -45,12 +45,13 @@ def main():
         keys = jax.random.split(jax.random.key(0), args.trials)
         probs = jax.vmap(lambda k: sim.make_problem(k, noise_px=n, fov_deg=120.0))(keys)
         out = f(probs.lines1, probs.lines2)
-        base = None
-        for name, (R, t) in out.items():
-            re = np.median(np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R)))
+        med = lambda R: np.median(np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R)))
+        base = med(out["linear"][0])
+        for name in ("linear", "projected", "constrained_from_linear",
+                     "constrained_from_projection"):
+            R, t = out[name]
             te = np.median(np.asarray(jnp.linalg.norm(t - probs.t, axis=1)))
-            base = re if base is None else base
-            print(f"| {n:g} | {name} | {re:.4g} | {re / base:.2f} | {te:.4g} |")
+            print(f"| {n:g} | {name} | {med(R):.4g} | {med(R) / base:.2f} | {te:.4g} |")
 
 
 if __name__ == "__main__":

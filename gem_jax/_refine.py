@@ -21,7 +21,8 @@ Method = Literal["linear", "constrained", "refined"]
 
 
 def _tolerances(dtype):
-    return (1e-9, 1e-12) if jnp.dtype(dtype) == jnp.float64 else (1e-5, 1e-7)
+    # float32: (1e-5, 1e-7) was measured to stall (max steps on 98% of 1 px problems).
+    return (1e-9, 1e-12) if jnp.dtype(dtype) == jnp.float64 else (1e-4, 1e-6)
 
 
 def make_solver(solver: Solver, dtype):
