@@ -126,6 +126,23 @@ def plot(table, methods, out):
     return paths
 
 
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total, disabled):
+    """A tqdm bar over levels × methods (a silent stand-in without tqdm)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _NoBar()
+    return tqdm(total=total, disable=disabled, desc="sweep")
+
+
 def run(args):
     import jax
 
@@ -147,12 +164,8 @@ def run(args):
     fns = {m: C.batched_method(m) for m in jax_methods}
     if have_poselib and "constrained" not in fns:
         fns["constrained"] = C.batched_method("constrained")
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        tqdm = None
     total = len(args.noise_levels) * (len(jax_methods) + int(have_poselib))
-    bar = tqdm(total=total, disable=args.no_progress or tqdm is None, desc="sweep")
+    bar = _progress(total, args.no_progress)
     rows, timings = [], {m: {"compile_and_first_s": None, "run_s": 0.0} for m in fns}
     if have_poselib:
         timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
