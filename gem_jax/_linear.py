@@ -29,9 +29,8 @@ def lines_center(lines: Float[Array, "n 6"]):
 
 def is_central(lines1, lines2):
     """True when the lines of either frame all meet in one point (scale unobservable)."""
-    _, r1 = lines_center(lines1)
+    p1, r1 = lines_center(lines1)
     _, r2 = lines_center(lines2)
-    p1, _ = lines_center(lines1)
     tol = 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(p1))
     return (r1 <= tol) | (r2 <= tol)
 
@@ -242,9 +241,8 @@ def linear_17pt(
     t_cond = jnp.where(central, cands_t[best], t_nc)
     _, t = cond.pose_from_conditioned(R, t_cond)  # k = 1 for central data
 
-    e = sV[:, 0]
     E3 = E1
-    r = -Prr_pinv @ Per.T @ e
+    r = -Prr_pinv @ Per.T @ sV[:, 0]
     # The linear 6×6 in input coordinates, unit Frobenius norm.
     Rm = r.reshape(3, 3)
     M_cond = jnp.block([[E3, Rm], [Rm, jnp.zeros_like(Rm)]])
