@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._gem import gem_matrix
+from ._gem import gem_matrix, gem_residuals
 from ._so3 import skew
 from ._solution import PoseEstimate, nan_if, prepare_lines
 
@@ -260,13 +260,9 @@ def linear_17pt(
     finite_out = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite_out, RESULTS.nonfinite_estimate, code)
     bad = ~ok
-    cost = jnp.sum(w * gem_residuals_batch(gem_matrix(R, t), l1, l2) ** 2)
+    cost = jnp.sum(w * gem_residuals(gem_matrix(R, t), l1, l2) ** 2)
     out = PoseEstimate(
         nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, M), ~central,
         jnp.asarray(0), nan_if(bad, cost),
     )
     return maybe_throw(out, code, throw)
-
-
-def gem_residuals_batch(E, lines1, lines2):
-    return jnp.einsum("ni,ij,nj->n", lines2, E, lines1)
