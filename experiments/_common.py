@@ -2,24 +2,39 @@
 and the PoseLib peer (optional)."""
 
 import functools
+import os
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-import gem_jax as gj
-from gem_jax import sim
+def use_all_cpu_cores():
+    """Expose every CPU core as a JAX host device (``gem_jax.batched`` splits batches
+    across devices), unless ``XLA_FLAGS`` already says otherwise. Only effective
+    before JAX initializes its backend, so the scripts call it at import time."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+use_all_cpu_cores()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
+
+import gem_jax as gj  # noqa: E402
+from gem_jax import sim  # noqa: E402
 
 METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric")
 
 
 @functools.lru_cache(maxsize=None)
 def batched_method(method, solver="gauss_newton", max_steps=30):
-    """``jax.jit(jax.vmap(method_fn(...)))``, memoized so that repeated runs in one
-    process reuse the compiled code."""
-    return jax.jit(jax.vmap(method_fn(method, solver=solver, max_steps=max_steps)))
+    """``jax.jit(gem_jax.batched(method_fn(...)))`` (chunks of 32 problems, split
+    across devices), memoized so that repeated runs in one process reuse the compiled
+    code."""
+    return jax.jit(gj.batched(method_fn(method, solver=solver, max_steps=max_steps)))
 
 
 def method_fn(method, *, solver="gauss_newton", max_steps=30):

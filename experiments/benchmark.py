@@ -18,15 +18,16 @@ import os
 import sys
 import time
 
-import jax
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as C  # noqa: E402  (first: sets the host device count)
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common as C  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
@@ -38,10 +39,14 @@ def parse_args(argv=None):
     ap.add_argument("--noise-px", type=float, default=1.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
-    ap.add_argument("--poselib-problems", type=int, default=200)
+    ap.add_argument("--poselib-problems", type=int, default=500)
     ap.add_argument("--backend-problems", type=int, default=256)
     ap.add_argument("--no-poselib", action="store_true")
     ap.add_argument("--no-backends", action="store_true")
+    ap.add_argument("--batching", choices=["batched", "vmap"], default="batched",
+                    help="gem_jax.batched (chunks of --chunk, split across devices) or "
+                         "one jax.vmap over the whole batch")
+    ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))), "results", "benchmark.json"))
     return ap.parse_args(argv)
@@ -77,15 +82,21 @@ def time_fn(f, args, repeats):
     return first, best, out
 
 
+def batch(fn, args):
+    if args.batching == "vmap":
+        return jax.vmap(fn)
+    return gj.batched(fn, batch_size=args.chunk)
+
+
 def stage_table(args):
     rows = []
     for dname in args.dtypes:
         dtype = jnp.dtype(dname)
         big = problems(max(args.batch_sizes), args.points, args.noise_px, dtype)
-        con_all = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+        con_all = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
             big.lines1, big.lines2)
         for stage, fn in _stage_fns().items():
-            f = jax.jit(jax.vmap(fn))
+            f = jax.jit(batch(fn, args))
             for b in args.batch_sizes:
                 sl = lambda a: a[:b]
                 a = (sl(big.lines1), sl(big.lines2), sl(con_all.R), sl(con_all.t))
@@ -100,12 +111,17 @@ def stage_table(args):
     return rows
 
 
-def poselib_baseline(args):
+def poselib_baseline(args, rows):
+    """PoseLib's refinement on the first --poselib-problems of the float64 batch the
+    stage table timed (same problems, same constrained start), next to the per-problem
+    time of the whole gem_jax pipeline at each batch size from the same run."""
     if args.no_poselib or not C.poselib_available():
         return None
     n = args.poselib_problems
-    probs = problems(n, args.points, args.noise_px, jnp.float64, seed=1)
-    con = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+    probs = jax.tree_util.tree_map(
+        lambda a: a[:n], problems(max(args.batch_sizes), args.points, args.noise_px,
+                                  jnp.float64))
+    con = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
         probs.lines1, probs.lines2)
     host = C.camera_bearings(probs)
     solver_s, wall_s, rot = 0.0, 0.0, []
@@ -117,23 +133,25 @@ def poselib_baseline(args):
         wall_s += time.perf_counter() - t0
         solver_s += dt
         rot.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
-    ours = jax.jit(jax.vmap(lambda a, b, R0, t0: gj.refine(a, b, R0, t0, throw=False)))
-    first, best, out = time_fn(ours, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
+    ours = jax.jit(batch(lambda a, b, R0, t0: gj.refine(a, b, R0, t0, throw=False), args))
+    _, best, out = time_fn(ours, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
     rot_ours = np.asarray(jax.vmap(sim.rotation_error_deg)(out.R, probs.R))
-    pipe = jax.jit(jax.vmap(lambda a, b: gj.estimate_relative_pose(a, b, throw=False)))
-    _, best_pipe, _ = time_fn(pipe, (probs.lines1, probs.lines2), args.repeats)
+    pipe = {r["batch"]: r["per_problem_us"] for r in rows
+            if r["stage"] == "pipeline" and r["dtype"] == "float64"}
     res = dict(problems=n, poselib_refine_us=solver_s / n * 1e6,
                poselib_refine_with_python_us=wall_s / n * 1e6,
-               gem_jax_refine_us=best / n * 1e6, gem_jax_pipeline_us=best_pipe / n * 1e6,
+               gem_jax_refine_us=best / n * 1e6, gem_jax_pipeline_us_by_batch=pipe,
                poselib_median_rot_deg=float(np.median(rot)),
                gem_jax_median_rot_deg=float(np.median(rot_ours)))
-    print(f"\nPoseLib baseline on the same {n} problems (float64, from the same constrained start):")
+    print(f"\nPoseLib baseline on {n} of the same problems (float64, same constrained start):")
     print(f"  PoseLib refine_generalized_relative_pose: {res['poselib_refine_us']:.1f} us/problem "
-          f"(solver call only; {res['poselib_refine_with_python_us']:.1f} us with Python setup), "
-          f"median rot. error {res['poselib_median_rot_deg']:.4g} deg")
+          f"(solver call only, one core; {res['poselib_refine_with_python_us']:.1f} us with "
+          f"Python setup), median rot. error {res['poselib_median_rot_deg']:.4g} deg")
     print(f"  gem_jax refine (batch {n}):               {res['gem_jax_refine_us']:.1f} us/problem, "
           f"median rot. error {res['gem_jax_median_rot_deg']:.4g} deg")
-    print(f"  gem_jax whole pipeline (batch {n}):       {res['gem_jax_pipeline_us']:.1f} us/problem")
+    for b, us in pipe.items():
+        print(f"  gem_jax whole pipeline, batch {b:5d}:     {us:.1f} us/problem "
+              f"({us / res['poselib_refine_us']:.2f}x PoseLib's refinement)")
     return res
 
 
@@ -148,15 +166,23 @@ def backends(args):
 
     n = args.backend_problems
     probs = problems(n, args.points, args.noise_px, jnp.float64, seed=2)
-    con = jax.jit(jax.vmap(lambda a, b: gj.constrained_17pt(a, b, throw=False)))(
+    con = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
         probs.lines1, probs.lines2)
     out = []
-    for solver in ("gauss_newton", "levenberg_marquardt"):
-        f = jax.jit(jax.vmap(lambda a, b, R0, t0: gj.refine(
-            a, b, R0, t0, solver=solver, max_steps=100, throw=False)))
+    import optimistix as optx
+
+    solvers = {
+        "gem_jax gauss_newton (default)": "gauss_newton",
+        "gem_jax levenberg_marquardt": "levenberg_marquardt",
+        "optimistix GaussNewton": optx.GaussNewton(1e-9, 1e-12),
+        "optimistix LevenbergMarquardt": optx.LevenbergMarquardt(1e-9, 1e-12),
+    }
+    for name, solver in solvers.items():
+        f = jax.jit(batch(lambda a, b, R0, t0: gj.refine(
+            a, b, R0, t0, solver=solver, max_steps=100, throw=False), args))
         first, best, est = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
-        out.append(dict(backend=f"optimistix {solver}", mean_steps=float(np.mean(est.steps)),
+        out.append(dict(backend=name, mean_steps=float(np.mean(est.steps)),
                         max_steps=int(np.max(est.steps)), per_problem_us=best / n * 1e6,
                         compile_s=first - best, median_cost=float(np.median(est.cost)),
                         median_rot_deg=float(np.median(re)),
@@ -180,7 +206,7 @@ def backends(args):
             r = fn(sol.params, a)
             return R, t, sol.state.iter_num, jnp.sum(r * r)
 
-        f = jax.jit(jax.vmap(one))
+        f = jax.jit(batch(one, args))
         first, best, (R, t, it, cost) = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t),
                                                 args.repeats)
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R))
@@ -202,7 +228,7 @@ def main(argv=None):
     print(f"backend {jax.default_backend()}, devices {jax.devices()}, {args.points} points, "
           f"{args.noise_px} px noise\n")
     rows = stage_table(args)
-    base = poselib_baseline(args)
+    base = poselib_baseline(args, rows)
     back = backends(args)
     print("\n| stage | dtype | batch | us/problem | problems/s | compile (s) |")
     print("|---|---|---|---|---|---|")

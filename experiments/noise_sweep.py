@@ -1,8 +1,9 @@
 """Noise sweep: constrained against unconstrained linear estimates, refinement, and
 PoseLib's refinement as a peer, on OpenGV's non-central protocol (gem_jax.sim).
 
-Every method sees the same problems. Each batch of trials is one vmapped, jitted call,
-sharded over all JAX devices along the batch axis. Failures are counted from the
+Every method sees the same problems. Each batch of trials is one jitted call of
+``gem_jax.batched`` (chunks of 32 problems, split across all JAX devices; on CPU one
+host device per core). Failures are counted from the
 result codes, never fatal. Writes to --out: trials.csv (per trial), summary.md,
 rotation.png / translation.png, run.json (configuration, seed, versions, device,
 timings).
@@ -144,12 +145,12 @@ def _progress(total, disabled):
 
 
 def run(args):
+    import _common as C  # first: it sets the host device count before JAX starts
+
     import jax
 
     jax.config.update("jax_enable_x64", args.dtype == "float64")
     import jax.numpy as jnp
-
-    import _common as C
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     os.makedirs(args.out, exist_ok=True)

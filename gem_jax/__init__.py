@@ -5,6 +5,7 @@ Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a
 ``(R, t)`` maps frame 1 to frame 2, ``X2 = R X1 + t``; then ``l2ᵀ 𝓔(R, t) l1 = 0``.
 """
 
+from ._batch import batched as batched
 from ._errors import RESULTS as RESULTS
 from ._gem import (
     essential_matrix as essential_matrix,

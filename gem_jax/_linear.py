@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._gem import gem_matrix, gem_residuals
+from . import _vec as V
 from ._so3 import skew
 from ._solution import PoseEstimate, nan_if, prepare_lines
 
@@ -20,11 +20,14 @@ def lines_center(lines: Float[Array, "n 6"]):
     squared distances for unit ``d``) and the RMS distance of the lines from it.
 
     The RMS distance is 0 exactly when all lines pass through one point (central)."""
-    d, m = lines[:, :3], lines[:, 3:]
-    A = jnp.eye(3, dtype=d.dtype) * d.shape[0] - d.T @ d
-    p = jnp.linalg.solve(A, jnp.sum(jnp.cross(d, m), 0))
-    r = jnp.cross(d, jnp.broadcast_to(p, d.shape)) + m
-    return p, jnp.sqrt(jnp.mean(jnp.sum(r * r, -1)))
+    d, m = V.cols(lines[:, :3]), V.cols(lines[:, 3:])
+    n = lines.shape[0]
+    S = jnp.stack([jnp.stack([jnp.sum(d[i] * d[j]) for j in range(3)]) for i in range(3)])
+    A = jnp.eye(3, dtype=lines.dtype) * n - S
+    b = jnp.stack([jnp.sum(x) for x in V.cross(d, m)])
+    p = jnp.linalg.solve(A, b[:, None])[:, 0]
+    r = V.add(V.cross(d, V.const(p)), m)
+    return p, jnp.sqrt(jnp.mean(V.dot(r, r)))
 
 
 def is_central(lines1, lines2):
@@ -115,26 +118,35 @@ def _rotations_from_essential(E):
     return U @ W @ Vt, U @ W.T @ Vt, U[:, 2]
 
 
-def translation_given_rotation(R, lines1, lines2, weights):
-    """Least-squares ``t`` given ``R`` from ``t·(R d1 × d2) = −(d2ᵀ R m1 + m2ᵀ R d1)``
-    (the constraint is linear in ``t``). Returns ``(t, H)`` with ``H = Σ w a aᵀ``."""
-    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
-    Rd1 = d1 @ R.T
-    a = jnp.cross(Rd1, d2)
-    b = jnp.sum(d2 * (m1 @ R.T), -1) + jnp.sum(m2 * Rd1, -1)
-    H = (a * weights[:, None]).T @ a
-    g = -(a * weights[:, None]).T @ b
+def _translation_basis(R):
+    """``B`` (9, 3) with ``vec([t]× R) = B t`` (row-major ``vec``)."""
+    eye = jnp.eye(3, dtype=R.dtype)
+    return jnp.stack([(skew(eye[c]) @ R).reshape(-1) for c in range(3)], -1)
+
+
+def translation_given_rotation(R, P):
+    """Least-squares ``t`` given ``R``: the algebraic cost ``xᵀ P x`` with
+    ``x = (vec [t]×R, vec R)`` is quadratic in ``t`` (the constraint is linear in
+    ``t``), so ``t`` solves a 3×3 system built from the 18×18 moment matrix ``P``
+    alone, with no pass over the correspondences. Returns ``(t, cost)``."""
+    B = _translation_basis(R)
+    r = R.reshape(-1)
+    H = B.T @ P[:9, :9] @ B
+    g = -B.T @ (P[:9, 9:] @ r)
     reg = jnp.finfo(H.dtype).eps * jnp.trace(H)
-    return jnp.linalg.solve(H + reg * jnp.eye(3, dtype=H.dtype), g), H
+    t = jnp.linalg.solve(H + reg * jnp.eye(3, dtype=H.dtype), g[:, None])[:, 0]
+    x = jnp.concatenate([B @ t, r])
+    return t, x @ P @ x
 
 
 def _depth_votes(R, t, lines1, lines2):
     """Number of correspondences with positive depth in both frames (central rays)."""
-    d1, d2 = lines1[:, :3], lines2[:, :3]
-    Rd1 = d1 @ R.T
-    c = jnp.cross(Rd1, d2)
-    lam1 = -jnp.sum(jnp.cross(t, d2) * c, -1)  # λ2 d2 = λ1 R d1 + t, times ‖c‖²
-    lam2 = -jnp.sum(jnp.cross(t, Rd1) * c, -1)
+    d1, d2 = V.cols(lines1[:, :3]), V.cols(lines2[:, :3])
+    Rd1 = V.mv(R, d1)
+    c = V.cross(Rd1, d2)
+    tc = V.const(t)
+    lam1 = -V.dot(V.cross(tc, d2), c)  # λ2 d2 = λ1 R d1 + t, times ‖c‖²
+    lam2 = -V.dot(V.cross(tc, Rd1), c)
     return jnp.sum((lam1 > 0) & (lam2 > 0))
 
 
@@ -200,10 +212,33 @@ def linear_17pt(
     """
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
+    out, _ = linear_core(l1, l2, w, ok, code, is_central(l1, l2))
+    return maybe_throw(out, out.result, throw)
+
+
+class LinearSystem(eqx.Module):
+    """What the later stages reuse from the linear estimate: the conditioning, the
+    conditioned lines and the 18×18 moment matrix ``P = Σ w a aᵀ`` of the rows of
+    :func:`design_matrix` on them (the algebraic cost of a pose is ``xᵀ P x`` with
+    ``x = pose_vector(R, t_conditioned)``)."""
+
+    cond: Conditioning
+    lines1: Float[Array, "n 6"]
+    lines2: Float[Array, "n 6"]
+    P: Float[Array, "18 18"]
+
+
+def pose_vector(R, t):
+    """``x = (vec [t]×R, vec R)`` (18,), row-major: ``l2ᵀ 𝓔(R, t) l1 = a · x``."""
+    return jnp.concatenate([(skew(t) @ R).reshape(-1), R.reshape(-1)])
+
+
+def linear_core(l1, l2, w, ok, code, central):
+    """:func:`linear_17pt` on prepared lines (see :func:`prepare_lines`); returns the
+    estimate (not thrown) and the :class:`LinearSystem`."""
     dtype = l1.dtype
     cond = condition(l1, l2)
     c1l, c2l = cond.lines(l1), cond.lines(l2)
-    central = is_central(l1, l2)
 
     A = design_matrix(c1l, c2l)
     P = (A * w[:, None]).T @ A
@@ -224,12 +259,7 @@ def linear_17pt(
     Ra, Rb, tdirs = jax.vmap(_rotations_from_essential)(Es)
     Rs = jnp.concatenate([Ra, Rb], 0)
 
-    def fit(R):
-        t, _ = translation_given_rotation(R, c1l, c2l, w)
-        x = jnp.concatenate([(skew(t) @ R).reshape(-1), R.reshape(-1)])
-        return t, x @ P @ x
-
-    ts, res = jax.vmap(fit)(Rs)
+    ts, res = jax.vmap(translation_given_rotation, (0, None))(Rs, P)
     i = jnp.argmin(jnp.where(jnp.isfinite(res), res, jnp.inf))
     R_nc, t_nc = Rs[i], ts[i]
     # Central: four (R, ±t̂) from the least eigenvector, chosen by positive depths.
@@ -260,9 +290,11 @@ def linear_17pt(
     finite_out = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite_out, RESULTS.nonfinite_estimate, code)
     bad = ~ok
-    cost = jnp.sum(w * gem_residuals(gem_matrix(R, t), l1, l2) ** 2)
+    # Residuals on conditioned lines are k times those on the input lines.
+    x = pose_vector(R, t_cond)
+    cost = x @ P @ x / cond.k**2
     out = PoseEstimate(
         nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, M), ~central,
         jnp.asarray(0), nan_if(bad, cost),
     )
-    return maybe_throw(out, code, throw)
+    return out, LinearSystem(cond, c1l, c2l, P)

@@ -2,10 +2,10 @@
 point ``c`` on the line. Lengths are in the units of the rig (metres in ``gem_jax.sim``).
 """
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from . import _vec as V
 from ._errors import check_array
 
 
@@ -71,18 +71,16 @@ def line_points_near_each_other(
     frame) where they come closest; the lines' foot points where they are (near)
     parallel. For a locally central rig both are the camera centre."""
 
-    def one(l1, l2):
-        d1, d2 = l1[:3], l2[:3]
-        p1 = jnp.cross(d1, l1[3:])
-        p2 = jnp.cross(d2, l2[3:])
-        # Minimize |p1 + a d1 - p2 - b d2|² over a, b.
-        b11, b12, b22 = d1 @ d1, d1 @ d2, d2 @ d2
-        w = p1 - p2
-        det = b11 * b22 - b12 * b12
-        ok = det > 1e-8 * b11 * b22
-        dets = jnp.where(ok, det, 1.0)
-        a = jnp.where(ok, (b12 * (d2 @ w) - b22 * (d1 @ w)) / dets, 0.0)
-        b = jnp.where(ok, (b11 * (d2 @ w) - b12 * (d1 @ w)) / dets, 0.0)
-        return p1 + a * d1, p2 + b * d2
-
-    return jax.vmap(one)(lines1, lines2)
+    d1, m1, d2, m2 = (V.cols(x) for x in (lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]))
+    p1, p2 = V.cross(d1, m1), V.cross(d2, m2)
+    # Minimize |p1 + a d1 - p2 - b d2|² over a, b.
+    b11, b12, b22 = V.dot(d1, d1), V.dot(d1, d2), V.dot(d2, d2)
+    w = V.add(p1, V.scale(-1.0, p2))
+    det = b11 * b22 - b12 * b12
+    ok = det > 1e-8 * b11 * b22
+    dets = jnp.where(ok, det, 1.0)
+    a = jnp.where(ok, (b12 * V.dot(d2, w) - b22 * V.dot(d1, w)) / dets, 0.0)
+    b = jnp.where(ok, (b11 * V.dot(d2, w) - b12 * V.dot(d1, w)) / dets, 0.0)
+    q1 = V.add(p1, V.scale(a, d1))
+    q2 = V.add(p2, V.scale(b, d2))
+    return jnp.stack(q1, -1), jnp.stack(q2, -1)

@@ -1,5 +1,11 @@
 """Nonlinear estimates on the GEM manifold: refinement and the constrained 17-point
-estimate, solved with optimistix in the gauge-free chart of :mod:`gem_jax._manifold`."""
+estimate, in the gauge-free chart of :mod:`gem_jax._manifold`.
+
+The default solvers (:func:`gem_jax._lsq.minimize_pose`) take the 6×6 normal
+equations of each cost in closed form; any optimistix least-squares solver can be
+passed instead (``solver=optx.LevenbergMarquardt(rtol, atol)``), which then works on
+the N residuals with autodiff Jacobians, more slowly.
+"""
 
 from typing import Literal
 
@@ -8,15 +14,17 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _vec as V
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
-from ._linear import condition, is_central, linear_17pt
+from ._linear import design_matrix, is_central, linear_core, pose_vector
+from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
 from ._solution import PoseEstimate, nan_if, prepare_lines, stop_gradient_tree
 
 Cost = Literal["algebraic", "geometric"]
-Solver = Literal["gauss_newton", "levenberg_marquardt"]
+Solver = Literal["gauss_newton", "levenberg_marquardt"] | optx.AbstractLeastSquaresSolver
 Method = Literal["linear", "constrained", "refined"]
 
 
@@ -26,51 +34,129 @@ def _tolerances(dtype):
 
 
 def make_solver(solver: Solver, dtype):
-    """The optimistix solver: Gauss-Newton or Levenberg-Marquardt, both with QR on the
-    N×6 Jacobian (optimistix's default; ``lx.Normal(lx.Cholesky())`` on the 6×6 normal
-    equations was measured 17× slower under ``jax.vmap`` with jax 0.8)."""
+    """An optimistix solver for ``solver`` (used only by the optimistix path: the
+    benchmark's back-end comparison and ``refine(..., solver=<optimistix solver>)``)."""
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        return solver
     rtol, atol = _tolerances(dtype)
     if solver == "gauss_newton":
         return optx.GaussNewton(rtol, atol)
     if solver == "levenberg_marquardt":
         return optx.LevenbergMarquardt(rtol, atol)
     raise ValueError(
-        f"`solver` must be 'gauss_newton' or 'levenberg_marquardt', got {solver!r}."
+        "`solver` must be 'gauss_newton', 'levenberg_marquardt' or an optimistix "
+        f"least-squares solver, got {solver!r}."
     )
 
 
 def algebraic_residuals(R, t, lines1, lines2):
     """``l2ᵀ 𝓔(R, t) l1`` (N,), computed without forming 𝓔."""
-    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
-    Rd1 = d1 @ R.T
-    return jnp.sum(d2 * (jnp.cross(t, Rd1) + m1 @ R.T), -1) + jnp.sum(m2 * Rd1, -1)
+    d1, m1, d2, m2 = (V.cols(x) for x in (lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]))
+    Rd1 = V.mv(R, d1)
+    return V.dot(d2, V.add(V.cross(V.const(t), Rd1), V.mv(R, m1))) + V.dot(m2, Rd1)
+
+
+def _sampson(R, t, d1, d2, p1, p2, jacobian):
+    """Sampson residuals (tuple-vector inputs, see :mod:`gem_jax._vec`) and, if asked,
+    their derivatives with respect to ``(δt, ω)`` with ``t → t + δt`` and
+    ``R → exp([ω]×) R`` (world-frame rotation), as six (N,) arrays.
+
+    With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
+    constraint is ``num = q · (a × d2)`` (coplanarity), and because ``a · (d2 × q)``
+    and ``d2 · (q × a)`` both equal ``num`` the Sampson denominator collapses to
+    ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
+    """
+    a, u = V.mv(R, d1), V.mv(R, p1)
+    q = V.add(V.const(t), u, V.scale(-1.0, p2))
+    c = V.cross(a, d2)
+    num, qd, qa = V.dot(q, c), V.dot(q, d2), V.dot(q, a)
+    den2 = 2 * V.dot(q, q) - qd * qd - qa * qa - 2 * num * num
+    tiny = jnp.finfo(num.dtype).tiny
+    inv = jax.lax.rsqrt(den2 + tiny)
+    r = num * inv
+    if not jacobian:
+        return r
+    # dr = dnum / den − num d(den²) / (2 den³)
+    h = 0.5 * num * inv**3
+    g_t = V.add(V.scale(inv + 4 * num * h, c), V.scale(-4 * h, q),
+                V.scale(2 * qd * h, d2), V.scale(2 * qa * h, a))
+    k = V.add(V.scale(inv + 4 * num * h, V.cross(d2, q)), V.scale(2 * qa * h, q))
+    g_w = V.add(V.cross(u, g_t), V.cross(a, k))
+    return r, g_t + g_w
 
 
 def geometric_residuals(R, t, lines1, lines2, p1, p2):
     """First-order (Sampson) bearing error of the generalized epipolar constraint (rad).
 
     The noise model: each line's direction ``d`` is perturbed in its tangent plane
-    while the line pivots about a point ``p`` on it (``p1``, ``p2``: where the two rays
-    nearly meet when overlaid; the camera centre for locally central data). With
-    ``m = p × d``, the residual is ``d2ᵀ F d1`` with
-    ``F = [t]× R + R [p1]× − [p2]× R``, and its Sampson error is
-    ``d2ᵀ F d1 / ‖(P1 Fᵀ d2, P2 F d1)‖`` with ``P = I − d dᵀ`` — the distance (in
-    radians of bearing) to the nearest pair of rays that satisfies the constraint, to
-    first order. Cheap and closed form; at 1 px of an 800 px camera it is within a
-    fraction of a percent of the exact angular error.
+    while the line pivots about a point ``p`` on it (``p1``, ``p2`` (N, 3): points on
+    ``lines1``, ``lines2``, e.g. where the two rays nearly meet when overlaid: the
+    camera centre for locally central data; the moments are then ``p × d``). The
+    residual is ``d2ᵀ F d1`` with ``F = [t]× R + R [p1]× − [p2]× R``, and its Sampson
+    error is ``d2ᵀ F d1 / ‖(P1 Fᵀ d2, P2 F d1)‖`` with ``P = I − d dᵀ``: the distance
+    (in radians of bearing) to the nearest pair of rays that satisfies the constraint,
+    to first order. Closed form (see :func:`_sampson`); at 1 px of an 800 px camera it
+    is within a fraction of a percent of the exact angular error.
     """
-    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
-    Rd1 = d1 @ R.T
-    Rtd2 = d2 @ R
-    Fd1 = jnp.cross(t, Rd1) + m1 @ R.T - jnp.cross(p2, Rd1)
-    # Fᵀ d2 = Rᵀ [t]×ᵀ d2 − [p1]× Rᵀ d2 + Rᵀ (p2 × d2)
-    Ftd2 = (jnp.cross(d2, t) + jnp.cross(p2, d2)) @ R - jnp.cross(p1, Rtd2)
-    num = jnp.sum(d2 * Fd1, -1)
-    g1 = Ftd2 - d1 * jnp.sum(d1 * Ftd2, -1, keepdims=True)
-    g2 = Fd1 - d2 * jnp.sum(d2 * Fd1, -1, keepdims=True)
-    den2 = jnp.sum(g1 * g1, -1) + jnp.sum(g2 * g2, -1)
-    tiny = jnp.finfo(num.dtype).tiny
-    return num / jnp.sqrt(den2 + tiny)
+    return _sampson(R, t, V.cols(lines1[:, :3]), V.cols(lines2[:, :3]), V.cols(p1),
+                    V.cols(p2), False)
+
+
+def _chart_transform(R, Gamma):
+    """``T`` (6, 6) taking chart steps ``(ξ_t, ξ_R)`` to ``(δt, ω) = (Γ ξ_t, R ξ_R)``."""
+    Z = jnp.zeros((3, 3), R.dtype)
+    return jnp.block([[Gamma, Z], [Z, R]])
+
+
+def _geometric_normal_eq(data, Gamma):
+    d1, d2, p1, p2, sw = data
+
+    def normal_eq(R, t):
+        r, J = _sampson(R, t, d1, d2, p1, p2, True)
+        M = jnp.stack([x * sw for x in J] + [r * sw])
+        MM = M @ M.T
+        T = _chart_transform(R, Gamma)
+        return MM[6, 6], T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
+
+    return normal_eq
+
+
+def _algebraic_normal_eq(P, Gamma):
+    """``xᵀ P x`` with ``x = pose_vector(R, t)``: N-independent iterations."""
+
+    def normal_eq(R, t):
+        x_of = lambda xi: pose_vector(*pose_retract(R, t, Gamma, xi))
+        xi0 = jnp.zeros(6, t.dtype)
+        x, J = x_of(xi0), jax.jacfwd(x_of)(xi0)
+        PJ = P @ J
+        return x @ P @ x, J.T @ PJ, PJ.T @ x
+
+    return normal_eq
+
+
+def _moment_matrix(l1, l2, w):
+    A = design_matrix(l1, l2)
+    return (A * w[:, None]).T @ A
+
+
+def _cost_in_chart(cost: Cost):
+    """The objective in the chart at ``(R, t)`` as a differentiable function of the
+    data, for the implicit-function derivative (:func:`gem_jax._lsq.at_solution`)."""
+
+    def fn(xi, R, t, Gamma, theta):
+        l1, l2, w, gauge = theta
+        R1, t1 = pose_retract(R, t, Gamma, xi)
+        if cost == "algebraic":
+            r = algebraic_residuals(R1, t1, l1, l2)
+        else:
+            p1, p2 = line_points_near_each_other(l1, l2)
+            r = geometric_residuals(R1, t1, l1, l2, p1, p2)
+        return 0.5 * jnp.sum(w * r * r) + 0.5 * gauge * xi[0] ** 2
+
+    return fn
+
+
+_COST_IN_CHART = {c: _cost_in_chart(c) for c in ("algebraic", "geometric")}
 
 
 def _residual_fn(cost: Cost):
@@ -90,11 +176,13 @@ def _residual_fn(cost: Cost):
 _RESIDUALS = {c: _residual_fn(c) for c in ("algebraic", "geometric")}
 
 
-def _solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central):
-    """Minimize the cost over the chart at ``(R0, t0)``; returns (R, t, result, steps,
-    cost value)."""
+def _check_cost(cost):
     if cost not in _RESIDUALS:
         raise ValueError(f"`cost` must be 'algebraic' or 'geometric', got {cost!r}.")
+
+
+def _solve_optimistix(l1, l2, w, R0, t0, *, cost, solver, max_steps, central):
+    """The optimistix path: residuals, autodiff Jacobian, ``ImplicitAdjoint``."""
     dtype = l1.dtype
     p1, p2 = line_points_near_each_other(l1, l2)
     G0, _ = translation_frame(t0)
@@ -109,6 +197,37 @@ def _solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central):
     R, t = pose_retract(R0, t0, G0, sol.value)
     r = fn(sol.value, args)
     return R, t, RESULTS.promote(sol.result), sol.stats["num_steps"], jnp.sum(r * r)
+
+
+def _solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None):
+    """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value).
+    ``P``: the moment matrix of the lines, when the caller has it (algebraic cost)."""
+    _check_cost(cost)
+    if not isinstance(solver, str):
+        make_solver(solver, l1.dtype)  # validates
+        return _solve_optimistix(l1, l2, w, R0, t0, cost=cost, solver=solver,
+                                 max_steps=max_steps, central=central)
+    if solver not in ("gauss_newton", "levenberg_marquardt"):
+        make_solver(solver, l1.dtype)  # raises the ValueError
+    dtype = l1.dtype
+    data = stop_gradient_tree((l1, l2, w, R0, t0))
+    sl1, sl2, sw_, R0, t0 = data
+    G0, _ = translation_frame(t0)
+    gauge = jnp.where(central, 1.0, 0.0).astype(dtype)
+    if cost == "geometric":
+        p1, p2 = line_points_near_each_other(sl1, sl2)
+        cols = (V.cols(sl1[:, :3]), V.cols(sl2[:, :3]), V.cols(p1), V.cols(p2))
+        normal_eq = _geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0)
+    else:
+        P = _moment_matrix(sl1, sl2, sw_) if P is None else jax.lax.stop_gradient(P)
+        normal_eq = _algebraic_normal_eq(P, G0)
+    R, t, c, steps, converged = minimize_pose(
+        normal_eq, R0, t0, G0, max_steps=max_steps,
+        damped=solver == "levenberg_marquardt", gauge=gauge,
+    )
+    R, t = at_solution(_COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge))
+    res = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
+    return R, t, res, steps, c
 
 
 def _finish(R, t, code, ok, central, steps, cost, throw):
@@ -136,43 +255,65 @@ def refine(
 ) -> PoseEstimate:
     """Refine the pose ``(R0, t0)`` (``X2 = R X1 + t``) on the (σ+, Γ, Δ) manifold.
 
-    Minimizes ``Σ w_i r_i²`` over the gauge-free 6-dimensional chart at the start
-    (``t = t0 + Γ0 xi_t``, ``R = R0 exp(xi_R)``, see :func:`gem_jax.retract`) with
-    optimistix Gauss-Newton (default) or
-    Levenberg-Marquardt. Costs: ``"algebraic"``, ``r_i = l2ᵀ 𝓔 l1`` in the input
-    coordinates; ``"geometric"``, the first-order bearing error of
+    Minimizes ``Σ w_i r_i²`` over the gauge-free 6-dimensional chart
+    (``t = t_k + Γ0 ξ_t``, ``R = R_k exp(ξ_R)``, see :func:`gem_jax.retract`),
+    re-centred at each iterate. Costs: ``"algebraic"``, ``r_i = l2ᵀ 𝓔 l1`` in the input
+    coordinates (iterations cost O(1) in N: the cost is ``xᵀ P x`` with the 18×18
+    moment matrix ``P``); ``"geometric"``, the first-order bearing error of
     :func:`geometric_residuals` (radians; the recommended cost).
 
+    ``solver``: ``"gauss_newton"`` (default) or ``"levenberg_marquardt"``, both on the
+    closed-form 6×6 normal equations, converged when a step moves ``R`` by less than
+    1e-9 rad and ``t`` by less than 1e-9 (1 + ‖t‖), or changes the cost by less than
+    1e-12 of its value (2e-5 and 1e-5 in float32); or any optimistix
+    least-squares solver instance (e.g. ``optx.LevenbergMarquardt(1e-9, 1e-12)``), run
+    by ``optx.least_squares`` on the N residuals. ``result`` is
+    ``nonlinear_max_steps_reached`` when ``max_steps`` steps did not converge.
+
     Differentiable: ``jax.grad``/``jax.jacfwd`` of the result with respect to the lines
-    use the implicit function theorem at the solution (optimistix ``ImplicitAdjoint``),
-    meaningful when ``result`` is successful. The start gets no gradient.
-    For central data (scale unobservable) the first-order change of ``‖t‖`` is
+    and weights use the implicit function theorem at the solution (exact Hessian of the
+    cost), meaningful when ``result`` is successful. The start gets no gradient.
+    For central data (scale unobservable) the change of ``‖t‖`` along ``t̂0`` is
     pinned, so ``‖t‖`` stays close to ``‖t0‖``. Needs ``N ≥ 6``.
     """
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights, min_count=6)
+    _check_cost(cost)
     dtype = lines1.dtype
     R0 = check_array(R0, "R0", (3, 3)).astype(dtype)
     t0 = check_array(t0, "t0", (3,)).astype(dtype)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights, R0, t0)
+    out = _refine_core(l1, l2, w, ok, code, is_central(l1, l2), R0, t0, cost=cost,
+                       solver=solver, max_steps=max_steps)
+    return maybe_throw(out, out.result, throw)
+
+
+def _refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps):
+    dtype = l1.dtype
     R0 = jnp.where(ok, R0, jnp.eye(3, dtype=dtype))
     t0 = jnp.where(ok, t0, 0.0)
-    central = is_central(l1, l2)
     R, t, res, steps, c = _solve(
         l1, l2, w, R0, t0, cost=cost, solver=solver, max_steps=max_steps, central=central
     )
     code = RESULTS.where(ok, res, code)
-    return _finish(R, t, code, ok, central, steps, c, throw)
+    return _finish(R, t, code, ok, central, steps, c, False)
 
 
-def _constrained_from_linear(l1, l2, w, lin, central, *, max_steps):
-    cond = condition(l1, l2)
-    Rc, tc = cond.pose_to_conditioned(lin.R, lin.t)
+def _constrained_core(l1, l2, w, ok, central, lin, system, *, max_steps):
+    """The constrained estimate from the linear one and its :class:`LinearSystem`."""
+    dtype = l1.dtype
+    lin_ok = lin.result == RESULTS.successful
+    R0 = jnp.where(lin_ok, lin.R, jnp.eye(3, dtype=dtype))
+    t0 = jnp.where(lin_ok, lin.t, 0.0)
+    cond = system.cond
+    Rc, tc = cond.pose_to_conditioned(R0, t0)
     R, t, res, steps, c = _solve(
-        cond.lines(l1), cond.lines(l2), w, Rc, tc, cost="algebraic",
-        solver="gauss_newton", max_steps=max_steps, central=central,
+        system.lines1, system.lines2, w, Rc, tc, cost="algebraic",
+        solver="gauss_newton", max_steps=max_steps, central=central, P=system.P,
     )
     R, t = cond.pose_from_conditioned(R, t)
-    return R, t, res, steps, c
+    code = RESULTS.where(lin_ok, res, lin.result)
+    # Residuals on conditioned lines are k times those on the input lines.
+    return _finish(R, t, code, ok, central, steps, c / cond.k**2, False)
 
 
 def constrained_17pt(
@@ -188,23 +329,21 @@ def constrained_17pt(
     Minimizes the linear 17-point objective ``Σ w_i (l2ᵀ 𝓔 l1)²`` — on the same
     conditioned lines as :func:`linear_17pt` — over true GEMs only, i.e. over the
     (σ+, Γ, Δ) manifold (Theorem 3), by Gauss-Newton from the linear estimate. On a
-    GEM the objective needs no normalization (the R blocks fix the scale).
+    GEM the objective needs no normalization (the R blocks fix the scale). The
+    objective is ``xᵀ P x`` with the linear system's 18×18 moment matrix, so the
+    iterations cost nothing per correspondence. ``cost`` is reported in the input
+    coordinates.
 
     Projecting the linear 6×6 onto the nearest GEM (:func:`gem_jax.project_to_gem`)
     instead was measured to make the estimate less accurate than the unconstrained
     one (``experiments/projection_start.py``), so it is not used.
     """
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
-    lin = linear_17pt(lines1, lines2, weights, throw=False)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
-    lin_ok = lin.result == RESULTS.successful
-    R0 = jnp.where(lin_ok, lin.R, jnp.eye(3, dtype=l1.dtype))
-    t0 = jnp.where(lin_ok, lin.t, 0.0)
-    central = ~lin.scale_observable
-    lin = PoseEstimate(R0, t0, lin.result, lin.matrix, lin.scale_observable, lin.steps, lin.cost)
-    R, t, res, steps, c = _constrained_from_linear(l1, l2, w, lin, central, max_steps=max_steps)
-    code = RESULTS.where(lin_ok, res, lin.result)
-    return _finish(R, t, code, ok, central, steps, c, throw)
+    central = is_central(l1, l2)
+    lin, system = linear_core(l1, l2, w, ok, code, central)
+    out = _constrained_core(l1, l2, w, ok, central, lin, system, max_steps=max_steps)
+    return maybe_throw(out, out.result, throw)
 
 
 def estimate_relative_pose(
@@ -222,24 +361,33 @@ def estimate_relative_pose(
 
     ``method``: ``"linear"`` (:func:`linear_17pt`), ``"constrained"``
     (:func:`constrained_17pt`) or ``"refined"`` (default: the constrained estimate
-    refined by :func:`refine` with ``cost`` and ``solver``). The first failing stage's
-    result code is returned; with ``throw=True`` it raises, with ``throw=False`` it is
-    returned (per problem under ``jax.vmap``).
+    refined by :func:`refine` with ``cost`` and ``solver``). The input is checked and
+    prepared once for all stages. The first failing stage's result code is returned;
+    with ``throw=True`` it raises, with ``throw=False`` it is returned (per problem
+    under ``jax.vmap``).
     """
     if method not in ("linear", "constrained", "refined"):
         raise ValueError(
             f"`method` must be 'linear', 'constrained' or 'refined', got {method!r}."
         )
+    _check_cost(cost)
+    lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
+    l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
+    central = is_central(l1, l2)
+    lin, system = linear_core(l1, l2, w, ok, code, central)
     if method == "linear":
-        return linear_17pt(lines1, lines2, weights, throw=throw)
-    con = constrained_17pt(lines1, lines2, weights, max_steps=max_steps, throw=False)
+        return maybe_throw(lin, lin.result, throw)
+    con = _constrained_core(l1, l2, w, ok, central, lin, system, max_steps=max_steps)
     if method == "constrained":
         return maybe_throw(con, con.result, throw)
-    con_ok = con.result == RESULTS.successful
-    R0 = jnp.where(con_ok, con.R, jnp.eye(3, dtype=con.R.dtype))
+    # A constrained estimate that merely ran out of steps is still a good start; the
+    # refined estimate's own result then decides.
+    con_ok = (con.result == RESULTS.successful) | (
+        con.result == RESULTS.nonlinear_max_steps_reached)
+    R0 = jnp.where(con_ok, con.R, jnp.eye(3, dtype=l1.dtype))
     t0 = jnp.where(con_ok, con.t, 0.0)
-    ref = refine(lines1, lines2, R0, t0, weights, cost=cost, solver=solver,
-                 max_steps=max_steps, throw=False)
+    ref = _refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
+                       max_steps=max_steps)
     code = RESULTS.where(con_ok, ref.result, con.result)
     ref = PoseEstimate(ref.R, ref.t, code, ref.matrix, ref.scale_observable,
                        ref.steps, ref.cost)

@@ -121,6 +121,51 @@ def test_levenberg_marquardt_reaches_the_same_minimum():
     np.testing.assert_allclose(lm.cost, gn.cost, rtol=1e-6)
 
 
+def test_optimistix_solvers_reach_the_same_minimum():
+    import optimistix as optx
+
+    p = sim.make_problem(jax.random.key(3), num_points=N, noise_px=1.0)
+    con = gj.constrained_17pt(p.lines1, p.lines2)
+    gn = gj.refine(p.lines1, p.lines2, con.R, con.t)
+    ox = gj.refine(p.lines1, p.lines2, con.R, con.t,
+                   solver=optx.LevenbergMarquardt(1e-10, 1e-12), max_steps=100)
+    np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
+    np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
+    np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
+    with pytest.raises(ValueError, match="solver"):
+        gj.refine(p.lines1, p.lines2, con.R, con.t, solver="newton")
+
+
+def test_sampson_closed_form_and_jacobian():
+    """The collapsed denominator equals the definition with F, P1, P2, and the
+    closed-form derivatives equal forward-mode autodiff."""
+    from gem_jax import _vec as V
+    from gem_jax._plucker import line_points_near_each_other
+    from gem_jax._refine import _sampson
+
+    p = sim.make_problem(jax.random.key(11), num_points=N, noise_px=2.0, mode="mixed")
+    l1, l2 = p.lines1, p.lines2
+    p1, p2 = line_points_near_each_other(l1, l2)
+    R, t = p.R @ gj.so3_exp(jnp.array([0.01, -0.02, 0.005])), p.t + 0.05
+    d1, d2 = l1[:, :3], l2[:, :3]
+    F = gj.skew(t) @ R + R @ jax.vmap(gj.skew)(p1) - jax.vmap(gj.skew)(p2) @ R
+    Fd1 = jnp.einsum("nij,nj->ni", F, d1)
+    Ftd2 = jnp.einsum("nji,nj->ni", F, d2)
+    proj = lambda d, v: v - d * jnp.sum(d * v, -1, keepdims=True)
+    den = jnp.sqrt(jnp.sum(proj(d1, Ftd2) ** 2, -1) + jnp.sum(proj(d2, Fd1) ** 2, -1))
+    direct = jnp.sum(d2 * Fd1, -1) / den
+    np.testing.assert_allclose(gj.geometric_residuals(R, t, l1, l2, p1, p2), direct,
+                               rtol=1e-10, atol=1e-14)
+    cols = (V.cols(d1), V.cols(d2), V.cols(p1), V.cols(p2))
+    _, J = _sampson(R, t, *cols, True)
+
+    def r_of(x):  # t + δt, exp([ω]×) R
+        return _sampson(gj.so3_exp(x[3:]) @ R, t + x[:3], *cols, False)
+
+    J_ad = jax.jacfwd(r_of)(jnp.zeros(6))
+    np.testing.assert_allclose(jnp.stack(J, -1), J_ad, rtol=1e-9, atol=1e-12)
+
+
 def _loss_refined(l1, l2, R0, t0):
     est = gj.refine(l1, l2, R0, t0, throw=False)
     return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
@@ -196,3 +241,20 @@ def test_max_steps_reached_is_reported():
     est = gj.refine(p.lines1, p.lines2, p.R @ gj.so3_exp(jnp.array([0.05, 0.0, 0.0])),
                     p.t + 0.3, max_steps=1, throw=False)
     assert int(est.result._value) != 0
+
+
+def test_batched_matches_vmap_with_padding():
+    """``gem_jax.batched`` gives vmap's values, also when the batch is not a whole
+    number of chunks (padded, then dropped), and rejects bad arguments."""
+    probs = _problems(B - 1, seed=12, num_points=N, noise_px=1.0)
+    fn = lambda a, b: gj.linear_17pt(a, b, throw=False)
+    out = jax.jit(gj.batched(fn, batch_size=3))(probs.lines1, probs.lines2)
+    ref = jax.vmap(fn)(probs.lines1, probs.lines2)
+    assert out.R.shape == (B - 1, 3, 3)
+    np.testing.assert_allclose(out.R, ref.R, atol=1e-12)
+    np.testing.assert_allclose(out.t, ref.t, atol=1e-12)
+    np.testing.assert_array_equal(_codes(out), _codes(ref))
+    with pytest.raises(ValueError, match="batch_size"):
+        gj.batched(fn, batch_size=0)
+    with pytest.raises(ValueError, match="leading"):
+        gj.batched(fn)(probs.lines1, probs.lines2[:2])

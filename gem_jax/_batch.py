@@ -1,0 +1,56 @@
+"""Running a one-problem function over a large batch, fast on CPU."""
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+
+def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
+    """``fn`` (one problem) mapped over the leading axis of all its array arguments:
+    the same values as ``jax.vmap(fn)``, computed faster for large batches.
+
+    The batch is split across ``devices`` (default: all of ``jax.devices()``) with
+    ``jax.shard_map``, and each device's share runs as ``jax.lax.map`` over chunks of
+    ``batch_size`` problems, each chunk vmapped. Chunks keep the per-correspondence
+    intermediates in cache, and a solver loop runs only as long as the slowest problem
+    *of its chunk* (a vmapped ``while_loop`` runs to the slowest of the batch). On the
+    2-core CPU this made the whole estimation pipeline 5× faster per problem than one
+    vmap over 4096 problems (``experiments/benchmark.py``). To use both cores of a
+    CPU, start Python with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
+    Batches that are not whole chunks on every device are padded with copies of the
+    last problem, whose results are dropped (one compiled chunk shape). Jittable: ``jax.jit(batched(fn))``.
+    """
+    if not (isinstance(batch_size, int) and batch_size >= 1):
+        raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")
+
+    def run(*args):
+        leaves = jax.tree_util.tree_leaves(args)
+        if not leaves:
+            raise ValueError("`batched` needs at least one array argument.")
+        n = leaves[0].shape[0] if jnp.ndim(leaves[0]) else None
+        if n is None or any(jnp.ndim(x) == 0 or x.shape[0] != n for x in leaves):
+            raise ValueError(
+                "every argument of a `batched` function needs the same leading "
+                "(batch) axis."
+            )
+        devs = list(jax.devices() if devices is None else devices)
+        per_device = -(-n // len(devs))
+        chunk = min(batch_size, per_device)
+        # Pad to whole chunks on every device: one compiled chunk shape, no remainder.
+        pad = len(devs) * chunk * -(-per_device // chunk) - n
+        if pad:
+            args = jax.tree_util.tree_map(
+                lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), args)
+        mesh = Mesh(np.array(devs), ("batch",))
+        spec = PartitionSpec("batch")
+
+        def local(*a):
+            return jax.lax.map(lambda x: fn(*x), a, batch_size=chunk)
+
+        out = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec)(*args)
+        return jax.tree_util.tree_map(lambda x: x[:n], out) if pad else out
+
+    return run

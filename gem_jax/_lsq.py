@@ -1,0 +1,139 @@
+"""A small dense Gauss-Newton / Levenberg-Marquardt for the 6-dof pose chart.
+
+Why not optimistix here: its solvers take the N residuals and build the Jacobian by
+forward-mode autodiff, then a QR factorization of the N×6 Jacobian; under ``jax.vmap``
+that costs about 40 µs per problem and iteration at 100 correspondences on this CPU.
+The estimators instead hand over the 6×6 normal equations ``(cost, H, g)`` computed in
+closed form (:mod:`gem_jax._refine`), solved here by an unrolled Cholesky
+factorization, so that one iteration costs a few µs. optimistix solvers remain
+available through ``refine(..., solver=optx.LevenbergMarquardt(...))``.
+
+Derivatives of the solution follow from the implicit function theorem at the optimum
+(:func:`at_solution`), as optimistix's ``ImplicitAdjoint`` does: the solver loop
+itself is never differentiated.
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._manifold import pose_retract
+from ._so3 import skew
+
+
+def cholesky_solve(A, b):
+    """``A⁻¹ b`` for a small symmetric positive definite ``A`` (n, n), unrolled so that
+    under ``jax.vmap`` it is a handful of elementwise operations (LAPACK calls on
+    batches of 6×6 matrices cost more than the whole Gauss-Newton step)."""
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        L[j][j] = jnp.sqrt(A[j, j] - sum(L[j][k] * L[j][k] for k in range(j)))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
+def tolerances(dtype):
+    """``(step, cost)`` tolerances: converged when a step moves the rotation by less
+    than ``step`` (rad) and ``t`` by less than ``step (1 + ‖t‖)``, or changes the cost
+    by less than ``cost`` times its value: far below the statistical accuracy, and
+    above the rounding floor of the dtype (float32 steps stall near 1e-5)."""
+    return (1e-9, 1e-12) if jnp.dtype(dtype) == jnp.float64 else (2e-5, 1e-5)
+
+
+class _State(eqx.Module):
+    k: jax.Array
+    R: jax.Array
+    t: jax.Array
+    cost: jax.Array
+    H: jax.Array
+    g: jax.Array
+    lam: jax.Array
+    done: jax.Array
+
+
+def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
+    """Minimize a sum of squares over poses in the chart ``t = t_k + Γ ξ_t``,
+    ``R = R_k exp(ξ_R)`` (:func:`gem_jax.pose_retract`), re-centred at every iterate.
+
+    ``normal_eq(R, t) -> (cost, H, g)``: the cost and its Gauss-Newton normal equations
+    ``H = JᵀJ``, ``g = Jᵀr`` (6×6, 6) in chart coordinates at ``(R, t)``.
+    ``damped=False``: Gauss-Newton (every step taken); ``True``: Levenberg-Marquardt
+    (``H + λ diag H``, a step is kept only if the cost does not increase). ``gauge``
+    (scalar) is added to ``H[0, 0]``: for central data it pins ``‖t‖`` (the first axis
+    of ``Γ`` is ``t̂``), whose derivative vanishes.
+
+    Returns ``(R, t, cost, steps, converged)``: converged when a kept step met
+    :func:`tolerances` within ``max_steps`` steps.
+    """
+    dtype = t0.dtype
+    tol, ftol = tolerances(dtype)
+    eps = jnp.finfo(dtype).eps
+    pen = jnp.zeros(6, dtype).at[0].set(gauge)
+
+    def solve(H, g, lam):
+        D = jnp.diagonal(H)
+        reg = lam * D + pen + 10 * eps * jnp.max(D)
+        return -cholesky_solve(H + jnp.diag(reg), g)
+
+    c0, H0, g0 = normal_eq(R0, t0)
+    lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype)
+    s0 = _State(jnp.asarray(0), R0, t0, c0, H0, g0, lam0, ~jnp.isfinite(c0))
+
+    def body(s):
+        dx = solve(s.H, s.g, s.lam)
+        R1, t1 = pose_retract(s.R, s.t, Gamma, dx)
+        c1, H1, g1 = normal_eq(R1, t1)
+        finite = jnp.isfinite(c1) & jnp.all(jnp.isfinite(dx))
+        keep = finite & (c1 <= s.cost) if damped else jnp.asarray(True)
+        small = (jnp.linalg.norm(dx[3:]) <= tol) & (
+            jnp.linalg.norm(dx[:3]) <= tol * (1 + jnp.linalg.norm(s.t))
+        )
+        pick = lambda a, b: jnp.where(keep, a, b)
+        if damped:
+            lam = jnp.where(keep, jnp.maximum(s.lam * 0.1, 1e-9), s.lam * 10.0)
+            stuck = s.lam > 1e8  # no decrease even for a gradient-descent sized step
+        else:
+            lam, stuck = s.lam, ~finite
+        flat = jnp.abs(s.cost - c1) <= ftol * s.cost
+        done = (keep & (small | flat)) | stuck
+        return _State(s.k + 1, pick(R1, s.R), pick(t1, s.t), pick(c1, s.cost),
+                      pick(H1, s.H), pick(g1, s.g), lam, done)
+
+    s = jax.lax.while_loop(lambda s: (s.k < max_steps) & ~s.done, body, s0)
+    converged = s.done & jnp.isfinite(s.cost)
+    return s.R, s.t, s.cost, s.k, converged
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def at_solution(cost, R, t, Gamma, theta):
+    """``(R, t)`` unchanged, with the derivative of the minimizer with respect to the
+    data ``theta`` from the implicit function theorem.
+
+    ``cost(xi, R, t, Γ, theta)`` (scalar) is the objective in the chart at the optimum
+    ``(R, t)``, stationary at ``xi = 0``: ``dxi = −(∂²cost/∂xi²)⁻¹ ∂²cost/∂xi∂θ · dθ``
+    (exact Hessian, not the Gauss-Newton one), then ``dR = R [dxi_R]×``,
+    ``dt = Γ dxi_t``. Tangents of ``R``, ``t``, ``Γ`` are ignored: pass them through
+    ``jax.lax.stop_gradient``. Meaningful where the solver converged."""
+    return R, t
+
+
+@at_solution.defjvp
+def _at_solution_jvp(cost, primals, tangents):
+    R, t, Gamma, theta = primals
+    dtheta = tangents[3]
+    xi0 = jnp.zeros(6, t.dtype)
+    grad = lambda xi, th: jax.grad(cost)(xi, R, t, Gamma, th)
+    H = jax.jacfwd(grad)(xi0, theta)
+    _, b = jax.jvp(lambda th: grad(xi0, th), (theta,), (dtheta,))
+    dxi = -jnp.linalg.solve(H, b)
+    return (R, t), (R @ skew(dxi[3:]), Gamma @ dxi[:3])

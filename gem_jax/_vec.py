@@ -1,0 +1,43 @@
+"""3-vectors stored as tuples of three arrays (one per coordinate, shape (N,)).
+
+Per-correspondence arithmetic written this way stays elementwise under ``jax.vmap``:
+XLA fuses it into a few loops, where ``(N, 3) @ (3, 3)`` products become thousands of
+tiny batched matrix products (measured 2-4× slower per problem on CPU)."""
+
+import jax.numpy as jnp
+
+
+def cols(x):
+    """``(N, 3)`` array -> tuple of its three columns."""
+    return x[:, 0], x[:, 1], x[:, 2]
+
+
+def mv(R, v):
+    """``R v`` for a (3, 3) matrix and a tuple-vector."""
+    return tuple(R[i, 0] * v[0] + R[i, 1] * v[1] + R[i, 2] * v[2] for i in range(3))
+
+
+def mtv(R, v):
+    """``Rᵀ v``."""
+    return tuple(R[0, i] * v[0] + R[1, i] * v[1] + R[2, i] * v[2] for i in range(3))
+
+
+def cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def add(*vs):
+    return tuple(sum(v[i] for v in vs) for i in range(3))
+
+
+def scale(s, v):
+    return tuple(s * x for x in v)
+
+
+def const(v):
+    """A (3,) array as a tuple-vector that broadcasts against (N,) coordinates."""
+    return v[0], v[1], v[2]
