@@ -36,6 +36,8 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
                 "every argument of a `batched` function needs the same leading "
                 "(batch) axis."
             )
+        if n <= batch_size:  # one chunk: a plain vmap on one device
+            return jax.vmap(fn)(*args)
         devs = list(jax.devices() if devices is None else devices)
         per_device = -(-n // len(devs))
         chunk = min(batch_size, per_device)

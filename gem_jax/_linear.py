@@ -7,7 +7,7 @@ from jaxtyping import Array, Float
 
 from ._errors import RESULTS, check_lines_pair, maybe_throw
 from . import _vec as V
-from ._so3 import skew
+from ._so3 import frame_from_direction, safe_normalize, skew
 from ._solution import PoseEstimate, nan_if, prepare_lines
 
 
@@ -110,10 +110,18 @@ def _pinv_psd(P, rtol):
 
 def _rotations_from_essential(E):
     """The two rotations of an essential matrix and the unit translation direction
-    (Hartley & Zisserman, result 9.19), with ``det U = det V = +1``."""
-    U, _, Vt = jnp.linalg.svd(E)
-    U = U * jnp.sign(jnp.linalg.det(U))
-    Vt = Vt * jnp.sign(jnp.linalg.det(Vt))
+    (Hartley & Zisserman, result 9.19), from an SVD ``E = U diag(σ1, σ2, 0) Vᵀ`` with
+    ``det U = det V = +1`` built from the 3×3 eigendecomposition of ``EᵀE``
+    (``u_i = E v_i / σ_i``, third columns by cross products): any such SVD gives the
+    same pair of rotations, and a batched 3×3 ``eigh`` costs less than an ``svd``."""
+    _, Vv = jnp.linalg.eigh(E.T @ E)  # ascending
+    v1, v2 = Vv[:, 2], Vv[:, 1]
+    e1 = jnp.zeros(3, E.dtype).at[0].set(1.0)
+    u1, _ = safe_normalize(E @ v1, e1)
+    Ev2 = E @ v2
+    u2, _ = safe_normalize(Ev2 - u1 * (u1 @ Ev2), frame_from_direction(u1)[:, 1])
+    U = jnp.stack([u1, u2, jnp.cross(u1, u2)], 1)
+    Vt = jnp.stack([v1, v2, jnp.cross(v1, v2)], 0)
     W = jnp.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], E.dtype)
     return U @ W @ Vt, U @ W.T @ Vt, U[:, 2]
 
@@ -140,14 +148,15 @@ def translation_given_rotation(R, P):
 
 
 def _depth_votes(R, t, lines1, lines2):
-    """Number of correspondences with positive depth in both frames (central rays)."""
+    """Numbers of correspondences with positive depth in both frames (central rays)
+    for ``(R, t)`` and for ``(R, −t)`` (which flips the sign of both depths)."""
     d1, d2 = V.cols(lines1[:, :3]), V.cols(lines2[:, :3])
     Rd1 = V.mv(R, d1)
     c = V.cross(Rd1, d2)
     tc = V.const(t)
     lam1 = -V.dot(V.cross(tc, d2), c)  # λ2 d2 = λ1 R d1 + t, times ‖c‖²
     lam2 = -V.dot(V.cross(tc, Rd1), c)
-    return jnp.sum((lam1 > 0) & (lam2 > 0))
+    return jnp.stack([jnp.sum((lam1 > 0) & (lam2 > 0)), jnp.sum((lam1 < 0) & (lam2 < 0))])
 
 
 def _real_cubic_roots(c):
@@ -265,7 +274,8 @@ def linear_core(l1, l2, w, ok, code, central):
     # Central: four (R, ±t̂) from the least eigenvector, chosen by positive depths.
     cands_R = jnp.stack([Ra[0], Ra[0], Rb[0], Rb[0]])
     cands_t = jnp.stack([tdirs[0], -tdirs[0], tdirs[0], -tdirs[0]])
-    votes = jax.vmap(_depth_votes, (0, 0, None, None))(cands_R, cands_t, c1l, c2l)
+    votes = jax.vmap(_depth_votes, (0, None, None, None))(
+        cands_R[::2], tdirs[0], c1l, c2l).reshape(-1)
     best = jnp.argmax(votes)
     R = jnp.where(central, cands_R[best], R_nc)
     t_cond = jnp.where(central, cands_t[best], t_nc)

@@ -47,7 +47,7 @@ def tolerances(dtype):
     than ``step`` (rad) and ``t`` by less than ``step (1 + ‖t‖)``, or changes the cost
     by less than ``cost`` times its value: far below the statistical accuracy, and
     above the rounding floor of the dtype (float32 steps stall near 1e-5)."""
-    return (1e-9, 1e-12) if jnp.dtype(dtype) == jnp.float64 else (2e-5, 1e-5)
+    return (1e-8, 1e-10) if jnp.dtype(dtype) == jnp.float64 else (2e-5, 1e-5)
 
 
 class _State(eqx.Module):

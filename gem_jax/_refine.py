@@ -264,8 +264,8 @@ def refine(
 
     ``solver``: ``"gauss_newton"`` (default) or ``"levenberg_marquardt"``, both on the
     closed-form 6×6 normal equations, converged when a step moves ``R`` by less than
-    1e-9 rad and ``t`` by less than 1e-9 (1 + ‖t‖), or changes the cost by less than
-    1e-12 of its value (2e-5 and 1e-5 in float32); or any optimistix
+    1e-8 rad and ``t`` by less than 1e-8 (1 + ‖t‖), or changes the cost by less than
+    1e-10 of its value (2e-5 and 1e-5 in float32); or any optimistix
     least-squares solver instance (e.g. ``optx.LevenbergMarquardt(1e-9, 1e-12)``), run
     by ``optx.least_squares`` on the N residuals. ``result`` is
     ``nonlinear_max_steps_reached`` when ``max_steps`` steps did not converge.

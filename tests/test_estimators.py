@@ -127,11 +127,11 @@ def test_optimistix_solvers_reach_the_same_minimum():
     p = sim.make_problem(jax.random.key(3), num_points=N, noise_px=1.0)
     con = gj.constrained_17pt(p.lines1, p.lines2)
     gn = gj.refine(p.lines1, p.lines2, con.R, con.t)
-    ox = gj.refine(p.lines1, p.lines2, con.R, con.t,
-                   solver=optx.LevenbergMarquardt(1e-10, 1e-12), max_steps=100)
-    np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
-    np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
-    np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
+    for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9)):
+        ox = gj.refine(p.lines1, p.lines2, con.R, con.t, solver=solver, max_steps=100)
+        np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
+        np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
+        np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
     with pytest.raises(ValueError, match="solver"):
         gj.refine(p.lines1, p.lines2, con.R, con.t, solver="newton")
 
