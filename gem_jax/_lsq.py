@@ -86,7 +86,7 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
         return -cholesky_solve(H + jnp.diag(reg), g)
 
     c0, H0, g0 = normal_eq(R0, t0)
-    lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype)
+    lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype) + 0.0 * c0  # varies like c0
     s0 = _State(jnp.asarray(0), R0, t0, c0, H0, g0, lam0, ~jnp.isfinite(c0))
 
     def body(s):
