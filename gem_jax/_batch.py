@@ -52,7 +52,8 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         def local(*a):
             return jax.lax.map(lambda x: fn(*x), a, batch_size=chunk)
 
-        out = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec)(*args)
+        out = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec,
+                            check_vma=False)(*args)
         return jax.tree_util.tree_map(lambda x: x[:n], out) if pad else out
 
     return run
