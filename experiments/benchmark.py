@@ -82,19 +82,22 @@ def time_fn(f, args, repeats):
     return first, best, out
 
 
-def batch(fn, args):
+def batch(fn, args, devices=None):
     if args.batching == "vmap":
         return jax.vmap(fn)
-    return gj.batched(fn, batch_size=args.chunk)
+    return gj.batched(fn, batch_size=args.chunk, devices=devices)
 
 
 def stage_table(args):
-    rows = []
+    """Times every stage; returns the rows and, per dtype, the problems and the
+    constrained starts it used (the PoseLib baseline reuses the float64 ones)."""
+    rows, used = [], {}
     for dname in args.dtypes:
         dtype = jnp.dtype(dname)
         big = problems(max(args.batch_sizes), args.points, args.noise_px, dtype)
         con_all = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
             big.lines1, big.lines2)
+        used[dname] = (big, con_all)
         for stage, fn in _stage_fns().items():
             f = jax.jit(batch(fn, args))
             for b in args.batch_sizes:
@@ -108,21 +111,21 @@ def stage_table(args):
                 print(f"{stage:12s} {dname:8s} batch {b:5d}: {best / b * 1e6:9.1f} us/problem "
                       f"{b / best:10.0f} problems/s  compile {first - best:6.2f} s  ok {ok:.3f}",
                       flush=True)
-    return rows
+    return rows, used
 
 
-def poselib_baseline(args, rows):
+def poselib_baseline(args, rows, used):
     """PoseLib's refinement on the first --poselib-problems of the float64 batch the
     stage table timed (same problems, same constrained start), next to the per-problem
     time of the whole gem_jax pipeline at each batch size from the same run."""
     if args.no_poselib or not C.poselib_available():
         return None
     n = args.poselib_problems
-    probs = jax.tree_util.tree_map(
-        lambda a: a[:n], problems(max(args.batch_sizes), args.points, args.noise_px,
-                                  jnp.float64))
-    con = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
-        probs.lines1, probs.lines2)
+    if "float64" not in used:
+        big = problems(max(args.batch_sizes), args.points, args.noise_px, jnp.float64)
+        used["float64"] = (big, jax.jit(batch(
+            lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(big.lines1, big.lines2))
+    probs, con = jax.tree_util.tree_map(lambda a: a[:n], used["float64"])
     host = C.camera_bearings(probs)
     solver_s, wall_s, rot = 0.0, 0.0, []
     Rs = np.asarray(con.R)
@@ -171,6 +174,9 @@ def backends(args):
     out = []
     import optimistix as optx
 
+    # One device for every back end: optimistix's solvers fail inside jax.shard_map.
+    one_device = jax.devices()[:1]
+
     solvers = {
         "gem_jax gauss_newton (default)": "gauss_newton",
         "gem_jax levenberg_marquardt": "levenberg_marquardt",
@@ -179,7 +185,7 @@ def backends(args):
     }
     for name, solver in solvers.items():
         f = jax.jit(batch(lambda a, b, R0, t0: gj.refine(
-            a, b, R0, t0, solver=solver, max_steps=100, throw=False), args))
+            a, b, R0, t0, solver=solver, max_steps=100, throw=False), args, one_device))
         first, best, est = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         out.append(dict(backend=name, mean_steps=float(np.mean(est.steps)),
@@ -206,7 +212,7 @@ def backends(args):
             r = fn(sol.params, a)
             return R, t, sol.state.iter_num, jnp.sum(r * r)
 
-        f = jax.jit(batch(one, args))
+        f = jax.jit(batch(one, args, one_device))
         first, best, (R, t, it, cost) = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t),
                                                 args.repeats)
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R))
@@ -214,7 +220,7 @@ def backends(args):
                         max_steps=int(np.max(it)), per_problem_us=best / n * 1e6,
                         compile_s=first - best, median_cost=float(np.median(cost)),
                         median_rot_deg=float(np.median(re)), converged=float("nan")))
-    print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}):")
+    print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}, one device):")
     print("| back end | mean steps | max steps | us/problem | compile (s) | median cost | median rot. err (deg) |")
     print("|---|---|---|---|---|---|---|")
     for r in out:
@@ -227,8 +233,8 @@ def main(argv=None):
     args = parse_args(argv)
     print(f"backend {jax.default_backend()}, devices {jax.devices()}, {args.points} points, "
           f"{args.noise_px} px noise\n")
-    rows = stage_table(args)
-    base = poselib_baseline(args, rows)
+    rows, used = stage_table(args)
+    base = poselib_baseline(args, rows, used)
     back = backends(args)
     print("\n| stage | dtype | batch | us/problem | problems/s | compile (s) |")
     print("|---|---|---|---|---|---|")

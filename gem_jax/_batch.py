@@ -18,10 +18,15 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     intermediates in cache, and a solver loop runs only as long as the slowest problem
     *of its chunk* (a vmapped ``while_loop`` runs to the slowest of the batch). On the
     2-core CPU this made the whole estimation pipeline 5× faster per problem than one
-    vmap over 4096 problems (``experiments/benchmark.py``). To use both cores of a
-    CPU, start Python with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
+    vmap over 4096 problems on one device (512 → 104 µs, ``experiments/benchmark.py``).
+    To use both cores of a CPU, start Python with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
     Batches that are not whole chunks on every device are padded with copies of the
-    last problem, whose results are dropped (one compiled chunk shape). Jittable: ``jax.jit(batched(fn))``.
+    last problem, whose results are dropped (one compiled chunk shape). Jittable:
+    ``jax.jit(batched(fn))``.
+
+    Known limit: ``refine(..., solver=<optimistix solver>)`` fails inside
+    ``jax.shard_map`` (lineax 0.1.0 raises "pytree does not match out_structure");
+    pass ``devices=jax.devices()[:1]`` for it.
     """
     if not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")
@@ -52,8 +57,11 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         def local(*a):
             return jax.lax.map(lambda x: fn(*x), a, batch_size=chunk)
 
-        out = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec,
-                            check_vma=False)(*args)
+        if len(devs) == 1:
+            out = local(*args)
+        else:
+            out = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec,
+                                check_vma=False)(*args)
         return jax.tree_util.tree_map(lambda x: x[:n], out) if pad else out
 
     return run

@@ -28,21 +28,12 @@ Solver = Literal["gauss_newton", "levenberg_marquardt"] | optx.AbstractLeastSqua
 Method = Literal["linear", "constrained", "refined"]
 
 
-def _tolerances(dtype):
-    # float32: (1e-5, 1e-7) was measured to stall (max steps on 98% of 1 px problems).
-    return (1e-9, 1e-12) if jnp.dtype(dtype) == jnp.float64 else (1e-4, 1e-6)
-
-
-def make_solver(solver: Solver, dtype):
-    """An optimistix solver for ``solver`` (used only by the optimistix path: the
-    benchmark's back-end comparison and ``refine(..., solver=<optimistix solver>)``)."""
+def _is_builtin(solver: Solver) -> bool:
+    """True for the built-in solvers (by name), False for an optimistix solver."""
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
-        return solver
-    rtol, atol = _tolerances(dtype)
-    if solver == "gauss_newton":
-        return optx.GaussNewton(rtol, atol)
-    if solver == "levenberg_marquardt":
-        return optx.LevenbergMarquardt(rtol, atol)
+        return False
+    if solver in ("gauss_newton", "levenberg_marquardt"):
+        return True
     raise ValueError(
         "`solver` must be 'gauss_newton', 'levenberg_marquardt' or an optimistix "
         f"least-squares solver, got {solver!r}."
@@ -139,18 +130,20 @@ def _moment_matrix(l1, l2, w):
     return (A * w[:, None]).T @ A
 
 
+def _residuals(cost: Cost, R, t, l1, l2, p1, p2):
+    if cost == "algebraic":
+        return algebraic_residuals(R, t, l1, l2)
+    return geometric_residuals(R, t, l1, l2, p1, p2)
+
+
 def _cost_in_chart(cost: Cost):
     """The objective in the chart at ``(R, t)`` as a differentiable function of the
     data, for the implicit-function derivative (:func:`gem_jax._lsq.at_solution`)."""
 
     def fn(xi, R, t, Gamma, theta):
         l1, l2, w, gauge = theta
-        R1, t1 = pose_retract(R, t, Gamma, xi)
-        if cost == "algebraic":
-            r = algebraic_residuals(R1, t1, l1, l2)
-        else:
-            p1, p2 = line_points_near_each_other(l1, l2)
-            r = geometric_residuals(R1, t1, l1, l2, p1, p2)
+        p1, p2 = line_points_near_each_other(l1, l2)  # unused by "algebraic"
+        r = _residuals(cost, *pose_retract(R, t, Gamma, xi), l1, l2, p1, p2)
         return 0.5 * jnp.sum(w * r * r) + 0.5 * gauge * xi[0] ** 2
 
     return fn
@@ -162,11 +155,7 @@ _COST_IN_CHART = {c: _cost_in_chart(c) for c in ("algebraic", "geometric")}
 def _residual_fn(cost: Cost):
     def fn(xi, args):
         l1, l2, sw, p1, p2, R0, t0, G0, gauge = args
-        R, t = pose_retract(R0, t0, G0, xi)
-        if cost == "algebraic":
-            r = algebraic_residuals(R, t, l1, l2)
-        else:
-            r = geometric_residuals(R, t, l1, l2, p1, p2)
+        r = _residuals(cost, *pose_retract(R0, t0, G0, xi), l1, l2, p1, p2)
         # For central data the scale of t is a gauge: pin its first-order change.
         return jnp.concatenate([sw * r, gauge * xi[:1]])
 
@@ -191,7 +180,7 @@ def _solve_optimistix(l1, l2, w, R0, t0, *, cost, solver, max_steps, central):
     args = (l1, l2, jnp.sqrt(w), p1, p2, R0, t0, G0, gauge)
     fn = _RESIDUALS[cost]
     sol = optx.least_squares(
-        fn, make_solver(solver, dtype), jnp.zeros(6, dtype), args=args,
+        fn, solver, jnp.zeros(6, dtype), args=args,
         max_steps=max_steps, throw=False,
     )
     R, t = pose_retract(R0, t0, G0, sol.value)
@@ -203,12 +192,9 @@ def _solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None):
     """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value).
     ``P``: the moment matrix of the lines, when the caller has it (algebraic cost)."""
     _check_cost(cost)
-    if not isinstance(solver, str):
-        make_solver(solver, l1.dtype)  # validates
+    if not _is_builtin(solver):
         return _solve_optimistix(l1, l2, w, R0, t0, cost=cost, solver=solver,
                                  max_steps=max_steps, central=central)
-    if solver not in ("gauss_newton", "levenberg_marquardt"):
-        make_solver(solver, l1.dtype)  # raises the ValueError
     dtype = l1.dtype
     data = stop_gradient_tree((l1, l2, w, R0, t0))
     sl1, sl2, sw_, R0, t0 = data
