@@ -163,7 +163,7 @@ def backends(args):
         return None
     from gem_jax._linear import is_central
     from gem_jax._plucker import line_points_near_each_other
-    from gem_jax._refine import _RESIDUALS
+    from gem_jax._costs import RESIDUALS as _RESIDUALS
     from gem_jax._gem import translation_frame
     from gem_jax._manifold import pose_retract
 

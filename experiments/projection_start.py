@@ -16,19 +16,22 @@ import numpy as np  # noqa: E402
 
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
-from gem_jax._refine import _constrained_from_linear  # noqa: E402
+from gem_jax._constrained import constrained_core  # noqa: E402
+from gem_jax._linear import is_central, linear_core  # noqa: E402
 from gem_jax._solution import prepare_lines  # noqa: E402
 
 
 def variants(l1, l2):
     lin = gj.linear_17pt(l1, l2, throw=False)
     proj = gj.project_to_gem(lin.matrix)
-    a, b, w, _, _ = prepare_lines(l1, l2, None)
-    central = ~lin.scale_observable
+    a, b, w, ok, code = prepare_lines(l1, l2, None)
+    central = is_central(a, b)
+    _, system = linear_core(a, b, w, ok, code, central)
     con = gj.constrained_17pt(l1, l2, throw=False)
     start = gj.PoseEstimate(proj.R, proj.t, lin.result, lin.matrix, lin.scale_observable,
                             lin.steps, lin.cost)
-    R, t, *_ = _constrained_from_linear(a, b, w, start, central, max_steps=30)
+    from_proj = constrained_core(a, b, w, ok, central, start, system, max_steps=30)
+    R, t = from_proj.R, from_proj.t
     return dict(linear=(lin.R, lin.t), projected=(proj.R, proj.t),
                 constrained_from_linear=(con.R, con.t), constrained_from_projection=(R, t))
 

@@ -31,6 +31,7 @@ from ._manifold import (
 from ._plucker import (
     lines_from_points as lines_from_points,
     lines_from_rig as lines_from_rig,
+    rays_from_rig as rays_from_rig,
     transform_lines as transform_lines,
 )
 from ._so3 import (
@@ -45,12 +46,13 @@ from ._so3 import (
 
 __version__ = "0.1.0"
 from ._linear import linear_17pt as linear_17pt
-from ._refine import (
+from ._costs import (
     algebraic_residuals as algebraic_residuals,
-    constrained_17pt as constrained_17pt,
-    estimate_relative_pose as estimate_relative_pose,
     geometric_residuals as geometric_residuals,
-    refine as refine,
+    pivots as pivots,
 )
+from ._refine import refine as refine
+from ._constrained import constrained_17pt as constrained_17pt
+from ._pipeline import estimate_relative_pose as estimate_relative_pose
 from ._solution import PoseEstimate as PoseEstimate
 from . import sim as sim

@@ -35,6 +35,18 @@ def lines_from_rig(
     camera-frame vectors to the rig frame (``X_rig = rotations[k] X_cam + centers[k]``);
     ``bearings[i]`` is a direction in the frame of camera ``camera_index[i]``.
     """
+    return rays_from_rig(centers, rotations, camera_index, bearings)[0]
+
+
+def rays_from_rig(
+    centers: Float[Array, "k 3"],
+    rotations: Float[Array, "k 3 3"],
+    camera_index: Int[Array, " n"],
+    bearings: Float[Array, "n 3"],
+) -> tuple[Float[Array, "n 6"], Float[Array, "n 3"]]:
+    """:func:`lines_from_rig` and each ray's origin, its camera's centre in the rig
+    frame (N, 3): pass them as ``origins1``/``origins2`` to the estimators, whose
+    geometric cost then pivots each ray about its own camera centre."""
     centers = check_array(centers, "centers", (None, 3))
     rotations = check_array(rotations, "rotations", (centers.shape[0], 3, 3))
     bearings = check_array(bearings, "bearings", (None, 3))
@@ -42,7 +54,8 @@ def lines_from_rig(
         camera_index, "camera_index", (bearings.shape[0],), floating=False
     )
     d = jnp.einsum("nij,nj->ni", rotations[camera_index], bearings)
-    return lines_from_points(centers[camera_index], d)
+    origins = centers[camera_index]
+    return lines_from_points(origins, d), origins
 
 
 def transform_lines(

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from ._plucker import lines_from_rig
+from ._plucker import rays_from_rig
 from ._so3 import rotation_angle, so3_exp
 
 
@@ -34,7 +34,9 @@ class Problem(eqx.Module):
 
     ``lines1[i]`` (frame 1) and ``lines2[i]`` (frame 2) are Plücker lines of the same
     point when ``inliers[i]``; ``R, t`` is the true pose (``X2 = R X1 + t``);
-    ``cam1``/``cam2`` the camera indices; ``points1`` the points in frame 1.
+    ``cam1``/``cam2`` the camera indices; ``points1`` the points in frame 1;
+    ``origins1``/``origins2`` each ray's camera centre in its frame (the estimators'
+    ``origins1``/``origins2``).
     """
 
     lines1: Float[Array, "n 6"]
@@ -46,6 +48,8 @@ class Problem(eqx.Module):
     cam1: Int[Array, " n"]
     cam2: Int[Array, " n"]
     points1: Float[Array, "n 3"]
+    origins1: Float[Array, "n 3"]
+    origins2: Float[Array, "n 3"]
 
 
 def _unit(key, shape, dtype):
@@ -232,8 +236,8 @@ def make_problem(
     outlier = jax.random.uniform(ko1, (n,), dtype) < outlier_fraction
     f2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), f2)
 
-    lines1 = lines_from_rig(rig.centers, rig.rotations, cam1, f1)
-    lines2 = lines_from_rig(rig.centers, rig.rotations, cam2, f2)
+    lines1, o1 = rays_from_rig(rig.centers, rig.rotations, cam1, f1)
+    lines2, o2 = rays_from_rig(rig.centers, rig.rotations, cam2, f2)
     if rig_kind == "generic":
         # Every ray gets its own origin: slide the camera centre off the ray.
         kg1, kg2 = jax.random.split(k_cross)
@@ -249,7 +253,7 @@ def make_problem(
         d2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), d2)
         lines1 = jnp.concatenate([d1, jnp.cross(o1, d1)], -1)
         lines2 = jnp.concatenate([d2, jnp.cross(o2, d2)], -1)
-    return Problem(lines1, lines2, R, t, ~outlier, rig, cam1, cam2, X1)
+    return Problem(lines1, lines2, R, t, ~outlier, rig, cam1, cam2, X1, o1, o2)
 
 
 def rotation_error_deg(R_est: Float[Array, "3 3"], R_true: Float[Array, "3 3"]):

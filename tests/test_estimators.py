@@ -59,10 +59,11 @@ def test_noise_free_recovery(mode):
         assert np.all(_codes(est) == 0)
         assert np.all(est.scale_observable)
         tnorm = np.linalg.norm(np.asarray(probs.t), axis=1)
-        # The linear estimate at ‖t‖ = 100 m: frame-2 rays are nearly parallel and the
-        # least-squares t is ill-conditioned (measured ~6e-9 relative); the
-        # constrained and refined estimates reach 1e-9.
-        rel_tol = 1e-8 if (mode == "large_translation" and i == 0) else 1e-9
+        # At ‖t‖ = 100 m frame-2 rays are nearly parallel: the linear least-squares t
+        # is ill-conditioned (measured ~6e-9 relative), and the constrained estimate,
+        # which minimizes xᵀPx with the 18×18 moment matrix, has a rounding floor of
+        # ~1e-9 relative (measured 0.9-1.1e-9 with jax 0.10); the refined one 1e-13.
+        rel_tol = 1e-8 if (mode == "large_translation" and i < 2) else 1e-9
         assert re.max() < 1e-9 * 180 / np.pi and np.all(te < rel_tol * (1 + tnorm))
 
 
@@ -141,7 +142,7 @@ def test_sampson_closed_form_and_jacobian():
     closed-form derivatives equal forward-mode autodiff."""
     from gem_jax import _vec as V
     from gem_jax._plucker import line_points_near_each_other
-    from gem_jax._refine import _sampson
+    from gem_jax._costs import sampson as _sampson
 
     p = sim.make_problem(jax.random.key(11), num_points=N, noise_px=2.0, mode="mixed")
     l1, l2 = p.lines1, p.lines2

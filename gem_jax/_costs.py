@@ -1,0 +1,192 @@
+"""The costs of a pose on line correspondences: the algebraic residual of the GEM
+constraint and the first-order (Sampson) bearing error, with their 6×6 normal
+equations in the gauge-free chart (:func:`gem_jax.pose_retract`).
+
+A ray is a line *and* a pivot: the point about which its direction is perturbed by
+noise, its camera centre. Where the caller gives the camera centres (``origins1``,
+``origins2``) they are the pivots; otherwise the points where the two lines of a pair
+come closest stand in for them (:func:`pivots`).
+"""
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _vec as V
+from ._errors import check_array
+from ._linear import design_matrix, pose_vector
+from ._manifold import pose_retract
+from ._plucker import line_points_near_each_other
+
+
+def algebraic_residuals(
+    R: Float[Array, "3 3"], t: Float[Array, "3"],
+    lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"],
+) -> Float[Array, " n"]:
+    """``l2ᵀ 𝓔(R, t) l1`` (N,) (eq. 2), computed without forming 𝓔; units of length
+    for unit directions."""
+    d1, m1, d2, m2 = (V.cols(x) for x in (lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]))
+    Rd1 = V.mv(R, d1)
+    return V.dot(d2, V.add(V.cross(V.const(t), Rd1), V.mv(R, m1))) + V.dot(m2, Rd1)
+
+
+def sampson(R, t, d1, d2, p1, p2, jacobian):
+    """Sampson residuals (tuple-vector inputs, see :mod:`gem_jax._vec`) and, if asked,
+    their derivatives with respect to ``(δt, ω)`` with ``t → t + δt`` and
+    ``R → exp([ω]×) R`` (world-frame rotation), as six (N,) arrays.
+
+    With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
+    constraint is ``num = q · (a × d2)`` (coplanarity), and because ``a · (d2 × q)``
+    and ``d2 · (q × a)`` both equal ``num`` the Sampson denominator collapses to
+    ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
+    """
+    a, u = V.mv(R, d1), V.mv(R, p1)
+    q = V.add(V.const(t), u, V.scale(-1.0, p2))
+    c = V.cross(a, d2)
+    num, qd, qa = V.dot(q, c), V.dot(q, d2), V.dot(q, a)
+    den2 = 2 * V.dot(q, q) - qd * qd - qa * qa - 2 * num * num
+    tiny = jnp.finfo(num.dtype).tiny
+    inv = jax.lax.rsqrt(den2 + tiny)
+    r = num * inv
+    if not jacobian:
+        return r
+    # dr = dnum / den − num d(den²) / (2 den³)
+    h = 0.5 * num * inv**3
+    g_t = V.add(V.scale(inv + 4 * num * h, c), V.scale(-4 * h, q),
+                V.scale(2 * qd * h, d2), V.scale(2 * qa * h, a))
+    k = V.add(V.scale(inv + 4 * num * h, V.cross(d2, q)), V.scale(2 * qa * h, q))
+    g_w = V.add(V.cross(u, g_t), V.cross(a, k))
+    return r, g_t + g_w
+
+
+def geometric_residuals(
+    R: Float[Array, "3 3"], t: Float[Array, "3"],
+    lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"],
+    p1: Float[Array, "n 3"], p2: Float[Array, "n 3"],
+) -> Float[Array, " n"]:
+    """First-order (Sampson) bearing error of the generalized epipolar constraint (rad).
+
+    The noise model: each line's direction ``d`` is perturbed in its tangent plane
+    while the line pivots about a point ``p`` on it (``p1``, ``p2`` (N, 3): points on
+    ``lines1``, ``lines2``: the camera centres, see :func:`pivots`; the moments are
+    then ``p × d``). The residual is ``d2ᵀ F d1`` with
+    ``F = [t]× R + R [p1]× − [p2]× R``, and its Sampson error is
+    ``d2ᵀ F d1 / ‖(P1 Fᵀ d2, P2 F d1)‖`` with ``P = I − d dᵀ``: the distance (in
+    radians of bearing) to the nearest pair of rays that satisfies the constraint, to
+    first order. Closed form (see :func:`sampson`); at 1 px of an 800 px camera it is
+    within a fraction of a percent of the exact angular error.
+    """
+    return sampson(R, t, V.cols(lines1[:, :3]), V.cols(lines2[:, :3]), V.cols(p1),
+                   V.cols(p2), False)
+
+
+def check_origins(origins1, origins2, n):
+    """Both or neither: (N, 3) camera centres of the rays of each frame."""
+    if (origins1 is None) != (origins2 is None):
+        missing = "origins2" if origins2 is None else "origins1"
+        raise ValueError(f"`origins1` and `origins2` go together: `{missing}` is missing.")
+    if origins1 is None:
+        return None
+    return (check_array(origins1, "origins1", (n, 3)),
+            check_array(origins2, "origins2", (n, 3)))
+
+
+def _foot(lines, c):
+    """The point of each (unit-direction) line nearest to ``c`` (N, 3)."""
+    d, m = lines[:, :3], lines[:, 3:]
+    f = jnp.cross(d, m)
+    return f + d * jnp.sum((c - f) * d, -1, keepdims=True)
+
+
+def pivots(lines1, lines2, origins=None):
+    """The pivots ``(p1, p2)`` of the geometric cost: the given camera centres
+    ``origins = (origins1, origins2)`` moved onto their lines (a no-op for centres
+    that lie on them), or, without origins, the points where the two lines of each
+    pair come closest when overlaid. The latter is the camera centre for locally
+    central correspondences (the same camera in both frames) but not for
+    cross-camera ones, whose cost is then pivoted about the wrong points."""
+    if origins is None:
+        return line_points_near_each_other(lines1, lines2)
+    return _foot(lines1, origins[0]), _foot(lines2, origins[1])
+
+
+def chart_transform(R, Gamma):
+    """``T`` (6, 6) taking chart steps ``(ξ_t, ξ_R)`` to ``(δt, ω) = (Γ ξ_t, R ξ_R)``."""
+    Z = jnp.zeros((3, 3), R.dtype)
+    return jnp.block([[Gamma, Z], [Z, R]])
+
+
+def geometric_normal_eq(data, Gamma):
+    """``(R, t) -> (cost, H, g)`` of the weighted Sampson cost in the chart at
+    ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))`` in tuple-vector form."""
+    d1, d2, p1, p2, sw = data
+
+    def normal_eq(R, t):
+        r, J = sampson(R, t, d1, d2, p1, p2, True)
+        M = jnp.stack([x * sw for x in J] + [r * sw])
+        MM = M @ M.T
+        T = chart_transform(R, Gamma)
+        return MM[6, 6], T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
+
+    return normal_eq
+
+
+def algebraic_normal_eq(P, Gamma):
+    """``xᵀ P x`` with ``x = pose_vector(R, t)``: N-independent iterations."""
+
+    def normal_eq(R, t):
+        x_of = lambda xi: pose_vector(*pose_retract(R, t, Gamma, xi))
+        xi0 = jnp.zeros(6, t.dtype)
+        x, J = x_of(xi0), jax.jacfwd(x_of)(xi0)
+        PJ = P @ J
+        return x @ P @ x, J.T @ PJ, PJ.T @ x
+
+    return normal_eq
+
+
+def moment_matrix(l1, l2, w):
+    """``Σ w a aᵀ`` (18, 18) over the rows of :func:`gem_jax._linear.design_matrix`."""
+    A = design_matrix(l1, l2)
+    return (A * w[:, None]).T @ A
+
+
+def residuals(cost, R, t, l1, l2, p1, p2):
+    """The residuals of ``cost`` (``"algebraic"`` ignores the pivots)."""
+    if cost == "algebraic":
+        return algebraic_residuals(R, t, l1, l2)
+    return geometric_residuals(R, t, l1, l2, p1, p2)
+
+
+def cost_in_chart(cost):
+    """The objective in the chart at ``(R, t)`` as a differentiable function of the
+    data ``theta = (l1, l2, w, gauge, p1, p2)``, for the implicit-function derivative
+    (:func:`gem_jax._lsq.at_solution`)."""
+
+    def fn(xi, R, t, Gamma, theta):
+        l1, l2, w, gauge, p1, p2 = theta
+        r = residuals(cost, *pose_retract(R, t, Gamma, xi), l1, l2, p1, p2)
+        return 0.5 * jnp.sum(w * r * r) + 0.5 * gauge * xi[0] ** 2
+
+    return fn
+
+
+def residual_fn(cost):
+    """``(ξ, args) -> residuals`` for optimistix, in the chart at ``(R0, t0)``."""
+
+    def fn(xi, args):
+        l1, l2, sw, p1, p2, R0, t0, G0, gauge = args
+        r = residuals(cost, *pose_retract(R0, t0, G0, xi), l1, l2, p1, p2)
+        # For central data the scale of t is a gauge: pin its first-order change.
+        return jnp.concatenate([sw * r, gauge * xi[:1]])
+
+    return fn
+
+
+COSTS = ("algebraic", "geometric")
+COST_IN_CHART = {c: cost_in_chart(c) for c in COSTS}
+RESIDUALS = {c: residual_fn(c) for c in COSTS}
+
+
+def check_cost(cost):
+    if cost not in COSTS:
+        raise ValueError(f"`cost` must be 'algebraic' or 'geometric', got {cost!r}.")

@@ -1,0 +1,79 @@
+"""The whole estimate from correspondences: linear, constrained, refined."""
+
+from typing import Literal
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._constrained import constrained_core
+from ._costs import check_cost
+from ._errors import RESULTS, maybe_throw
+from ._linear import is_central, linear_core
+from ._refine import Cost, Solver, _is_builtin, check_input, refine_core
+from ._solution import PoseEstimate
+
+Method = Literal["linear", "constrained", "refined"]
+
+
+def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_steps,
+                  origins=None):
+    """:func:`estimate_relative_pose` on prepared input; not thrown."""
+    lin, system = linear_core(l1, l2, w, ok, code, central)
+    if method == "linear":
+        return lin
+    con = constrained_core(l1, l2, w, ok, central, lin, system, max_steps=max_steps)
+    if method == "constrained":
+        return con
+    # A constrained estimate that merely ran out of steps is still a good start; the
+    # refined estimate's own result then decides.
+    con_ok = (con.result == RESULTS.successful) | (
+        con.result == RESULTS.nonlinear_max_steps_reached)
+    R0 = jnp.where(con_ok, con.R, jnp.eye(3, dtype=l1.dtype))
+    t0 = jnp.where(con_ok, con.t, 0.0)
+    ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
+                      max_steps=max_steps, origins=origins)
+    code = RESULTS.where(con_ok, ref.result, con.result)
+    return PoseEstimate(ref.R, ref.t, code, ref.matrix, ref.scale_observable,
+                        ref.steps, ref.cost)
+
+
+def check_method(method):
+    if method not in ("linear", "constrained", "refined"):
+        raise ValueError(
+            f"`method` must be 'linear', 'constrained' or 'refined', got {method!r}."
+        )
+
+
+def estimate_relative_pose(
+    lines1: Float[Array, "n 6"],
+    lines2: Float[Array, "n 6"],
+    weights: Float[Array, " n"] | None = None,
+    *,
+    origins1: Float[Array, "n 3"] | None = None,
+    origins2: Float[Array, "n 3"] | None = None,
+    method: Method = "refined",
+    cost: Cost = "geometric",
+    solver: Solver = "gauss_newton",
+    max_steps: int = 30,
+    throw: bool = True,
+) -> PoseEstimate:
+    """Relative pose from ``N ≥ 17`` line correspondences (``X2 = R X1 + t``).
+
+    ``method``: ``"linear"`` (:func:`linear_17pt`), ``"constrained"``
+    (:func:`constrained_17pt`) or ``"refined"`` (default: the constrained estimate
+    refined by :func:`refine` with ``cost`` and ``solver``). ``origins1``,
+    ``origins2`` (N, 3): the rays' camera centres in their rig frames, used by the
+    geometric cost (see :func:`refine`; without them it pivots each pair about the
+    points where its lines come closest). The input is checked and prepared once for
+    all stages. The first failing stage's result code is returned; with
+    ``throw=True`` it raises, with ``throw=False`` it is returned (per problem under
+    ``jax.vmap``). Assumes every correspondence is right: with wrong matches use
+    :func:`estimate_relative_pose_robust`.
+    """
+    check_method(method)
+    check_cost(cost)
+    _is_builtin(solver)
+    l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1, origins2)
+    out = pipeline_core(l1, l2, w, ok, code, is_central(l1, l2), method=method,
+                        cost=cost, solver=solver, max_steps=max_steps, origins=origins)
+    return maybe_throw(out, out.result, throw)
