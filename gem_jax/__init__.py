@@ -54,5 +54,9 @@ from ._costs import (
 from ._refine import refine as refine
 from ._constrained import constrained_17pt as constrained_17pt
 from ._pipeline import estimate_relative_pose as estimate_relative_pose
+from ._robust import (
+    RobustPoseEstimate as RobustPoseEstimate,
+    estimate_relative_pose_robust as estimate_relative_pose_robust,
+)
 from ._solution import PoseEstimate as PoseEstimate
 from . import sim as sim

@@ -25,12 +25,21 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     - ``rank_deficient``: the correspondences do not determine the pose (too many
       lines are degenerate, or the linear system has too large a null space).
     - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
+    - ``too_few_inliers`` (robust estimator): no camera pair has the eight
+      correspondences a sample needs, or the best pose explains fewer than nine.
+    - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
     - inherited from optimistix: ``max_steps_reached``, ``nonlinear_divergence``, ...
     """
 
     degenerate_lines = "A line has a zero-length direction."
     rank_deficient = "The correspondences do not determine the relative pose."
     nonfinite_estimate = "The estimate is not finite."
+    too_few_inliers = (
+        "Too few inliers: no camera pair has eight correspondences, or the best pose "
+        "found explains fewer than nine of them (are the matches, threshold or "
+        "origins right?)."
+    )
+    bad_threshold = "The inlier threshold must be a positive, finite number of radians."
 
 
 def check_array(x, name: str, shape: tuple, *, floating: bool = True):

@@ -107,7 +107,8 @@ def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
     extra = () if origins is None else tuple(o.astype(lines1.dtype) for o in origins)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights, *extra)
     if origins is not None:
-        origins = tuple(jnp.where(ok, o, 0.0) for o in extra)
+        pad = (w == 0)[:, None]
+        origins = tuple(jnp.where(ok & ~pad, o, 0.0) for o in extra)
     return l1, l2, w, ok, code, origins
 
 

@@ -47,15 +47,23 @@ def _dummy_lines(n, dtype):
 def prepare_lines(lines1, lines2, weights, *extra):
     """Normalize directions (and moments with them) and screen the input.
 
-    Returns ``(lines1, lines2, weights, code)`` where bad problems (non-finite values,
-    zero-length directions) are replaced by a fixed well-posed dummy, and ``code``
-    says why (``RESULTS.successful`` when the input is good). ``extra`` arrays (an
-    initial pose) are included in the finiteness check.
+    Returns ``(lines1, lines2, weights, ok, code)`` where bad problems (non-finite
+    values, zero-length directions) are replaced by a fixed well-posed dummy, and
+    ``code`` says why (``RESULTS.successful`` when the input is good). Rows of weight
+    0 are padding: whatever they hold, they are replaced by dummy rows (weight 0) and
+    never make a problem bad. ``extra`` arrays (an initial pose, origins (N, 3)) are
+    included in the finiteness check; ``extra`` arrays with N rows are checked on
+    the rows of nonzero weight only.
     """
     n, dtype = lines1.shape[0], lines1.dtype
     if weights is None:
         weights = jnp.ones((n,), dtype)
-    finite = all_finite(lines1, lines2, weights, *extra)
+    pad = weights == 0
+    dummy = _dummy_lines(n, dtype)
+    lines1 = jnp.where(pad[:, None], dummy, lines1)
+    lines2 = jnp.where(pad[:, None], dummy, lines2)
+    rows = lambda x: jnp.where(pad[:, None], 0.0, x) if x.ndim == 2 and x.shape[0] == n else x
+    finite = all_finite(lines1, lines2, weights, *(rows(x) for x in extra))
     n1 = jnp.linalg.norm(lines1[:, :3], axis=-1)
     n2 = jnp.linalg.norm(lines2[:, :3], axis=-1)
     tiny = jnp.sqrt(jnp.finfo(dtype).eps) * 1e-4
@@ -64,7 +72,6 @@ def prepare_lines(lines1, lines2, weights, *extra):
     code = RESULTS.where(finite & ~nondegenerate, RESULTS.degenerate_lines, code)
     ok = finite & nondegenerate
     safe = lambda x, n_: jnp.where(ok, x / jnp.where(ok, n_, 1.0)[:, None], 0.0)
-    dummy = _dummy_lines(n, dtype)
     l1 = jnp.where(ok, safe(lines1, n1), dummy)
     l2 = jnp.where(ok, safe(lines2, n2), dummy)
     w = jnp.where(ok, weights, jnp.ones_like(weights))

@@ -1,0 +1,362 @@
+"""Robust relative pose from correspondences with wrong matches: LO-RANSAC with
+hypotheses generated and scored in parallel, then the geometric refinement on the
+inliers.
+
+The hypothesis generator is linear and closed form ("8+1"): the correspondences
+between one camera of frame 1 (centre ``c_a``) and one camera of frame 2 (centre
+``c_b``) form a *central* two-view problem, ``d2ᵀ [b]× R d1 = 0`` with the rig rotation
+``R`` and the baseline ``b = R c_a + t − c_b`` (directions in the rig frames), so eight
+of them give ``[b]× R`` by the linear eight-point method, and one correspondence of
+another camera pair fixes the metric length of ``b`` and so ``t``. Groups of
+correspondences are found from the rays' origins (equal origins in frame 1 and in
+frame 2: one camera pair). The same camera pair structure is what PoseLib and COLMAP
+score their hypotheses with; their minimal sampler takes six correspondences of any
+pairs (Stewénius' 6-point solver, 64 solutions), ours nine, eight of them from one pair.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from . import _vec as V
+from ._costs import geometric_normal_eq, pivots, sampson
+from ._errors import RESULTS, maybe_throw
+from ._gem import translation_frame
+from ._linear import is_central
+from ._lsq import minimize_pose
+from ._refine import check_input, refine_core
+from ._so3 import skew
+from ._solution import nan_if
+
+SAMPLE = 8  # correspondences of one camera pair per hypothesis (plus one for the scale)
+
+
+class RobustPoseEstimate(eqx.Module):
+    """A robust relative pose estimate, ``X2 = R X1 + t``: the fields of
+    :class:`gem_jax.PoseEstimate` (``R``, ``t``, ``result``, ``matrix``,
+    ``scale_observable``, ``steps``, ``cost`` of the final refinement on the inliers),
+    plus ``inliers`` (N,) bool (geometric error below the threshold at the returned
+    pose; never true where the weight is 0), ``num_inliers`` and ``samples`` (the
+    number of RANSAC samples drawn, two hypotheses each)."""
+
+    R: Float[Array, "3 3"]
+    t: Float[Array, "3"]
+    result: RESULTS
+    matrix: Float[Array, "6 6"]
+    scale_observable: Bool[Array, ""]
+    steps: Int[Array, ""]
+    cost: Float[Array, ""]
+    inliers: Bool[Array, " n"]
+    num_inliers: Int[Array, ""]
+    samples: Int[Array, ""]
+
+
+def _null_vector(A):
+    """The unit null vector of ``A`` (k, 9), k ≤ 8, by twice-repeated modified
+    Gram-Schmidt on the rows and the largest column of the null-space projector:
+    elementwise arithmetic only (no LAPACK call), so cheap for many hypotheses."""
+    Q = []
+    for i in range(A.shape[0]):
+        v = A[i]
+        for _ in range(2):
+            for q in Q:
+                v = v - (q @ v) * q
+        Q.append(v / jnp.linalg.norm(v))
+    Q = jnp.stack(Q)
+    P = jnp.eye(A.shape[1], dtype=A.dtype) - Q.T @ Q
+    j = jnp.argmax(jnp.diagonal(P))
+    n = P[:, j]
+    return n / jnp.linalg.norm(n)
+
+
+def _cofactor(M):
+    """Cofactor matrix of a 3×3 matrix (rows: cross products of the other rows)."""
+    return jnp.stack([jnp.cross(M[1], M[2]), jnp.cross(M[2], M[0]), jnp.cross(M[0], M[1])])
+
+
+def _poses_from_essential(E):
+    """The two rotations and the unit baseline of ``E ∝ [b]× R`` in closed form:
+    ``b`` is ``E``'s left null vector (the largest cross product of two columns) and,
+    with ``‖E‖_F = √2``, ``R = cof(E) ∓ [b]× E`` (Horn 1990; the sign of ``E`` only
+    swaps the two), each polished by three Newton steps of the polar decomposition
+    ``R ← (R + cof(R)/det R) / 2``. Returns ``(R (2, 3, 3), b (3,))``."""
+    E = E * (jnp.sqrt(2.0) / jnp.linalg.norm(E))
+    c = E.T
+    xs = jnp.stack([jnp.cross(c[0], c[1]), jnp.cross(c[0], c[2]), jnp.cross(c[1], c[2])])
+    b = xs[jnp.argmax(jnp.sum(xs * xs, -1))]
+    b = b / jnp.linalg.norm(b)
+    cof, bxE = _cofactor(E), skew(b) @ E
+    Rs = jnp.stack([cof - bxE, cof + bxE])
+
+    def polish(R):
+        for _ in range(3):
+            R = 0.5 * (R + _cofactor(R) / jnp.linalg.det(R))
+        return R
+
+    return jax.vmap(polish)(Rs), b
+
+
+def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
+    """Two poses from eight correspondences of one camera pair (centres ``ca`` in
+    frame 1, ``cb`` in frame 2; lines (8, 6)) and one correspondence ``(l1j, l2j)`` of
+    another pair that fixes the length of the baseline (unit length where there is
+    none: the scale is then unobservable)."""
+    d1, d2 = l1s[:, :3], l2s[:, :3]
+    A = (d2[:, :, None] * d1[:, None, :]).reshape(-1, 9)  # d2ᵀ E d1 = a · vec E
+    Rs, b = _poses_from_essential(_null_vector(A).reshape(3, 3))
+
+    def translation(R):
+        t0 = cb - R @ ca  # t = t0 + s b
+        g = jnp.cross(R @ l1j[:3], l2j[:3])
+        h = l2j[:3] @ (R @ l1j[3:]) + l2j[3:] @ (R @ l1j[:3])
+        den = g @ b
+        s = -(g @ t0 + h) / jnp.where(den == 0, 1.0, den)
+        return t0 + jnp.where(has_other, s, 1.0) * b
+
+    return Rs, jax.vmap(translation)(Rs)
+
+
+def _groups(o1, o2, valid):
+    """Sort the correspondences by camera pair (equal origins in both frames):
+    returns ``order`` (N,), and per sorted position the group's first position,
+    its size, and the number of valid correspondences (sorted first)."""
+    n, dtype = o1.shape[0], o1.dtype
+    v1 = jnp.asarray([0.5377, 1.8339, -2.2588], dtype)
+    v2 = jnp.asarray([0.8622, 0.3188, -1.3077], dtype)
+    key = o1 @ v1 + o2 @ v2
+    scale = 1.0 + jnp.max(jnp.where(valid, jnp.abs(key), 0.0))
+    tol = jnp.sqrt(jnp.finfo(dtype).eps) * scale
+    key = jnp.where(valid, key, jnp.inf)
+    order = jnp.argsort(key)
+    ks = key[order]
+    new = jnp.concatenate([jnp.ones((1,), bool), ~(jnp.diff(ks) <= tol)])
+    pos = jnp.arange(n)
+    start = jax.lax.cummax(jnp.where(new, pos, 0))
+    gid = jnp.cumsum(new) - 1
+    size = jax.ops.segment_sum(jnp.ones((n,), jnp.int32), gid, n)[gid]
+    return order, start, size, jnp.sum(valid)
+
+
+def _distinct(key, count, size):
+    """``count`` distinct integers uniform in ``[0, size)`` (size ≥ count): each new
+    draw ranks among the values not yet drawn."""
+    u = jax.random.uniform(key, (count,))
+    chosen = jnp.zeros((0,), jnp.int32)
+    for j in range(count):
+        x = jnp.minimum(jnp.floor(u[j] * (size - j)).astype(jnp.int32), size - j - 1)
+        for i in range(j):  # chosen is sorted ascending
+            x = x + (x >= chosen[i])
+        chosen = jnp.sort(jnp.concatenate([chosen, x[None]]))
+    return chosen
+
+
+def _draw(key, cdf, start, size, n_valid):
+    """One sample: sorted positions of eight correspondences of one camera pair (the
+    anchor drawn uniformly among those whose pair has ≥ 8) and one of another pair."""
+    ka, kb, kc = jax.random.split(key, 3)
+    p = jnp.searchsorted(cdf, jax.random.uniform(ka, (), cdf.dtype) * cdf[-1], side="right")
+    p = jnp.minimum(p, cdf.shape[0] - 1)
+    st, sz = start[p], size[p]
+    members = st + _distinct(kb, SAMPLE, sz)
+    others = n_valid - sz
+    y = jnp.floor(jax.random.uniform(kc, ()) * others).astype(jnp.int32)
+    y = jnp.clip(y, 0, jnp.maximum(others - 1, 0))
+    y = y + jnp.where(y >= st, sz, 0)
+    return members, y, others > 0
+
+
+def _scores(R, t, cols, w, c2):
+    """MSAC score ``Σ w min(r², c²)`` and inlier count of one pose."""
+    r = sampson(R, t, *cols, False)
+    r2 = jnp.where(jnp.isfinite(r), r * r, jnp.inf)
+    score = jnp.sum(w * jnp.minimum(r2, c2))
+    return score, jnp.sum((w > 0) & (r2 < c2))
+
+
+class _Search(eqx.Module):
+    k: Array
+    key: Array
+    R: Array
+    t: Array
+    score: Array
+    count: Array
+    done: Array
+
+
+def _gather(cols, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], cols)
+
+
+def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_samples,
+            min_samples, chunk, preview=24, finalists=4):
+    """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
+    best pose by MSAC score, its inlier count, the samples drawn and whether any
+    camera pair had eight correspondences.
+
+    Per chunk, the ``2 chunk`` hypotheses are first scored on ``preview`` random
+    correspondences; the ``finalists`` best are scored on all, and a new best pose
+    gets one round of local optimization (Gauss-Newton on its inliers) at once, so
+    that the inlier ratio that decides when to stop is that of a polished pose."""
+    dtype = l1.dtype
+    valid = w > 0
+    order, start, size, n_valid = _groups(o1, o2, valid)
+    sl1, sl2, so1, so2 = l1[order], l2[order], o1[order], o2[order]
+    scols, sw = _gather(cols, order), w[order]
+    vs = valid[order]
+    cdf = jnp.cumsum(jnp.where(vs & (size >= SAMPLE), 1.0, 0.0).astype(dtype))
+    sampleable = cdf[-1] > 0
+    cdf = jnp.where(sampleable, cdf, jnp.arange(1, cdf.shape[0] + 1, dtype=dtype))
+    log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
+    score_all = jax.vmap(_scores, (0, 0, None, None, None))
+
+    def hyp(k):
+        mem, j, has_other = _draw(k, cdf, start, size, n_valid)
+        has_other = has_other & ~central
+        return _hypotheses(sl1[mem], sl2[mem], so1[mem[0]], so2[mem[0]], sl1[j], sl2[j],
+                           has_other)
+
+    def body(s):
+        key, kh, kp = jax.random.split(s.key, 3)
+        Rs, ts = jax.vmap(hyp)(jax.random.split(kh, chunk))
+        Rs, ts = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
+        pv = jnp.floor(jax.random.uniform(kp, (preview,)) * n_valid).astype(jnp.int32)
+        psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2)
+        psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
+        _, top = jax.lax.top_k(-psc, finalists)
+        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2)
+        sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
+        i = top[jnp.argmin(sc)]
+        better = jnp.min(sc) < s.score
+        R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, rounds=1, steps=2)
+        sc1, cnt1 = _scores(R1, t1, scols, sw, c2)
+        R = jnp.where(better, R1, s.R)
+        t = jnp.where(better, t1, s.t)
+        score = jnp.where(better, sc1, s.score)
+        count = jnp.where(better, cnt1, s.count)
+        k = s.k + chunk
+        # Samples needed for `confidence` at the best inlier ratio (sample of 9).
+        eps = jnp.clip(count / jnp.maximum(n_valid, 1), 1e-6, 1.0 - 1e-9).astype(dtype)
+        need = log1m / jnp.log1p(-(eps ** (SAMPLE + 1)))
+        done = ((k >= need) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
+        return _Search(k, key, R, t, score, count, done)
+
+    inf = jnp.asarray(jnp.inf, dtype)
+    s0 = _Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
+                 jnp.asarray(0), jnp.asarray(False))
+    s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
+    return s.R, s.t, s.count, s.k, sampleable
+
+
+def _local_optimization(R, t, cols, w, c2, rounds, steps):
+    """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers;
+    a round is kept only if it lowers the MSAC score."""
+    score, _ = _scores(R, t, cols, w, c2)
+    for _ in range(rounds):
+        r = sampson(R, t, *cols, False)
+        inl = (w > 0) & (r * r < c2)
+        G, _ = translation_frame(t)
+        ne = geometric_normal_eq(cols + (jnp.sqrt(w * inl),), G)
+        R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
+                                   gauge=jnp.zeros((), t.dtype))
+        s1, _ = _scores(R1, t1, cols, w, c2)
+        better = jnp.isfinite(s1) & (s1 < score)
+        R, t, score = jnp.where(better, R1, R), jnp.where(better, t1, t), jnp.where(better, s1, score)
+    return R, t
+
+
+def estimate_relative_pose_robust(
+    lines1: Float[Array, "n 6"],
+    lines2: Float[Array, "n 6"],
+    weights: Float[Array, " n"] | None = None,
+    *,
+    threshold: float | Float[Array, ""],
+    origins1: Float[Array, "n 3"] | None = None,
+    origins2: Float[Array, "n 3"] | None = None,
+    key: PRNGKeyArray | None = None,
+    confidence: float = 0.999,
+    max_samples: int = 4096,
+    min_samples: int = 32,
+    chunk: int = 32,
+    max_steps: int = 30,
+    throw: bool = True,
+) -> RobustPoseEstimate:
+    """Relative pose ``X2 = R X1 + t`` from correspondences of which some are wrong.
+
+    ``lines1``, ``lines2`` (N, 6): Plücker lines in the rig frames 1 and 2;
+    ``origins1``, ``origins2`` (N, 3): each ray's camera centre in its rig frame
+    (:func:`gem_jax.rays_from_rig`). Without origins the points where the two lines of
+    a pair come closest stand in for them, which is right only for locally central
+    correspondences (the same camera in both frames). ``weights`` (N,): per
+    correspondence; weight 0 marks padding (never sampled, never an inlier), so that
+    ragged problems can share one shape under ``jax.vmap``.
+
+    ``threshold`` (radians): the largest geometric (Sampson bearing) error of an
+    inlier, the same error as :func:`geometric_residuals`. From pixels of a pinhole
+    camera of focal length ``f`` (px): ``threshold = px / f`` (PoseLib's
+    ``max_epipolar_error`` and COLMAP's ``max_error`` are in pixels of the same
+    two-sided Sampson error); with mixed cameras use the mean ``1/f``.
+
+    Method: LO-RANSAC. Samples of nine correspondences, eight of one camera pair
+    (frame-1 camera a, frame-2 camera b) and one of another, give two poses each in
+    closed form (see the module notes); chunks of ``chunk`` samples are drawn and
+    scored in parallel by the MSAC score ``Σ w min(r², threshold²)``, until the
+    number of samples reaches what ``confidence`` needs at the best inlier ratio
+    (at least ``min_samples``, at most ``max_samples``). The best pose then gets
+    three rounds of Gauss-Newton on its inliers (kept when the score drops), and the
+    result is :func:`refine` (geometric cost) on the final inliers, which are
+    recomputed at the refined pose. Needs a camera pair with at least eight
+    correspondences; the metric scale needs a second pair (non-central data).
+
+    ``key``: the PRNG key of the sampler (default ``jax.random.key(0)``): the result is
+    deterministic for a given key. Result codes: those of :func:`refine`, and
+    ``RESULTS.too_few_inliers`` when no camera pair has eight correspondences or the
+    best pose has fewer than nine inliers (all outliers), ``RESULTS.bad_threshold``
+    for a non-positive or non-finite traced ``threshold``. Gradients: through the
+    final refinement, with the inlier set held fixed.
+    """
+    if isinstance(threshold, (int, float)) and not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"`threshold` must be a positive number of radians, got {threshold!r}.")
+    for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),
+                        ("chunk", chunk, 1)):
+        if not (isinstance(v, int) and v >= lo):
+            raise ValueError(f"`{name}` must be an int ≥ {lo}, got {v!r}.")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}.")
+    l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1, origins2,
+                                               min_count=SAMPLE + 1)
+    dtype = l1.dtype
+    thr = jnp.asarray(threshold, dtype)
+    thr_ok = jnp.isfinite(thr) & (thr > 0)
+    code = RESULTS.where(ok & ~thr_ok, RESULTS.bad_threshold, code)
+    ok = ok & thr_ok
+    c2 = jnp.where(thr_ok, thr, 1.0) ** 2
+    w = jnp.where(ok, jnp.maximum(w, 0.0), 1.0)
+    key = jax.random.key(0) if key is None else key
+    central = is_central(l1, l2)
+    p1, p2 = pivots(l1, l2, origins)
+    p1, p2 = jax.lax.stop_gradient((p1, p2))
+    cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
+    sl1, sl2, sw = jax.lax.stop_gradient((l1, l2, w))
+    scols = jax.tree_util.tree_map(jax.lax.stop_gradient, cols)
+
+    R, t, count, samples, sampleable = _ransac(
+        sl1, sl2, p1, p2, sw, scols, c2, key, central, confidence=confidence,
+        max_samples=max_samples, min_samples=min_samples, chunk=chunk)
+    R, t = _local_optimization(R, t, scols, sw, c2, rounds=3, steps=10)
+    r = sampson(R, t, *scols, False)
+    inl = (sw > 0) & (r * r < c2)
+    enough = sampleable & (jnp.sum(inl) >= SAMPLE + 1)
+    ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
+                      solver="gauss_newton", max_steps=max_steps, origins=origins)
+    r = sampson(ref.R, ref.t, *scols, False)
+    inl = ok & (sw > 0) & (r * r < c2)
+    code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, ref.result)
+    none = ~enough  # no pose explains the data: NaN, never a plausible-looking pose
+    inl = inl & enough
+    out = RobustPoseEstimate(
+        nan_if(none, ref.R), nan_if(none, ref.t), code, nan_if(none, ref.matrix),
+        ref.scale_observable, ref.steps, nan_if(none, ref.cost), inl, jnp.sum(inl),
+        samples)
+    return maybe_throw(out, code, throw)

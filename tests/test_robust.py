@@ -1,0 +1,152 @@
+"""Rays with origins and the robust estimator: the origin pivot on cross-camera data,
+exact recovery with outliers, padding, hopeless problems in a batch, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gem_jax as gj
+from gem_jax import sim
+
+N = 120
+B = 4
+
+
+def _robust(l1, l2, o1, o2, w, key, thr):
+    return gj.estimate_relative_pose_robust(
+        l1, l2, w, threshold=thr, origins1=o1, origins2=o2, key=key, throw=False,
+        max_samples=8192)
+
+
+robust = jax.jit(jax.vmap(_robust))  # one compilation (N, B fixed) for every test
+
+
+def _problems(n, seed=0, **kw):
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.vmap(lambda k: sim.make_problem(k, num_points=N, **kw))(keys)
+
+
+def _run(probs, thr, w=None, seed=1):
+    w = jnp.ones(probs.lines1.shape[:2]) if w is None else w
+    keys = jax.random.split(jax.random.key(seed), probs.lines1.shape[0])
+    thr = jnp.full((probs.lines1.shape[0],), thr)
+    return robust(probs.lines1, probs.lines2, probs.origins1, probs.origins2, w, keys, thr)
+
+
+def _rot_err(est, probs):
+    return np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
+
+
+def test_origins_pivot_cross_camera():
+    """Cross-camera pairs: pivoting each ray about its camera centre (origins) is
+    measurably more accurate than about the point where the two lines come closest;
+    on locally central data both pivots are the camera centre and agree."""
+    kw = dict(noise_px=2.0, noise="gaussian", fov_deg=120.0)
+    cross = _problems(64, seed=3, mode="cross_camera", **kw)
+    f = jax.jit(jax.vmap(lambda a, b, o1, o2: (
+        gj.estimate_relative_pose(a, b, throw=False),
+        gj.estimate_relative_pose(a, b, origins1=o1, origins2=o2, throw=False))))
+    old, new = f(cross.lines1, cross.lines2, cross.origins1, cross.origins2)
+    rms = lambda e: np.sqrt(np.mean(_rot_err(e, cross) ** 2))
+    e_old, e_new = rms(old), rms(new)
+    assert e_new < 0.9 * e_old, (e_new, e_old)
+    # The origin pivots are the camera centres: the noise-free residual is zero.
+    clean = _problems(2, seed=4, mode="cross_camera")
+    p1, p2 = jax.vmap(lambda a, b, o1, o2: gj.pivots(a, b, (o1, o2)))(
+        clean.lines1, clean.lines2, clean.origins1, clean.origins2)
+    np.testing.assert_allclose(p1, clean.origins1, atol=1e-12)
+    central = _problems(B, seed=5, **kw)
+    old, new = f(central.lines1, central.lines2, central.origins1, central.origins2)
+    np.testing.assert_allclose(old.R, new.R, atol=1e-9)
+
+
+def test_rays_from_rig_origins():
+    rig = sim.make_rig(jax.random.key(0))
+    cam = jnp.array([0, 1, 2, 3, 1])
+    bearings = jax.random.normal(jax.random.key(1), (5, 3))
+    lines, origins = gj.rays_from_rig(rig.centers, rig.rotations, cam, bearings)
+    np.testing.assert_allclose(origins, rig.centers[cam])
+    np.testing.assert_allclose(lines, gj.lines_from_rig(rig.centers, rig.rotations, cam, bearings))
+    np.testing.assert_allclose(jnp.cross(origins, lines[:, :3]), lines[:, 3:], atol=1e-14)
+
+
+def test_robust_noise_free_half_outliers_exact():
+    """Noise-free data with 50 % outliers: the exact pose and the exact inlier set."""
+    probs = _problems(B, seed=7, outlier_fraction=0.5, num_cameras=2, fov_deg=120.0)
+    est = _run(probs, 1e-7)
+    assert np.all(np.asarray(est.result._value) == 0)
+    assert _rot_err(est, probs).max() < 1e-8
+    np.testing.assert_allclose(est.t, probs.t, atol=1e-8)
+    np.testing.assert_array_equal(est.inliers, probs.inliers)
+    assert np.all(est.scale_observable)
+
+
+def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
+    """1 px noise and 25 % outliers; padded rows (weight 0, zero lines) are ignored;
+    a problem of outliers only fails with a code and NaN, the others are unaffected."""
+    probs = _problems(B, seed=8, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0)
+    hopeless = _problems(1, seed=9, outlier_fraction=1.0, noise_px=1.0)
+    probs = jax.tree_util.tree_map(lambda a, b: a.at[0].set(b[0]), probs, hopeless)
+    pad = jnp.arange(N) >= N - 10  # the last 10 rows are padding, full of zeros
+    w = jnp.broadcast_to(~pad, (B, N)).astype(float)
+    zero = lambda x: jnp.where(pad[None, :, None], 0.0, x)
+    padded = probs.__class__(**{**probs.__dict__, "lines1": zero(probs.lines1),
+                                "lines2": zero(probs.lines2)})
+    est = _run(padded, 2.0 / 800, w)
+    codes = np.asarray(est.result._value)
+    assert codes[0] == gj.RESULTS.too_few_inliers._value
+    assert np.all(np.isnan(np.asarray(est.R[0]))) and not np.any(est.inliers[0])
+    assert np.all(codes[1:] == 0)
+    assert _rot_err(est, probs)[1:].max() < 0.2
+    gt = np.asarray(probs.inliers[1:]) & ~np.asarray(pad)
+    inl = np.asarray(est.inliers[1:])
+    assert not np.any(inl[:, np.asarray(pad)])
+    f1 = 2 * (inl & gt).sum(1) / (inl.sum(1) + gt.sum(1))
+    assert f1.min() > 0.95, f1
+    again = _run(padded, 2.0 / 800, w)  # deterministic for a given key
+    np.testing.assert_array_equal(again.R, est.R)
+
+
+def test_robust_bad_input():
+    p = sim.make_problem(jax.random.key(0), num_points=N)
+    args = (p.lines1, p.lines2)
+    with pytest.raises(ValueError, match="threshold"):
+        gj.estimate_relative_pose_robust(*args, threshold=0.0)
+    with pytest.raises(ValueError, match="lines1"):
+        gj.estimate_relative_pose_robust(p.lines1[:8], p.lines2[:8], threshold=1e-3)
+    with pytest.raises(ValueError, match="origins2"):
+        gj.estimate_relative_pose_robust(*args, threshold=1e-3, origins1=p.origins1)
+    with pytest.raises(ValueError, match="origins1"):
+        gj.estimate_relative_pose_robust(*args, threshold=1e-3, origins1=p.origins1[:5],
+                                         origins2=p.origins2)
+    probs = _problems(2, seed=1)
+    bad = probs.lines1.at[0, 3, 2].set(jnp.nan)
+    est = _run(probs.__class__(**{**probs.__dict__, "lines1": bad}), 1e-3)
+    assert int(est.result._value[0]) == gj.RESULTS.nonfinite_input._value
+    assert np.all(np.isnan(np.asarray(est.R[0])))
+    keys = jax.random.split(jax.random.key(0), 2)
+    w = jnp.ones((2, N))
+    est = robust(probs.lines1, probs.lines2, probs.origins1, probs.origins2, w, keys,
+                 jnp.array([-1.0, 1e-3]))
+    assert int(est.result._value[0]) == gj.RESULTS.bad_threshold._value
+    assert int(est.result._value[1]) == 0
+
+
+def test_robust_float32_and_batched_and_gradient():
+    probs = _problems(B, seed=2, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
+                      dtype=jnp.float32)
+    f = jax.jit(gj.batched(lambda a, b, o1, o2: gj.estimate_relative_pose_robust(
+        a, b, threshold=2.0 / 800, origins1=o1, origins2=o2, throw=False), batch_size=2))
+    est = f(probs.lines1, probs.lines2, probs.origins1, probs.origins2)
+    assert est.R.dtype == jnp.float32
+    assert np.all(np.asarray(est.result._value) == 0)
+    assert _rot_err(est, probs).max() < 0.5
+
+    p = jax.tree_util.tree_map(lambda x: x[0], _problems(1, seed=2, outlier_fraction=0.25,
+                                                          noise_px=1.0, fov_deg=120.0))
+    loss = lambda l1: jnp.sum(gj.estimate_relative_pose_robust(
+        l1, p.lines2, threshold=2.0 / 800, origins1=p.origins1, origins2=p.origins2,
+        throw=False).R * jnp.arange(9.0).reshape(3, 3))
+    g = jax.grad(loss)(p.lines1)
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
