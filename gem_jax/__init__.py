@@ -6,6 +6,14 @@ Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a
 """
 
 from ._batch import batched as batched
+from ._conventions import (
+    cam_from_rig as cam_from_rig,
+    invert_pose as invert_pose,
+    pinhole_bearings as pinhole_bearings,
+    quaternion_from_rotation as quaternion_from_rotation,
+    rig_camera as rig_camera,
+    rotation_from_quaternion as rotation_from_quaternion,
+)
 from ._errors import RESULTS as RESULTS
 from ._gem import (
     essential_matrix as essential_matrix,

@@ -57,6 +57,15 @@ def _unit(key, shape, dtype):
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _in_cone(key, shape, half, dtype):
+    """Unit vectors uniform in the cone of half-angle ``half`` about ``z``."""
+    ku, kphi = jax.random.split(key)
+    cos_t = 1 - jax.random.uniform(ku, shape, dtype) * (1 - jnp.cos(half))
+    phi = jax.random.uniform(kphi, shape, dtype, 0, 2 * jnp.pi)
+    sin_t = jnp.sqrt(1 - cos_t**2)
+    return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t], -1)
+
+
 def random_rotation(key: PRNGKeyArray, dtype=jnp.float64) -> Float[Array, "3 3"]:
     """A rotation uniform on SO(3) (normalized Gaussian quaternion)."""
     q = jax.random.normal(key, (4,), dtype)
@@ -167,8 +176,9 @@ def make_problem(
     ``n``) along two tangent axes. ``mode``: each point seen by the same camera in both
     frames (``"locally_central"``), by another camera (``"cross_camera"``), or each
     half (``"mixed"``). A fraction ``outlier_fraction`` of frame-2 bearings is replaced
-    by random directions (``inliers`` is False there). ``rotation``/``translation``
-    override the random pose.
+    by random directions (``inliers`` is False there): uniform on the sphere, or with
+    ``fov_deg`` uniform in the frame-2 camera's viewing cone (a wrong match is still a
+    pixel of that camera). ``rotation``/``translation`` override the random pose.
     """
     dtype = jnp.dtype(dtype)
     k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
@@ -209,12 +219,7 @@ def make_problem(
         cand = dist[..., None] * dirs  # shell around the rig origin
     else:
         # Uniform in the cone of half-angle fov/2 about each frame-1 camera's z axis.
-        half = jnp.deg2rad(fov_deg) / 2
-        ku, kphi = jax.random.split(kd)
-        cos_t = 1 - jax.random.uniform(ku, (tries, n), dtype) * (1 - jnp.cos(half))
-        phi = jax.random.uniform(kphi, (tries, n), dtype, 0, 2 * jnp.pi)
-        sin_t = jnp.sqrt(1 - cos_t**2)
-        local = jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), cos_t], -1)
+        local = _in_cone(kd, (tries, n), jnp.deg2rad(fov_deg) / 2, dtype)
         world = jnp.einsum("nij,tnj->tni", rig.rotations[cam1], local)
         cand = rig.centers[cam1] + dist[..., None] * world
     cand2 = jnp.einsum("ij,tnj->tni", R, cand) + t
@@ -234,7 +239,11 @@ def make_problem(
     f2 = _tangent_noise(k_n2, f2, noise_px, focal, noise)
     ko1, ko2 = jax.random.split(k_out)
     outlier = jax.random.uniform(ko1, (n,), dtype) < outlier_fraction
-    f2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), f2)
+    if fov_deg is None:
+        wrong = _unit(ko2, (n,), dtype)
+    else:  # a wrong match is still a pixel of the frame-2 camera: inside its cone
+        wrong = _in_cone(ko2, (n,), jnp.deg2rad(fov_deg) / 2, dtype)
+    f2 = jnp.where(outlier[:, None], wrong, f2)
 
     lines1, o1 = rays_from_rig(rig.centers, rig.rotations, cam1, f1)
     lines2, o2 = rays_from_rig(rig.centers, rig.rotations, cam2, f2)

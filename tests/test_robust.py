@@ -44,20 +44,21 @@ def test_origins_pivot_cross_camera():
     on locally central data both pivots are the camera centre and agree."""
     kw = dict(noise_px=2.0, noise="gaussian", fov_deg=120.0)
     cross = _problems(64, seed=3, mode="cross_camera", **kw)
-    f = jax.jit(jax.vmap(lambda a, b, o1, o2: (
-        gj.estimate_relative_pose(a, b, throw=False),
-        gj.estimate_relative_pose(a, b, origins1=o1, origins2=o2, throw=False))))
-    old, new = f(cross.lines1, cross.lines2, cross.origins1, cross.origins2)
+    f = jax.jit(jax.vmap(lambda a, b, o1, o2, R, t: (
+        gj.refine(a, b, R, t, throw=False),
+        gj.refine(a, b, R, t, origins1=o1, origins2=o2, throw=False))))
+    args = (cross.origins1, cross.origins2, cross.R, cross.t)
+    old, new = f(cross.lines1, cross.lines2, *args)
     rms = lambda e: np.sqrt(np.mean(_rot_err(e, cross) ** 2))
     e_old, e_new = rms(old), rms(new)
     assert e_new < 0.9 * e_old, (e_new, e_old)
-    # The origin pivots are the camera centres: the noise-free residual is zero.
-    clean = _problems(2, seed=4, mode="cross_camera")
+    # The origin pivots are the camera centres.
     p1, p2 = jax.vmap(lambda a, b, o1, o2: gj.pivots(a, b, (o1, o2)))(
-        clean.lines1, clean.lines2, clean.origins1, clean.origins2)
-    np.testing.assert_allclose(p1, clean.origins1, atol=1e-12)
-    central = _problems(B, seed=5, **kw)
-    old, new = f(central.lines1, central.lines2, central.origins1, central.origins2)
+        cross.lines1, cross.lines2, cross.origins1, cross.origins2)
+    np.testing.assert_allclose(p1, cross.origins1, atol=1e-12)
+    central = _problems(64, seed=5, **kw)
+    old, new = f(central.lines1, central.lines2, central.origins1, central.origins2,
+                 central.R, central.t)
     np.testing.assert_allclose(old.R, new.R, atol=1e-9)
 
 
@@ -120,15 +121,15 @@ def test_robust_bad_input():
     with pytest.raises(ValueError, match="origins1"):
         gj.estimate_relative_pose_robust(*args, threshold=1e-3, origins1=p.origins1[:5],
                                          origins2=p.origins2)
-    probs = _problems(2, seed=1)
+    probs = _problems(B, seed=1)
     bad = probs.lines1.at[0, 3, 2].set(jnp.nan)
     est = _run(probs.__class__(**{**probs.__dict__, "lines1": bad}), 1e-3)
     assert int(est.result._value[0]) == gj.RESULTS.nonfinite_input._value
     assert np.all(np.isnan(np.asarray(est.R[0])))
-    keys = jax.random.split(jax.random.key(0), 2)
-    w = jnp.ones((2, N))
+    keys = jax.random.split(jax.random.key(0), B)
+    w = jnp.ones((B, N))
     est = robust(probs.lines1, probs.lines2, probs.origins1, probs.origins2, w, keys,
-                 jnp.array([-1.0, 1e-3]))
+                 jnp.array([-1.0, 1e-3, 1e-3, 1e-3]))
     assert int(est.result._value[0]) == gj.RESULTS.bad_threshold._value
     assert int(est.result._value[1]) == 0
 

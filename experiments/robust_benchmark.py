@@ -1,0 +1,229 @@
+"""Robust relative pose with wrong matches: gem_jax against PoseLib's and pycolmap's
+generalized relative pose (LO-RANSAC, 6-point minimal solver) on the same problems,
+in the same run.
+
+OpenGV's non-central protocol (gem_jax.sim: 4 cameras at 0.5 m, 120° field of view,
+100 correspondences, 1 px uniform noise of an 800 px camera); a fraction of the
+frame-2 bearings replaced by random pixels of the same camera. Every method gets the
+same inlier threshold, 2 px of Sampson error (gem_jax: 2/800 rad). Success: rotation
+error < 1°. Inlier F1 against the true inlier set. Time: gem_jax per problem from one
+batched call on all problems (both cores, compile excluded); PoseLib and pycolmap per
+call, one core.
+
+    python experiments/robust_benchmark.py                       # 10/25/50/70 %
+    python experiments/robust_benchmark.py --trials 100 --fractions 0.25 --mode cross_camera
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from _common import camera_bearings, poselib_available, use_all_cpu_cores  # noqa: E402
+
+use_all_cpu_cores()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import gem_jax as gj  # noqa: E402
+from gem_jax import sim  # noqa: E402
+
+FOCAL = 800.0
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fractions", type=float, nargs="+", default=[0.1, 0.25, 0.5, 0.7])
+    ap.add_argument("--trials", type=int, default=256, help="problems per outlier level")
+    ap.add_argument("--peer-trials", type=int, default=100,
+                    help="of those, problems given to PoseLib")
+    ap.add_argument("--colmap-trials", type=int, default=10,
+                    help="of those, problems given to pycolmap (seconds per call)")
+    ap.add_argument("--points", type=int, default=100)
+    ap.add_argument("--noise-px", type=float, default=1.0)
+    ap.add_argument("--threshold-px", type=float, default=2.0)
+    ap.add_argument("--mode", default="locally_central",
+                    choices=["locally_central", "cross_camera", "mixed"])
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
+                                                  "robust_benchmark.json"))
+    return ap.parse_args(argv)
+
+
+def _pixels(f):
+    return FOCAL * f[:, :2] / f[:, 2:]
+
+
+def _rig_poses(pb):
+    """cam_from_rig of each camera: ``R = Rcᵀ``, ``t = −Rcᵀ c`` (sim stores rig_from_cam)."""
+    return [(Rc.T, -Rc.T @ c) for c, Rc in zip(pb["centers"], pb["rotations"])]
+
+
+def poselib_robust(pb, thr_px):
+    import poselib
+
+    exts, cams = [], []
+    for R, t in _rig_poses(pb):
+        p = poselib.CameraPose()
+        p.R, p.t = R, t
+        exts.append(p)
+        cams.append({"model": "PINHOLE", "width": 1600, "height": 1600,
+                     "params": [FOCAL, FOCAL, 0.0, 0.0]})
+    groups, index = [], []
+    k = len(exts)
+    for a in range(k):
+        for b in range(k):
+            sel = np.flatnonzero((pb["cam1"] == a) & (pb["cam2"] == b))
+            if sel.size == 0:
+                continue
+            m = poselib.PairwiseMatches()
+            m.cam_id1, m.cam_id2 = a, b
+            m.x1, m.x2 = _pixels(pb["f1"][sel]), _pixels(pb["f2"][sel])
+            groups.append(m)
+            index.append(sel)
+    if len(groups) < 2 or max(len(s) for s in index) < 5:
+        return None  # PoseLib's sampler loops forever on such input (verified)
+    t0 = time.perf_counter()
+    pose, info = poselib.estimate_generalized_relative_pose(
+        groups, exts, cams, exts, cams, {"max_epipolar_error": thr_px, "seed": 0}, {})
+    dt = time.perf_counter() - t0
+    inl = np.zeros(len(pb["cam1"]), bool)
+    for sel, flags in zip(index, info["inliers"]):
+        inl[sel] = np.asarray(flags, bool)
+    return np.asarray(pose.R), np.asarray(pose.t), inl, dt
+
+
+def colmap_robust(pb, thr_px):
+    import pycolmap
+
+    cams_from_rig = [pycolmap.Rigid3d(pycolmap.Rotation3d(R), t) for R, t in _rig_poses(pb)]
+    cam = pycolmap.Camera(model="PINHOLE", width=1600, height=1600,
+                          params=[FOCAL, FOCAL, 0.0, 0.0])
+    cameras = [cam] * len(cams_from_rig)
+    opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0)
+    t0 = time.perf_counter()
+    out = pycolmap.estimate_generalized_relative_pose(
+        _pixels(pb["f1"]), _pixels(pb["f2"]), [int(c) for c in pb["cam1"]],
+        [int(c) for c in pb["cam2"]], cams_from_rig, cameras, opts)
+    dt = time.perf_counter() - t0
+    if out is None or "rig2_from_rig1" not in out:
+        return None
+    T = out["rig2_from_rig1"]
+    return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
+            np.asarray(out["inlier_mask"], bool), dt)
+
+
+def _f1(inl, gt):
+    return 2 * np.sum(inl & gt) / max(np.sum(inl) + np.sum(gt), 1)
+
+
+def _row(name, frac, rerr, terr, f1, times, n_total):
+    rerr, terr = np.asarray(rerr), np.asarray(terr)
+    ok = rerr < 1.0
+    return dict(method=name, outliers=frac, problems=n_total, solved=int(len(rerr)),
+                success=float(np.sum(ok) / n_total),
+                rot_median_deg=float(np.median(rerr)) if len(rerr) else float("nan"),
+                rot_p90_deg=float(np.percentile(rerr, 90)) if len(rerr) else float("nan"),
+                t_median=float(np.median(terr)) if len(terr) else float("nan"),
+                f1_median=float(np.median(f1)) if len(f1) else float("nan"),
+                f1_mean=float(np.mean(f1)) if len(f1) else float("nan"),
+                ms_per_problem=float(np.mean(times) * 1e3))
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    dtype = jnp.dtype(args.dtype)
+    if dtype == jnp.float64:
+        jax.config.update("jax_enable_x64", True)
+    thr = args.threshold_px / FOCAL
+    est_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
+        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False), batch_size=16))
+    have_poselib = poselib_available()
+    try:
+        import pycolmap  # noqa: F401
+        have_colmap = True
+    except ImportError:
+        have_colmap = False
+    rows = []
+    print(f"devices: {jax.devices()}, dtype {args.dtype}, mode {args.mode}, "
+          f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px")
+    for li, frac in enumerate(args.fractions):
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
+        probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
+            k, num_points=args.points, noise_px=args.noise_px, fov_deg=120.0,
+            outlier_fraction=frac, mode=args.mode, dtype=dtype)))(keys)
+        skeys = jax.random.split(jax.random.key(args.seed + 1), args.trials)
+        a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
+        t0 = time.perf_counter()
+        jax.block_until_ready(est_fn(*a))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        est = jax.block_until_ready(est_fn(*a))
+        dt = (time.perf_counter() - t0) / args.trials
+        re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
+        te = np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))
+        gt = np.asarray(probs.inliers)
+        inl = np.asarray(est.inliers)
+        solved = np.asarray(est.result._value) == 0
+        f1 = [_f1(inl[i], gt[i]) for i in range(args.trials)]
+        rows.append(_row("gem_jax", frac, re[solved], te[solved], np.asarray(f1), [dt],
+                         args.trials))
+        rows[-1]["compile_s"] = first - dt * args.trials
+        rows[-1]["mean_samples"] = float(np.mean(est.samples))
+        # The peers on the first problems of the same set; gem_jax's figures there too.
+        probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
+        sub = slice(0, args.peer_trials)
+        rows.append(_row(f"gem_jax (first {args.peer_trials})", frac, re[sub][solved[sub]],
+                         te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials))
+        for name, fn, n_peer, have in (("PoseLib", poselib_robust, args.peer_trials, have_poselib),
+                                       ("pycolmap", colmap_robust, args.colmap_trials, have_colmap)):
+            if not have or n_peer <= 0:
+                continue
+            rr, tt, ff, times = [], [], [], []
+            for i, pb in enumerate(probs_np[:n_peer]):
+                out = fn(pb, args.threshold_px)
+                if out is None:
+                    continue
+                R, t, pinl, sec = out
+                rr.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
+                tt.append(float(np.linalg.norm(t - np.asarray(probs.t[i]))))
+                ff.append(_f1(pinl, gt[i]))
+                times.append(sec)
+            rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer))
+        for r in rows[-4:]:
+            if r["outliers"] == frac:
+                print(f"  {frac:4.2f} {r['method']:>22s}: success {r['success']:.3f}, median rot "
+                      f"{r['rot_median_deg']:.4f} deg (p90 {r['rot_p90_deg']:.4f}), median t "
+                      f"{r['t_median']:.4f} m, F1 {r['f1_median']:.3f} (mean {r['f1_mean']:.3f}), "
+                      f"{r['ms_per_problem']:.3f} ms/problem", flush=True)
+    print("\n| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
+          "| inlier F1 median / mean | ms per problem |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['outliers']:.0%} | {r['method']} | {r['success']:.3f} | "
+              f"{r['rot_median_deg']:.4f} | {r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
+              f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |")
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    import importlib.metadata as md
+    versions = {}
+    for p in ("jax", "jaxlib", "equinox", "optimistix", "poselib", "pycolmap", "numpy"):
+        try:
+            versions[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    with open(args.out, "w") as fh:
+        json.dump(dict(args=vars(args), versions=versions, devices=str(jax.devices()),
+                       rows=rows), fh, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

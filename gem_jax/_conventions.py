@@ -1,0 +1,103 @@
+"""Conversions to and from the conventions of PoseLib, COLMAP and OpenGV, written once.
+
+gem_jax: a relative pose ``(R, t)`` maps rig frame 1 to rig frame 2,
+``X2 = R X1 + t`` (PoseLib's returned ``CameraPose`` and COLMAP's ``rig2_from_rig1``
+mean the same, so they need no conversion; OpenGV's ``transformation_t [R|t]`` is the
+inverse, frame 2 in frame 1: see :func:`invert_pose`). A camera of a rig is given by
+its centre ``c`` and its camera-to-rig rotation ``Rc`` (``X_rig = Rc X_cam + c``), as
+in OpenGV's ``camOffsets``/``camRotations``; PoseLib's ``CameraPose`` and COLMAP's
+``Rigid3d`` for camera extrinsics are ``cam_from_rig``: ``X_cam = R X_rig + t``, so
+``R = Rcᵀ``, ``t = −Rcᵀ c``. Quaternions: PoseLib ``q = (w, x, y, z)``, COLMAP
+``Rotation3d.quat = (x, y, z, w)``; both Hamilton, unit, active rotation.
+"""
+
+from typing import Literal
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._errors import check_array
+
+
+def invert_pose(R: Float[Array, "3 3"], t: Float[Array, "3"]):
+    """``(Rᵀ, −Rᵀ t)``: the pose of the other direction (``a_from_b`` ↔ ``b_from_a``)."""
+    R = check_array(R, "R", (3, 3))
+    t = check_array(t, "t", (3,))
+    return R.T, -R.T @ t
+
+
+def cam_from_rig(center: Float[Array, "3"], rotation: Float[Array, "3 3"]):
+    """PoseLib/COLMAP camera extrinsics ``(R, t)`` (``X_cam = R X_rig + t``) of a rig
+    camera with centre ``center`` and camera-to-rig rotation ``rotation``."""
+    center = check_array(center, "center", (3,))
+    rotation = check_array(rotation, "rotation", (3, 3))
+    return rotation.T, -rotation.T @ center
+
+
+def rig_camera(R: Float[Array, "3 3"], t: Float[Array, "3"]):
+    """The inverse of :func:`cam_from_rig`: ``(center, rotation)`` of the camera whose
+    ``cam_from_rig`` is ``(R, t)``."""
+    Rt, c = invert_pose(R, t)
+    return c, Rt
+
+
+QuatOrder = Literal["wxyz", "xyzw"]
+
+
+def _check_order(order):
+    if order not in ("wxyz", "xyzw"):
+        raise ValueError(f"`order` must be 'wxyz' (PoseLib) or 'xyzw' (COLMAP), got {order!r}.")
+
+
+def rotation_from_quaternion(q: Float[Array, "4"], order: QuatOrder = "wxyz"):
+    """The rotation matrix of a (normalized here) Hamilton quaternion in PoseLib's
+    ``(w, x, y, z)`` or COLMAP's ``(x, y, z, w)`` order."""
+    _check_order(order)
+    q = check_array(q, "q", (4,))
+    q = q / jnp.linalg.norm(q)
+    w, x, y, z = (q[0], q[1], q[2], q[3]) if order == "wxyz" else (q[3], q[0], q[1], q[2])
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+    ])
+
+
+def quaternion_from_rotation(R: Float[Array, "3 3"], order: QuatOrder = "wxyz"):
+    """The unit quaternion (``w ≥ 0``) of a rotation matrix, in ``order``
+    (Shepperd's method: the largest of ``w², x², y², z²`` decides the branch)."""
+    _check_order(order)
+    R = check_array(R, "R", (3, 3))
+    tr = jnp.trace(R)
+    cands = jnp.stack([
+        jnp.stack([1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]),
+        jnp.stack([R[2, 1] - R[1, 2], 1 + 2 * R[0, 0] - tr, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]),
+        jnp.stack([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 + 2 * R[1, 1] - tr, R[1, 2] + R[2, 1]]),
+        jnp.stack([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 + 2 * R[2, 2] - tr]),
+    ])
+    i = jnp.argmax(jnp.stack([tr, R[0, 0], R[1, 1], R[2, 2]]))
+    q = cands[i]
+    q = q / jnp.linalg.norm(q)
+    q = jnp.where(q[0] < 0, -q, q)
+    return q if order == "wxyz" else jnp.concatenate([q[1:], q[:1]])
+
+
+def pinhole_bearings(
+    pixels: Float[Array, "n 2"],
+    focal: Float[Array, "n 2"] | Float[Array, "2"],
+    principal_point: Float[Array, "n 2"] | Float[Array, "2"],
+) -> Float[Array, "n 3"]:
+    """Unit bearings (camera frame, ``z`` forward) of pixels of pinhole cameras:
+    ``((u − cx)/fx, (v − cy)/fy, 1)`` normalized. ``focal = (fx, fy)`` and
+    ``principal_point = (cx, cy)`` in pixels, one per pixel or shared. For cameras with
+    distortion, undistort first (``pycolmap.Camera.cam_from_img`` gives the normalized
+    ``(x, y)``: pass it with focal 1 and principal point 0). A pixel error ``e`` of
+    such a camera is a bearing error of about ``e / f`` radians (the robust
+    estimator's ``threshold``)."""
+    pixels = check_array(pixels, "pixels", (None, 2))
+    n = pixels.shape[0]
+    focal = jnp.broadcast_to(jnp.asarray(focal, pixels.dtype), (n, 2))
+    pp = jnp.broadcast_to(jnp.asarray(principal_point, pixels.dtype), (n, 2))
+    xy = (pixels - pp) / focal
+    f = jnp.concatenate([xy, jnp.ones((n, 1), pixels.dtype)], -1)
+    return f / jnp.linalg.norm(f, axis=-1, keepdims=True)
