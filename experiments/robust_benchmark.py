@@ -145,7 +145,7 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     thr = args.threshold_px / FOCAL
     est_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
-        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False), batch_size=16))
+        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False), batch_size=1))
     have_poselib = poselib_available()
     try:
         import pycolmap  # noqa: F401

@@ -25,8 +25,9 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     - ``rank_deficient``: the correspondences do not determine the pose (too many
       lines are degenerate, or the linear system has too large a null space).
     - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
-    - ``too_few_inliers`` (robust estimator): no camera pair has the eight
-      correspondences a sample needs, or the best pose explains fewer than nine.
+    - ``too_few_inliers`` (robust estimator): no camera pair has the five
+      correspondences a sample needs, or the best pose explains fewer than
+      ``min_inliers``.
     - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
     - inherited from optimistix: ``max_steps_reached``, ``nonlinear_divergence``, ...
     """
@@ -35,9 +36,9 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     rank_deficient = "The correspondences do not determine the relative pose."
     nonfinite_estimate = "The estimate is not finite."
     too_few_inliers = (
-        "Too few inliers: no camera pair has eight correspondences, or the best pose "
-        "found explains fewer than nine of them (are the matches, threshold or "
-        "origins right?)."
+        "Too few inliers: no camera pair has five correspondences, or the best pose "
+        "found explains fewer than `min_inliers` of them (are the matches, threshold "
+        "or origins right?)."
     )
     bad_threshold = "The inlier threshold must be a positive, finite number of radians."
 

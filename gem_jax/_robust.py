@@ -2,16 +2,18 @@
 hypotheses generated and scored in parallel, then the geometric refinement on the
 inliers.
 
-The hypothesis generator is linear and closed form ("8+1"): the correspondences
-between one camera of frame 1 (centre ``c_a``) and one camera of frame 2 (centre
-``c_b``) form a *central* two-view problem, ``d2ᵀ [b]× R d1 = 0`` with the rig rotation
-``R`` and the baseline ``b = R c_a + t − c_b`` (directions in the rig frames), so eight
-of them give ``[b]× R`` by the linear eight-point method, and one correspondence of
-another camera pair fixes the metric length of ``b`` and so ``t``. Groups of
-correspondences are found from the rays' origins (equal origins in frame 1 and in
-frame 2: one camera pair). The same camera pair structure is what PoseLib and COLMAP
-score their hypotheses with; their minimal sampler takes six correspondences of any
-pairs (Stewénius' 6-point solver, 64 solutions), ours nine, eight of them from one pair.
+The hypothesis generator ("5+1"): the correspondences between one camera of frame 1
+(centre ``c_a``) and one camera of frame 2 (centre ``c_b``) form a *central* two-view
+problem, ``d2ᵀ [b]× R d1 = 0`` with the rig rotation ``R`` and the pair's baseline
+``b = R c_a + t − c_b`` (directions in the rig frames), so five of them give
+``[b]× R`` by Nistér's five-point solver (:mod:`gem_jax._fivept`, up to ten roots),
+each root two rotations in closed form (the one that puts the five points in front
+of both cameras is kept), and one correspondence of another camera pair fixes the
+metric length of ``b``, hence ``t``. Groups of correspondences are found from the
+rays' origins (equal origins in frame 1 and in frame 2: one camera pair). PoseLib and
+COLMAP score their hypotheses on the same per-pair essential matrices; their minimal
+sampler takes six correspondences of any pairs (Stewénius' generalized 6-point solver,
+64 solutions), ours six, five of them from one pair.
 """
 
 import equinox as eqx
@@ -23,6 +25,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from . import _vec as V
 from ._costs import geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
+from ._fivept import essentials as five_point_essentials
 from ._gem import translation_frame
 from ._linear import is_central
 from ._lsq import minimize_pose
@@ -30,7 +33,7 @@ from ._refine import check_input, refine_core
 from ._so3 import skew
 from ._solution import nan_if
 
-SAMPLE = 8  # correspondences of one camera pair per hypothesis (plus one for the scale)
+SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
 
 
 class RobustPoseEstimate(eqx.Module):
@@ -39,7 +42,7 @@ class RobustPoseEstimate(eqx.Module):
     ``scale_observable``, ``steps``, ``cost`` of the final refinement on the inliers),
     plus ``inliers`` (N,) bool (geometric error below the threshold at the returned
     pose; never true where the weight is 0), ``num_inliers`` and ``samples`` (the
-    number of RANSAC samples drawn, two hypotheses each)."""
+    number of RANSAC samples drawn, up to ten hypotheses each)."""
 
     R: Float[Array, "3 3"]
     t: Float[Array, "3"]
@@ -51,24 +54,6 @@ class RobustPoseEstimate(eqx.Module):
     inliers: Bool[Array, " n"]
     num_inliers: Int[Array, ""]
     samples: Int[Array, ""]
-
-
-def _null_vector(A):
-    """The unit null vector of ``A`` (k, 9), k ≤ 8, by twice-repeated modified
-    Gram-Schmidt on the rows and the largest column of the null-space projector:
-    elementwise arithmetic only (no LAPACK call), so cheap for many hypotheses."""
-    Q = []
-    for i in range(A.shape[0]):
-        v = A[i]
-        for _ in range(2):
-            for q in Q:
-                v = v - (q @ v) * q
-        Q.append(v / jnp.linalg.norm(v))
-    Q = jnp.stack(Q)
-    P = jnp.eye(A.shape[1], dtype=A.dtype) - Q.T @ Q
-    j = jnp.argmax(jnp.diagonal(P))
-    n = P[:, j]
-    return n / jnp.linalg.norm(n)
 
 
 def _cofactor(M):
@@ -98,16 +83,28 @@ def _poses_from_essential(E):
     return jax.vmap(polish)(Rs), b
 
 
-def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
-    """Two poses from eight correspondences of one camera pair (centres ``ca`` in
-    frame 1, ``cb`` in frame 2; lines (8, 6)) and one correspondence ``(l1j, l2j)`` of
-    another pair that fixes the length of the baseline (unit length where there is
-    none: the scale is then unobservable)."""
-    d1, d2 = l1s[:, :3], l2s[:, :3]
-    A = (d2[:, :, None] * d1[:, None, :]).reshape(-1, 9)  # d2ᵀ E d1 = a · vec E
-    Rs, b = _poses_from_essential(_null_vector(A).reshape(3, 3))
+def _depths_positive(R, B, d1, d2):
+    """Number of correspondences (rows of ``d1``, ``d2``) triangulated in front of both
+    cameras of the central pair ``λ2 d2 = λ1 R d1 + B``."""
+    u = d1 @ R.T
+    x = jnp.cross(d2, u)
+    nx = jnp.sum(x * x, -1)
+    lam2 = jnp.sum(jnp.cross(B, u) * x, -1) / nx
+    lam1 = jnp.sum(jnp.cross(B, d2) * x, -1) / nx
+    return jnp.sum((lam1 > 0) & (lam2 > 0))
 
-    def translation(R):
+
+def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
+    """Up to ten poses from five correspondences of one camera pair (centres ``ca``
+    in frame 1, ``cb`` in frame 2; lines (5, 6)) and one correspondence
+    ``(l1j, l2j)`` of another pair that fixes the length of the baseline (unit length
+    where there is none: the scale is then unobservable). Each real root of the
+    five-point problem gives two rotations; the one that puts more of the five points
+    in front of both cameras is kept. Invalid hypotheses are NaN."""
+    d1, d2 = l1s[:, :3], l2s[:, :3]
+    Es, valid = five_point_essentials(d1, d2)
+
+    def translation(R, b):
         t0 = cb - R @ ca  # t = t0 + s b
         g = jnp.cross(R @ l1j[:3], l2j[:3])
         h = l2j[:3] @ (R @ l1j[3:]) + l2j[3:] @ (R @ l1j[:3])
@@ -115,7 +112,24 @@ def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
         s = -(g @ t0 + h) / jnp.where(den == 0, 1.0, den)
         return t0 + jnp.where(has_other, s, 1.0) * b
 
-    return Rs, jax.vmap(translation)(Rs)
+    def one(E):
+        Rs, b = _poses_from_essential(E)
+        ts = jax.vmap(translation, (0, None))(Rs, b)
+        B = ts + Rs @ ca - cb  # the baseline of the pair, in frame 2
+        # Central data: the sign of the unit baseline is free too.
+        B = jnp.concatenate([B, -B])
+        Rs4, ts4 = jnp.concatenate([Rs, Rs]), jnp.concatenate([ts, ts - 2 * B[:2]])
+        cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B, d1, d2)
+        cnt = jnp.where(jnp.arange(4) < 2, cnt, jnp.where(has_other, -1, cnt))
+        i = jnp.argmax(cnt)
+        return Rs4[i], ts4[i]
+
+    Rs, ts = jax.vmap(one)(Es)
+    return nan_if_rows(~valid, Rs), nan_if_rows(~valid, ts)
+
+
+def nan_if_rows(bad, x):
+    return jnp.where(bad.reshape(bad.shape + (1,) * (x.ndim - 1)), jnp.nan, x)
 
 
 def _groups(o1, o2, valid):
@@ -153,8 +167,9 @@ def _distinct(key, count, size):
 
 
 def _draw(key, cdf, start, size, n_valid):
-    """One sample: sorted positions of eight correspondences of one camera pair (the
-    anchor drawn uniformly among those whose pair has ≥ 8) and one of another pair."""
+    """One sample: sorted positions of ``SAMPLE`` correspondences of one camera pair
+    (the anchor drawn uniformly among those whose pair has enough) and one of another
+    pair."""
     ka, kb, kc = jax.random.split(key, 3)
     p = jnp.searchsorted(cdf, jax.random.uniform(ka, (), cdf.dtype) * cdf[-1], side="right")
     p = jnp.minimum(p, cdf.shape[0] - 1)
@@ -193,7 +208,7 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_sample
             min_samples, chunk, preview=24, finalists=4):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
-    camera pair had eight correspondences.
+    camera pair had five correspondences.
 
     Per chunk, the ``2 chunk`` hypotheses are first scored on ``preview`` random
     correspondences; the ``finalists`` best are scored on all, and a new best pose
@@ -236,9 +251,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_sample
         score = jnp.where(better, sc1, s.score)
         count = jnp.where(better, cnt1, s.count)
         k = s.k + chunk
-        # Samples needed for `confidence` at the best inlier ratio (sample of 9).
+        # Samples needed for `confidence` at the best inlier ratio (sample of 5 + 1).
         eps = jnp.clip(count / jnp.maximum(n_valid, 1), 1e-6, 1.0 - 1e-9).astype(dtype)
-        need = log1m / jnp.log1p(-(eps ** (SAMPLE + 1)))
+        need = log1m / jnp.log1p(-(eps ** (SAMPLE + jnp.where(central, 0, 1))))
         done = ((k >= need) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
         return _Search(k, key, R, t, score, count, done)
 
@@ -279,6 +294,7 @@ def estimate_relative_pose_robust(
     max_samples: int = 4096,
     min_samples: int = 32,
     chunk: int = 32,
+    min_inliers: int = 12,
     max_steps: int = 30,
     throw: bool = True,
 ) -> RobustPoseEstimate:
@@ -298,28 +314,34 @@ def estimate_relative_pose_robust(
     ``max_epipolar_error`` and COLMAP's ``max_error`` are in pixels of the same
     two-sided Sampson error); with mixed cameras use the mean ``1/f``.
 
-    Method: LO-RANSAC. Samples of nine correspondences, eight of one camera pair
-    (frame-1 camera a, frame-2 camera b) and one of another, give two poses each in
-    closed form (see the module notes); chunks of ``chunk`` samples are drawn and
-    scored in parallel by the MSAC score ``Σ w min(r², threshold²)``, until the
-    number of samples reaches what ``confidence`` needs at the best inlier ratio
-    (at least ``min_samples``, at most ``max_samples``). The best pose then gets
-    three rounds of Gauss-Newton on its inliers (kept when the score drops), and the
-    result is :func:`refine` (geometric cost) on the final inliers, which are
-    recomputed at the refined pose. Needs a camera pair with at least eight
-    correspondences; the metric scale needs a second pair (non-central data).
+    Method: LO-RANSAC. Samples of six correspondences, five of one camera pair
+    (frame-1 camera a, frame-2 camera b) and one of another, give up to ten poses
+    each (see the module notes); chunks of ``chunk`` samples are drawn and their
+    hypotheses scored in parallel, first on 24 random correspondences, the four best
+    then by the MSAC score ``Σ w min(r², threshold²)`` on all; a new best pose gets
+    one round of Gauss-Newton on its inliers at once. Sampling stops when the number
+    of samples reaches what ``confidence`` needs at the best inlier ratio (at least
+    ``min_samples``, at most ``max_samples``). The best pose then gets three rounds
+    of Gauss-Newton on its inliers (kept when the score drops), and the result is
+    :func:`refine` (geometric cost) on the final inliers, which are recomputed at the
+    refined pose. Needs a camera pair with at least five correspondences; the metric
+    scale needs a second pair (non-central data). Under ``gem_jax.batched`` use
+    ``batch_size=1``: the samples of one problem are already vectorized, and a
+    vmapped loop runs as long as its slowest problem (measured 29 ms against 49 ms
+    per problem at ``batch_size=4``, 50 % outliers).
 
     ``key``: the PRNG key of the sampler (default ``jax.random.key(0)``): the result is
     deterministic for a given key. Result codes: those of :func:`refine`, and
-    ``RESULTS.too_few_inliers`` when no camera pair has eight correspondences or the
-    best pose has fewer than nine inliers (all outliers), ``RESULTS.bad_threshold``
+    ``RESULTS.too_few_inliers`` when no camera pair has five correspondences or the
+    best pose has fewer than ``min_inliers`` inliers (default 12: a pose fitted to a
+    sample of six explains those six, whatever they are), ``RESULTS.bad_threshold``
     for a non-positive or non-finite traced ``threshold``. Gradients: through the
     final refinement, with the inlier set held fixed.
     """
     if isinstance(threshold, (int, float)) and not (np.isfinite(threshold) and threshold > 0):
         raise ValueError(f"`threshold` must be a positive number of radians, got {threshold!r}.")
     for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),
-                        ("chunk", chunk, 1)):
+                        ("chunk", chunk, 1), ("min_inliers", min_inliers, SAMPLE + 1)):
         if not (isinstance(v, int) and v >= lo):
             raise ValueError(f"`{name}` must be an int ≥ {lo}, got {v!r}.")
     if not 0.0 < confidence < 1.0:
@@ -347,7 +369,7 @@ def estimate_relative_pose_robust(
     R, t = _local_optimization(R, t, scols, sw, c2, rounds=3, steps=10)
     r = sampson(R, t, *scols, False)
     inl = (sw > 0) & (r * r < c2)
-    enough = sampleable & (jnp.sum(inl) >= SAMPLE + 1)
+    enough = sampleable & (jnp.sum(inl) >= min_inliers)
     ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
                       solver="gauss_newton", max_steps=max_steps, origins=origins)
     r = sampson(ref.R, ref.t, *scols, False)

@@ -72,6 +72,31 @@ def test_rays_from_rig_origins():
     np.testing.assert_allclose(jnp.cross(origins, lines[:, :3]), lines[:, 3:], atol=1e-14)
 
 
+def test_five_point_solver():
+    """Nistér's five-point solver: the true essential matrix is among the roots (to
+    1e-9) except where two roots fall into one cell of the root-bracketing grid
+    (measured 93.4 % found here; 96.6 % on another generator)."""
+    from gem_jax._fivept import essentials
+
+    def one(k):
+        k1, k2, k3 = jax.random.split(k, 3)
+        R, t = sim.random_rotation(k1), jax.random.normal(k2, (3,))
+        X = jax.random.normal(k3, (5, 3)) + jnp.array([0.0, 0.0, 6.0])
+        X2 = X @ R.T + t
+        d1 = X / jnp.linalg.norm(X, axis=1, keepdims=True)
+        d2 = X2 / jnp.linalg.norm(X2, axis=1, keepdims=True)
+        E = gj.skew(t) @ R
+        E = E / jnp.linalg.norm(E)
+        Es, valid = essentials(d1, d2)
+        res = jnp.abs(jnp.einsum("ni,kij,nj->kn", d2, Es, d1)).max(-1)
+        err = jnp.minimum(jnp.linalg.norm(Es - E, axis=(1, 2)), jnp.linalg.norm(Es + E, axis=(1, 2)))
+        return jnp.min(jnp.where(valid, err, jnp.inf)), jnp.max(jnp.where(valid, res, 0.0))
+
+    err, res = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), 500))
+    assert np.mean(np.asarray(err) < 1e-9) > 0.9
+    assert np.asarray(res).max() < 1e-9  # every returned root satisfies the five constraints
+
+
 def test_robust_noise_free_half_outliers_exact():
     """Noise-free data with 50 % outliers: the exact pose and the exact inlier set."""
     probs = _problems(B, seed=7, outlier_fraction=0.5, num_cameras=2, fov_deg=120.0)
@@ -115,7 +140,7 @@ def test_robust_bad_input():
     with pytest.raises(ValueError, match="threshold"):
         gj.estimate_relative_pose_robust(*args, threshold=0.0)
     with pytest.raises(ValueError, match="lines1"):
-        gj.estimate_relative_pose_robust(p.lines1[:8], p.lines2[:8], threshold=1e-3)
+        gj.estimate_relative_pose_robust(p.lines1[:5], p.lines2[:5], threshold=1e-3)
     with pytest.raises(ValueError, match="origins2"):
         gj.estimate_relative_pose_robust(*args, threshold=1e-3, origins1=p.origins1)
     with pytest.raises(ValueError, match="origins1"):

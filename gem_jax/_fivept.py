@@ -1,0 +1,202 @@
+"""Nistér's five-point solver for the essential matrix (Nistér 2004, "An efficient
+solution to the five-point relative pose problem", with the 3×3 polynomial matrix
+``B(z)`` of its section 3.2), written for many hypotheses under ``jax.vmap``: no
+LAPACK eigen-decomposition and no data-dependent shapes.
+
+``d2ᵀ E d1 = 0`` for five correspondences leaves ``E = x X + y Y + z Z + W`` in the
+4-dimensional null space; the cubic constraints ``det E = 0`` and
+``2 E Eᵀ E − tr(E Eᵀ) E = 0`` give ten equations in the twenty monomials of
+``(x, y, z)``; Gauss-Jordan elimination and ``⟨e⟩ − z⟨f⟩``, ``⟨g⟩ − z⟨h⟩``,
+``⟨i⟩ − z⟨j⟩`` give ``B(z) (x, y, 1)ᵀ = 0`` whose determinant is the degree-10
+polynomial in ``z``. Its real roots are bracketed on a grid of ``θ = arctan z``
+(``q(θ) = cos¹⁰θ · n(tan θ)``, bounded) and refined by bisection: two roots closer
+than the grid step (π/256 in θ) are missed, which costs a RANSAC loop an occasional
+sample, never a wrong answer.
+"""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
+_QUAD = sorted({tuple(a + b for a, b in zip(p, q)) for p in _LIN for q in _LIN})
+_CUBIC = [(3, 0, 0), (0, 3, 0), (2, 1, 0), (1, 2, 0), (2, 0, 1), (2, 0, 0), (0, 2, 1),
+          (0, 2, 0), (1, 1, 1), (1, 1, 0), (1, 0, 2), (1, 0, 1), (1, 0, 0), (0, 1, 2),
+          (0, 1, 1), (0, 1, 0), (0, 0, 3), (0, 0, 2), (0, 0, 1), (0, 0, 0)]  # Nistér's order
+
+
+def _mul_table(a, b, c):
+    T = np.zeros((len(a), len(b), len(c)))
+    for (i, p), (j, q) in itertools.product(enumerate(a), enumerate(b)):
+        T[i, j, c.index(tuple(u + v for u, v in zip(p, q)))] = 1.0
+    return T
+
+
+_LL = _mul_table(_LIN, _LIN, _QUAD)
+_QL = _mul_table(_QUAD, _LIN, _CUBIC)
+GRID = 256
+ROOTS = 10
+
+
+def null_basis(A, k):
+    """``k`` orthonormal vectors (k, n) spanning the null space of ``A`` (m, n),
+    ``m + k = n``: twice-repeated modified Gram-Schmidt on the rows, then pivoted
+    Gram-Schmidt on the columns of the null-space projector. Elementwise arithmetic
+    only, so cheap for many small systems under ``jax.vmap``."""
+    Q = []
+    for i in range(A.shape[0]):
+        v = A[i]
+        for _ in range(2):
+            for q in Q:
+                v = v - (q @ v) * q
+        Q.append(v / jnp.linalg.norm(v))
+    Q = jnp.stack(Q)
+    P = jnp.eye(A.shape[1], dtype=A.dtype) - Q.T @ Q
+    out = []
+    for _ in range(k):
+        j = jnp.argmax(jnp.sum(P * P, 0))
+        n = P[:, j] / jnp.linalg.norm(P[:, j])
+        out.append(n)
+        P = P - jnp.outer(n, n @ P)
+    return jnp.stack(out)
+
+
+def _gauss_jordan(M):
+    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination with
+    partial pivoting, unrolled (no LAPACK call: elementwise under ``jax.vmap``)."""
+    m = M.shape[0]
+    rows = jnp.arange(m)
+    for k in range(m):
+        p = k + jnp.argmax(jnp.abs(M[k:, k]))
+        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
+        M = M[perm]
+        piv = M[k] / M[k, k]
+        M = M - M[:, k:k + 1] * piv[None, :]
+        M = M.at[k].set(piv)
+    return M[:, m:]
+
+
+def _polymul(a, b):
+    """Product of polynomials given by ascending coefficients."""
+    T = np.zeros((a.shape[0], b.shape[0], a.shape[0] + b.shape[0] - 1))
+    for i, j in itertools.product(range(a.shape[0]), range(b.shape[0])):
+        T[i, j, i + j] = 1.0
+    return jnp.einsum("i,j,ijk->k", a, b, jnp.asarray(T, a.dtype))
+
+
+def _pad(p, n):
+    return jnp.concatenate([p, jnp.zeros((n - p.shape[0],), p.dtype)])
+
+
+def _shift(p, n):  # z · p
+    return _pad(jnp.concatenate([jnp.zeros((1,), p.dtype), p]), n)
+
+
+def _row_parts(a):
+    """The tail of an eliminated row as polynomials in z multiplying x, y and 1."""
+    return a[jnp.array([2, 1, 0])], a[jnp.array([5, 4, 3])], a[jnp.array([9, 8, 7, 6])]
+
+
+def _bz(G):
+    """``B(z)`` as ascending coefficients: ``(3, 3)`` entries of degree 3, 3, 4."""
+    rows = []
+    for r0, r1 in ((4, 5), (6, 7), (8, 9)):  # ⟨e⟩ − z⟨f⟩, ⟨g⟩ − z⟨h⟩, ⟨i⟩ − z⟨j⟩
+        a, b = _row_parts(G[r0]), _row_parts(G[r1])
+        rows.append((_pad(a[0], 4) - _shift(b[0], 4), _pad(a[1], 4) - _shift(b[1], 4),
+                     _pad(a[2], 5) - _shift(b[2], 5)))
+    return rows
+
+
+def _det_poly(B):
+    (kx, ky, k1), (lx, ly, l1), (mx, my, m1) = B
+    t1 = _polymul(kx, _polymul(ly, m1) - _polymul(l1, my))
+    t2 = _polymul(ky, _polymul(lx, m1) - _polymul(l1, mx))
+    t3 = _polymul(k1, _pad(_polymul(lx, my) - _polymul(ly, mx), 7))
+    return t1 - t2 + t3  # 11 coefficients
+
+
+def _polyval(p, z):
+    """Horner's rule for ascending coefficients ``p`` (..., m) at ``z`` (...);
+    returns (value, derivative)."""
+    v, dv = p[..., -1] + 0 * z, 0 * z
+    for k in range(p.shape[-1] - 2, -1, -1):
+        dv = dv * z + v
+        v = v * z + p[..., k]
+    return v, dv
+
+
+_TH = np.linspace(-np.pi / 2, np.pi / 2, GRID + 1)
+# q(θ_g) = Σ_k n_k sin^k θ_g cos^(10−k) θ_g = (_VQ @ n)_g on the fixed grid.
+_VQ = np.sin(_TH)[:, None] ** np.arange(11) * np.cos(_TH)[:, None] ** (10 - np.arange(11))
+with np.errstate(divide="ignore"):
+    _ZB = np.tan(np.clip(_TH, -np.pi / 2 + 1e-9, np.pi / 2 - 1e-9))
+    _WB = np.cos(_TH) / np.sin(_TH)  # cot; used for |θ| > π/4 only
+
+
+def _real_roots(n, iters):
+    """Up to ten real roots ``z`` of the degree-10 polynomial ``n`` and a validity
+    mask: sign changes of ``cos¹⁰θ n(tan θ)`` on the fixed grid of ``θ`` (a constant
+    matrix times ``n``), then ``iters`` steps of Newton's method safeguarded by
+    bisection inside each bracket, in ``z`` for ``|z| ≤ 1`` and in ``w = 1/z`` (the
+    reversed polynomial) beyond, so that every bracket is bounded."""
+    dtype = n.dtype
+    n = n / jnp.max(jnp.abs(n))
+    q = jnp.asarray(_VQ, dtype) @ n
+    change = (q[:-1] * q[1:]) < 0
+    rank = jnp.cumsum(change) - 1
+    slot = change[None, :] & (rank[None, :] == jnp.arange(ROOTS)[:, None])  # (10, GRID)
+    idx = jnp.sum(jnp.where(slot, jnp.arange(GRID)[None, :], 0), -1)
+    valid = jnp.arange(ROOTS) < jnp.sum(change)
+    th, zb, wb = (jnp.asarray(a, dtype) for a in (_TH, _ZB, _WB))
+    use_w = jnp.abs(th[idx] + th[idx + 1]) > jnp.pi / 2
+    p = jnp.where(use_w[:, None], n[::-1], n)
+    lo = jnp.where(use_w, wb[idx + 1], zb[idx])
+    hi = jnp.where(use_w, wb[idx], zb[idx + 1])
+    slo = jnp.sign(jnp.where(use_w, q[idx + 1], q[idx]))
+    u = 0.5 * (lo + hi)
+    for _ in range(iters):
+        v, dv = _polyval(p, u)
+        left = slo * jnp.sign(v) <= 0  # the root is in [lo, u]
+        hi = jnp.where(left, u, hi)
+        lo = jnp.where(left, lo, u)
+        un = u - v / jnp.where(dv == 0, 1.0, dv)
+        u = jnp.where((un >= lo) & (un <= hi), un, 0.5 * (lo + hi))
+    z = jnp.where(use_w, 1.0 / jnp.where(u == 0, jnp.finfo(dtype).tiny, u), u)
+    return z, valid
+
+
+def essentials(d1, d2):
+    """Up to ten essential matrices ``E`` with ``d2ᵀ E d1 = 0`` for five unit bearings
+    ``d1``, ``d2`` (5, 3): returns ``E`` (10, 3, 3) (unit Frobenius norm) and a mask of
+    the valid ones (real roots)."""
+    dtype = d1.dtype
+    A = (d2[:, :, None] * d1[:, None, :]).reshape(5, 9)
+    X, Y, Z, W = null_basis(A, 4).reshape(4, 3, 3)
+    Ep = jnp.stack([X, Y, Z, W], -1)  # (3, 3, 4) over (x, y, z, 1)
+    LL, QL = jnp.asarray(_LL, dtype), jnp.asarray(_QL, dtype)
+    EEt = jnp.einsum("ikp,jkq,pqr->ijr", Ep, Ep, LL)
+    EEtE = jnp.einsum("ikp,kjq,pqr->ijr", EEt, Ep, QL)
+    tr = EEt[0, 0] + EEt[1, 1] + EEt[2, 2]
+    trE = jnp.einsum("p,ijq,pqr->ijr", tr, Ep, QL)
+    cof = jnp.stack([jnp.einsum("p,q,pqr->r", Ep[1, (j + 1) % 3], Ep[2, (j + 2) % 3], LL)
+                     - jnp.einsum("p,q,pqr->r", Ep[1, (j + 2) % 3], Ep[2, (j + 1) % 3], LL)
+                     for j in range(3)])
+    det = jnp.einsum("jq,jp,pqr->r", Ep[0], cof, QL)
+    M = jnp.concatenate([det[None], (2 * EEtE - trE).reshape(9, 20)], 0)
+    G = _gauss_jordan(M)
+    B = _bz(G)
+    z, valid = _real_roots(_det_poly(B), iters=6)
+
+    def one(z):
+        Bz = jnp.stack([jnp.stack([_polyval(p, z)[0] for p in row]) for row in B])
+        xs = jnp.stack([jnp.cross(Bz[0], Bz[1]), jnp.cross(Bz[0], Bz[2]),
+                        jnp.cross(Bz[1], Bz[2])])
+        v = xs[jnp.argmax(jnp.sum(xs * xs, -1))]
+        E = (v[0] * X + v[1] * Y + v[2] * (z * Z + W))  # (x, y, 1) ∝ v
+        return E / jnp.linalg.norm(E)
+
+    Es = jax.vmap(one)(z)
+    valid = valid & jnp.all(jnp.isfinite(Es), axis=(1, 2))
+    return Es, valid
