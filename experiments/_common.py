@@ -26,27 +26,37 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
-METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric")
+METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric", "robust")
 
 
 @functools.lru_cache(maxsize=None)
 def batched_method(method, solver="gauss_newton", max_steps=30):
-    """``jax.jit(gem_jax.batched(method_fn(...)))`` (chunks of 32 problems, split
-    across devices), memoized so that repeated runs in one process reuse the compiled
-    code."""
-    return jax.jit(gj.batched(method_fn(method, solver=solver, max_steps=max_steps)))
+    """``jax.jit(gem_jax.batched(method_fn(...)))`` (chunks of 32 problems, one for the
+    robust estimator, whose samples are vectorized within a problem; split across
+    devices), memoized so that repeated runs in one process reuse the compiled code.
+    Every method takes ``(lines1, lines2, origins1, origins2, threshold)`` per problem."""
+    size = 1 if method == "robust" else 32
+    return jax.jit(gj.batched(method_fn(method, solver=solver, max_steps=max_steps),
+                              batch_size=size))
 
 
 def method_fn(method, *, solver="gauss_newton", max_steps=30):
-    """A function of one problem's lines returning a PoseEstimate."""
+    """A function of one problem's rays ``(lines1, lines2, origins1, origins2,
+    threshold)`` returning a PoseEstimate (the threshold, in radians, is used by
+    ``"robust"`` only; the refinements pivot each ray about its origin)."""
     if method == "linear":
-        return lambda l1, l2: gj.linear_17pt(l1, l2, throw=False)
+        return lambda l1, l2, o1, o2, thr: gj.linear_17pt(l1, l2, throw=False)
     if method == "constrained":
-        return lambda l1, l2: gj.constrained_17pt(l1, l2, throw=False)
+        return lambda l1, l2, o1, o2, thr: gj.constrained_17pt(l1, l2, throw=False)
     if method in ("refined_algebraic", "refined_geometric"):
         cost = method.split("_")[1]
-        return lambda l1, l2: gj.estimate_relative_pose(
-            l1, l2, cost=cost, solver=solver, max_steps=max_steps, throw=False)
+        return lambda l1, l2, o1, o2, thr: gj.estimate_relative_pose(
+            l1, l2, origins1=o1, origins2=o2, cost=cost, solver=solver,
+            max_steps=max_steps, throw=False)
+    if method == "robust":
+        return lambda l1, l2, o1, o2, thr: gj.estimate_relative_pose_robust(
+            l1, l2, threshold=thr, origins1=o1, origins2=o2, max_steps=max_steps,
+            throw=False)
     raise ValueError(f"unknown method {method!r}")
 
 

@@ -41,6 +41,8 @@ def parse_args(argv=None):
     ap.add_argument("--fov-deg", type=float, default=120.0,
                     help="field of view in degrees (0: OpenGV's all-direction shell)")
     ap.add_argument("--outlier-fraction", type=float, default=0.0)
+    ap.add_argument("--robust-threshold-px", type=float, default=None,
+                    help="inlier threshold of the 'robust' method (default: max(2, 3 × noise) px)")
     ap.add_argument("--noise", default="uniform", choices=["uniform", "gaussian"])
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--seed", type=int, default=0)
@@ -175,8 +177,10 @@ def run(args):
         keys, padded = C.shard_keys(args.seed, li, args.trials)
         probs = jax.block_until_ready(gen(keys, jnp.asarray(lv, dtype)))
         results = {}
+        thr_px = args.robust_threshold_px or max(2.0, 3.0 * lv)
+        thr = jnp.full(probs.lines1.shape[:1], thr_px / 800.0, dtype)  # sim's focal: 800 px
         for m, f in fns.items():
-            est, dt = C.timed(f, probs.lines1, probs.lines2)
+            est, dt = C.timed(f, probs.lines1, probs.lines2, probs.origins1, probs.origins2, thr)
             if timings[m]["compile_and_first_s"] is None:
                 timings[m]["compile_and_first_s"] = dt
             else:
