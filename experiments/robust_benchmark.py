@@ -176,7 +176,9 @@ def main(argv=None):
         f1 = [_f1(inl[i], gt[i]) for i in range(args.trials)]
         rows.append(_row("gem_jax", frac, re[solved], te[solved], np.asarray(f1), [dt],
                          args.trials))
-        rows[-1]["compile_s"] = first - dt * args.trials
+        rows[-1]["first_call_s"] = first  # includes the compilation on the first level
+        rows[-1]["codes_not_successful"] = int(np.sum(~solved))
+        rows[-1]["success_any_code"] = float(np.mean(re < 1.0))
         rows[-1]["mean_samples"] = float(np.mean(est.samples))
         # The peers on the first problems of the same set; gem_jax's figures there too.
         probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
@@ -203,7 +205,10 @@ def main(argv=None):
                 print(f"  {frac:4.2f} {r['method']:>22s}: success {r['success']:.3f}, median rot "
                       f"{r['rot_median_deg']:.4f} deg (p90 {r['rot_p90_deg']:.4f}), median t "
                       f"{r['t_median']:.4f} m, F1 {r['f1_median']:.3f} (mean {r['f1_mean']:.3f}), "
-                      f"{r['ms_per_problem']:.3f} ms/problem", flush=True)
+                      f"{r['ms_per_problem']:.3f} ms/problem"
+                      + (f", {r['codes_not_successful']} result codes not successful (success "
+                         f"counting their poses: {r['success_any_code']:.3f}), mean samples "
+                         f"{r['mean_samples']:.0f}" if "mean_samples" in r else ""), flush=True)
     print("\n| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
           "| inlier F1 median / mean | ms per problem |")
     print("|---|---|---|---|---|---|---|---|")
