@@ -163,3 +163,43 @@ def camera_bearings(probs):
         out.append(dict(centers=centers[i], rotations=rots[i], cam1=cam1[i], cam2=cam2[i],
                         f1=f1, f2=f2))
     return out
+
+
+def inlier_f1(found, truth):
+    """F1 score of an inlier mask against the true inliers."""
+    return 2 * np.sum(found & truth) / max(np.sum(found) + np.sum(truth), 1)
+
+
+def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
+    """PoseLib's ``estimate_generalized_relative_pose`` on pixel matches ``x1``, ``x2``
+    (N, 2) of cameras ``cam1``, ``cam2`` (N,) of one rig, grouped by camera pair.
+    ``cams_from_rig``: ``(R, t)`` per camera (``X_cam = R X_rig + t``); ``cameras``:
+    PoseLib camera dicts. Default options but ``max_epipolar_error = thr_px``. Returns
+    ``(R, t, inlier mask (N,), seconds of the call)``, or None where PoseLib's sampler
+    would loop forever (fewer than two non-empty pairs, or none with 5 matches:
+    verified with PoseLib 2.0.5)."""
+    import poselib
+
+    exts = []
+    for R, t in cams_from_rig:
+        p = poselib.CameraPose()
+        p.R, p.t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+        exts.append(p)
+    groups, index = [], []
+    for a, b in sorted(set(zip(np.asarray(cam1).tolist(), np.asarray(cam2).tolist()))):
+        sel = np.flatnonzero((cam1 == a) & (cam2 == b))
+        m = poselib.PairwiseMatches()
+        m.cam_id1, m.cam_id2, m.x1, m.x2 = a, b, x1[sel], x2[sel]
+        groups.append(m)
+        index.append(sel)
+    if len(groups) < 2 or max(len(s) for s in index) < 5:
+        return None
+    t0 = time.perf_counter()
+    pose, info = poselib.estimate_generalized_relative_pose(
+        groups, exts, cameras, exts, cameras, {"max_epipolar_error": thr_px, "seed": 0}, {})
+    dt = time.perf_counter() - t0
+    inl = np.zeros(len(cam1), bool)
+    for sel, flags in zip(index, info["inliers"]):
+        inl[sel] = np.asarray(flags, bool)
+    return np.asarray(pose.R), np.asarray(pose.t), inl, dt
+

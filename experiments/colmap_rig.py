@@ -26,7 +26,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _common import use_all_cpu_cores  # noqa: E402
+from _common import inlier_f1, poselib_robust_pairs, use_all_cpu_cores  # noqa: E402
 
 use_all_cpu_cores()
 
@@ -118,31 +118,10 @@ def bearings(cameras, cam, px):
 
 
 def run_poselib(pair, cameras, cams_from_rig, thr_px):
-    import poselib
-
-    P1, P2, C1, C2 = pair[:4]
-    ext = []
-    for T in cams_from_rig:
-        p = poselib.CameraPose()
-        p.R, p.t = T.rotation.matrix(), T.translation
-        ext.append(p)
     cd = [{"model": c.model.name, "width": c.width, "height": c.height, "params": list(c.params)}
           for c in cameras]
-    groups, idx = [], []
-    for i, j in sorted(set(zip(C1.tolist(), C2.tolist()))):
-        s = np.flatnonzero((C1 == i) & (C2 == j))
-        q = poselib.PairwiseMatches()
-        q.cam_id1, q.cam_id2, q.x1, q.x2 = i, j, P1[s], P2[s]
-        groups.append(q)
-        idx.append(s)
-    t0 = time.perf_counter()
-    p, info = poselib.estimate_generalized_relative_pose(
-        groups, ext, cd, ext, cd, {"max_epipolar_error": thr_px, "seed": 0}, {})
-    dt = time.perf_counter() - t0
-    m = np.zeros(len(P1), bool)
-    for s, g in zip(idx, info["inliers"]):
-        m[s] = g
-    return np.asarray(p.R), np.asarray(p.t), m, dt
+    poses = [(T.rotation.matrix(), T.translation) for T in cams_from_rig]
+    return poselib_robust_pairs(*pair[:4], poses, cd, thr_px)
 
 
 def run_colmap(pair, cameras, cams_from_rig, thr_px, max_trials):
@@ -160,10 +139,6 @@ def run_colmap(pair, cameras, cams_from_rig, thr_px, max_trials):
     T = r["rig2_from_rig1"]
     return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
             np.asarray(r["inlier_mask"], bool), dt)
-
-
-def _f1(m, gt):
-    return 2 * np.sum(m & gt) / max(np.sum(m) + np.sum(gt), 1)
 
 
 def _errors(R, t, Rg, tg):
@@ -210,7 +185,7 @@ def main(argv=None):
         ok = int(est.result._value[i]) == 0
         R, t = np.asarray(est.R[i]), np.asarray(est.t[i])
         e = _errors(R, t, Rg, tg) if ok else (np.inf, np.inf, np.inf)
-        rows["gem_jax"].append((*e, _f1(np.asarray(est.inliers[i])[:m], gt), dt))
+        rows["gem_jax"].append((*e, inlier_f1(np.asarray(est.inliers[i])[:m], gt), dt))
         for name, fn_peer in (("PoseLib", lambda: run_poselib(pair, cameras, cams_from_rig, args.threshold_px)),
                               ("pycolmap", lambda: run_colmap(pair, cameras, cams_from_rig,
                                                               args.threshold_px, args.colmap_max_trials))):
@@ -222,7 +197,7 @@ def main(argv=None):
                 rows[name].append((np.inf, np.inf, np.inf, 0.0, np.nan))
                 continue
             R, t, mask, sec = out
-            rows[name].append((*_errors(R, t, Rg, tg), _f1(mask, gt), sec))
+            rows[name].append((*_errors(R, t, Rg, tg), inlier_f1(mask, gt), sec))
 
     lines = ["| method | pairs | success (< 1°) | rot. median (deg) | rot. p90 (deg) | "
              "t median (rig units) | t p90 | inlier F1 median | ms per pair |",

@@ -25,7 +25,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _common import camera_bearings, poselib_available, use_all_cpu_cores  # noqa: E402
+from _common import (  # noqa: E402
+    camera_bearings, inlier_f1, poselib_available, poselib_robust_pairs, use_all_cpu_cores,
+)
 
 use_all_cpu_cores()
 
@@ -68,37 +70,9 @@ def _rig_poses(pb):
 
 
 def poselib_robust(pb, thr_px):
-    import poselib
-
-    exts, cams = [], []
-    for R, t in _rig_poses(pb):
-        p = poselib.CameraPose()
-        p.R, p.t = R, t
-        exts.append(p)
-        cams.append({"model": "PINHOLE", "width": 1600, "height": 1600,
-                     "params": [FOCAL, FOCAL, 0.0, 0.0]})
-    groups, index = [], []
-    k = len(exts)
-    for a in range(k):
-        for b in range(k):
-            sel = np.flatnonzero((pb["cam1"] == a) & (pb["cam2"] == b))
-            if sel.size == 0:
-                continue
-            m = poselib.PairwiseMatches()
-            m.cam_id1, m.cam_id2 = a, b
-            m.x1, m.x2 = _pixels(pb["f1"][sel]), _pixels(pb["f2"][sel])
-            groups.append(m)
-            index.append(sel)
-    if len(groups) < 2 or max(len(s) for s in index) < 5:
-        return None  # PoseLib's sampler loops forever on such input (verified)
-    t0 = time.perf_counter()
-    pose, info = poselib.estimate_generalized_relative_pose(
-        groups, exts, cams, exts, cams, {"max_epipolar_error": thr_px, "seed": 0}, {})
-    dt = time.perf_counter() - t0
-    inl = np.zeros(len(pb["cam1"]), bool)
-    for sel, flags in zip(index, info["inliers"]):
-        inl[sel] = np.asarray(flags, bool)
-    return np.asarray(pose.R), np.asarray(pose.t), inl, dt
+    cam = {"model": "PINHOLE", "width": 1600, "height": 1600, "params": [FOCAL, FOCAL, 0.0, 0.0]}
+    return poselib_robust_pairs(_pixels(pb["f1"]), _pixels(pb["f2"]), pb["cam1"], pb["cam2"],
+                                _rig_poses(pb), [cam] * len(pb["centers"]), thr_px)
 
 
 def colmap_robust(pb, thr_px):
@@ -119,10 +93,6 @@ def colmap_robust(pb, thr_px):
     T = out["rig2_from_rig1"]
     return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
             np.asarray(out["inlier_mask"], bool), dt)
-
-
-def _f1(inl, gt):
-    return 2 * np.sum(inl & gt) / max(np.sum(inl) + np.sum(gt), 1)
 
 
 def _row(name, frac, rerr, terr, f1, times, n_total):
@@ -173,7 +143,7 @@ def main(argv=None):
         gt = np.asarray(probs.inliers)
         inl = np.asarray(est.inliers)
         solved = np.asarray(est.result._value) == 0
-        f1 = [_f1(inl[i], gt[i]) for i in range(args.trials)]
+        f1 = [inlier_f1(inl[i], gt[i]) for i in range(args.trials)]
         rows.append(_row("gem_jax", frac, re[solved], te[solved], np.asarray(f1), [dt],
                          args.trials))
         rows[-1]["first_call_s"] = first  # includes the compilation on the first level
@@ -197,7 +167,7 @@ def main(argv=None):
                 R, t, pinl, sec = out
                 rr.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
                 tt.append(float(np.linalg.norm(t - np.asarray(probs.t[i]))))
-                ff.append(_f1(pinl, gt[i]))
+                ff.append(inlier_f1(pinl, gt[i]))
                 times.append(sec)
             rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer))
         for r in rows[-4:]:
