@@ -203,3 +203,22 @@ def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
         inl[sel] = np.asarray(flags, bool)
     return np.asarray(pose.R), np.asarray(pose.t), inl, dt
 
+
+def pycolmap_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, options):
+    """pycolmap's ``estimate_generalized_relative_pose`` on pixel matches of one rig
+    (``cams_from_rig``: ``pycolmap.Rigid3d`` per camera; ``options``: ``RANSACOptions``).
+    Returns ``(R, t, inlier mask, seconds of the call)``, or None where it finds no pose
+    or only a central one (``pano2_from_pano1``, unit-length t)."""
+    import pycolmap
+
+    t0 = time.perf_counter()
+    out = pycolmap.estimate_generalized_relative_pose(
+        x1, x2, [int(c) for c in cam1], [int(c) for c in cam2], cams_from_rig, cameras,
+        options)
+    dt = time.perf_counter() - t0
+    if out is None or "rig2_from_rig1" not in out:
+        return None
+    T = out["rig2_from_rig1"]
+    return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
+            np.asarray(out["inlier_mask"], bool), dt)
+

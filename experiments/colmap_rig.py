@@ -26,7 +26,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _common import inlier_f1, poselib_robust_pairs, use_all_cpu_cores  # noqa: E402
+from _common import (  # noqa: E402
+    inlier_f1, poselib_robust_pairs, pycolmap_robust_pairs, use_all_cpu_cores,
+)
 
 use_all_cpu_cores()
 
@@ -127,18 +129,9 @@ def run_poselib(pair, cameras, cams_from_rig, thr_px):
 def run_colmap(pair, cameras, cams_from_rig, thr_px, max_trials):
     import pycolmap
 
-    P1, P2, C1, C2 = pair[:4]
     opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0,
                                   min_num_trials=min(100, max_trials), max_num_trials=max_trials)
-    t0 = time.perf_counter()
-    r = pycolmap.estimate_generalized_relative_pose(
-        P1, P2, C1.tolist(), C2.tolist(), cams_from_rig, cameras, opts)
-    dt = time.perf_counter() - t0
-    if r is None or "rig2_from_rig1" not in r:
-        return None
-    T = r["rig2_from_rig1"]
-    return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
-            np.asarray(r["inlier_mask"], bool), dt)
+    return pycolmap_robust_pairs(*pair[:4], cams_from_rig, cameras, opts)
 
 
 def _errors(R, t, Rg, tg):

@@ -26,7 +26,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from _common import (  # noqa: E402
-    camera_bearings, inlier_f1, poselib_available, poselib_robust_pairs, use_all_cpu_cores,
+    camera_bearings, inlier_f1, poselib_available, poselib_robust_pairs, pycolmap_robust_pairs,
+    use_all_cpu_cores,
 )
 
 use_all_cpu_cores()
@@ -83,16 +84,8 @@ def colmap_robust(pb, thr_px):
                           params=[FOCAL, FOCAL, 0.0, 0.0])
     cameras = [cam] * len(cams_from_rig)
     opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0)
-    t0 = time.perf_counter()
-    out = pycolmap.estimate_generalized_relative_pose(
-        _pixels(pb["f1"]), _pixels(pb["f2"]), [int(c) for c in pb["cam1"]],
-        [int(c) for c in pb["cam2"]], cams_from_rig, cameras, opts)
-    dt = time.perf_counter() - t0
-    if out is None or "rig2_from_rig1" not in out:
-        return None
-    T = out["rig2_from_rig1"]
-    return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
-            np.asarray(out["inlier_mask"], bool), dt)
+    return pycolmap_robust_pairs(_pixels(pb["f1"]), _pixels(pb["f2"]), pb["cam1"], pb["cam2"],
+                                 cams_from_rig, cameras, opts)
 
 
 def _row(name, frac, rerr, terr, f1, times, n_total):
