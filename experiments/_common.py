@@ -26,7 +26,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
-METHODS = ("linear", "constrained", "refined_algebraic", "refined_geometric", "robust")
+METHODS = ("linear", "constrained", "constrained_algebraic", "refined_algebraic",
+           "refined_geometric", "robust")
 
 
 @functools.lru_cache(maxsize=None)
@@ -46,8 +47,10 @@ def method_fn(method, *, solver="gauss_newton", max_steps=30):
     ``"robust"`` only; the refinements pivot each ray about its origin)."""
     if method == "linear":
         return lambda l1, l2, o1, o2, thr: gj.linear_17pt(l1, l2, throw=False)
-    if method == "constrained":
-        return lambda l1, l2, o1, o2, thr: gj.constrained_17pt(l1, l2, throw=False)
+    if method in ("constrained", "constrained_algebraic"):
+        objective = "algebraic" if method == "constrained_algebraic" else "normalized"
+        return lambda l1, l2, o1, o2, thr: gj.constrained_17pt(
+            l1, l2, objective=objective, throw=False)
     if method in ("refined_algebraic", "refined_geometric"):
         cost = method.split("_")[1]
         return lambda l1, l2, o1, o2, thr: gj.estimate_relative_pose(

@@ -47,8 +47,12 @@ def parse_args(argv=None):
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--methods", nargs="+",
-                    default=["linear", "constrained", "refined_algebraic",
-                             "refined_geometric", "poselib"])
+                    default=["linear", "constrained", "constrained_algebraic",
+                             "refined_geometric", "poselib"],
+                    help="constrained: the normalized objective (default of "
+                         "constrained_17pt); constrained_algebraic: the plain one; "
+                         "refined_algebraic (not by default) refines the plain algebraic "
+                         "cost and so reaches constrained_algebraic's minimum")
     ap.add_argument("--poselib-trials", type=int, default=None,
                     help="trials per level for PoseLib (default: all)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "noise_sweep"))
@@ -66,6 +70,12 @@ def _versions():
     return out
 
 
+def t_scale(t_est, t_true):
+    """``‖t‖ / ‖t_true‖`` per trial: below 1 where an estimate shrinks the baseline."""
+    return (np.linalg.norm(np.asarray(t_est), axis=-1)
+            / np.linalg.norm(np.asarray(t_true), axis=-1))
+
+
 def summarize(rows, methods, levels):
     """Median / mean / 90th percentile of the errors of successful trials and the
     failure rate, per method and level."""
@@ -78,6 +88,7 @@ def summarize(rows, methods, levels):
             ok = [r for r in sel if r["result"] == 0]
             re = np.array([r["rot_err_deg"] for r in ok])
             te = np.array([r["t_err"] for r in ok])
+            ts = np.array([r["t_scale"] for r in ok])
             stat = lambda a, f: float(f(a)) if a.size else float("nan")
             table.append(dict(
                 method=m, noise_px=lv, trials=len(sel), failures=len(sel) - len(ok),
@@ -86,18 +97,20 @@ def summarize(rows, methods, levels):
                 rot_p90=stat(re, lambda a: np.percentile(a, 90)),
                 t_median=stat(te, np.median), t_mean=stat(te, np.mean),
                 t_p90=stat(te, lambda a: np.percentile(a, 90)),
+                t_scale_median=stat(ts, np.median),
             ))
     return table
 
 
 def markdown(table, note):
     lines = [note, "",
-             "| method | noise (px) | rot. median (deg) | rot. mean | rot. p90 | t median (m) | t mean | t p90 | failures |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| method | noise (px) | rot. median (deg) | rot. mean | rot. p90 | t median (m) | t mean | t p90 | ‖t‖/‖t_true‖ median | failures |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(
             f"| {r['method']} | {r['noise_px']:g} | {r['rot_median']:.4g} | {r['rot_mean']:.4g} | "
             f"{r['rot_p90']:.4g} | {r['t_median']:.4g} | {r['t_mean']:.4g} | {r['t_p90']:.4g} | "
+            f"{r['t_scale_median']:.3f} | "
             f"{r['failures']}/{r['trials']} |")
     return "\n".join(lines) + "\n"
 
@@ -193,11 +206,12 @@ def run(args):
             re, ta, tr, tang = (np.asarray(a) for a in errs(est.R, est.t, probs.R, probs.t))
             code = np.asarray(est.result._value)
             steps = np.asarray(est.steps)
+            scale = t_scale(est.t, probs.t)
             for i in range(args.trials):
                 rows.append(dict(noise_px=lv, trial=i, method=m, rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
-                                 t_err_ang_deg=float(tang[i]), result=int(code[i]),
-                                 steps=int(steps[i])))
+                                 t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
+                                 result=int(code[i]), steps=int(steps[i])))
         if have_poselib:
             con = results["constrained"]
             n_pl = min(args.trials, args.poselib_trials or args.trials)
@@ -219,10 +233,12 @@ def run(args):
             re, ta, tr, tang = (np.asarray(a) for a in errs(jnp.asarray(np.stack(Rp), dtype),
                                                              jnp.asarray(np.stack(tp), dtype),
                                                              jnp.asarray(Rg[:n_pl]), jnp.asarray(tg[:n_pl])))
+            scale = t_scale(np.stack(tp), tg[:n_pl])
             for i in range(n_pl):
                 rows.append(dict(noise_px=lv, trial=i, method="poselib", rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
-                                 t_err_ang_deg=float(tang[i]), result=int(code[i]), steps=-1))
+                                 t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
+                                 result=int(code[i]), steps=-1))
             bar.update(1)
     bar.close()
     wall = time.perf_counter() - t_start

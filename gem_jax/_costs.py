@@ -131,11 +131,39 @@ def geometric_normal_eq(data, Gamma):
     return normal_eq
 
 
-def algebraic_normal_eq(P, Gamma):
-    """``xᵀ P x`` with ``x = pose_vector(R, t)``: N-independent iterations."""
+def baseline_moments(p1, p2, w):
+    """Weighted moments ``(s, m1, m2, C)`` of the pivots (N, 3) for
+    :func:`mean_baseline2`: ``s = mean(‖p1‖² + ‖p2‖²)``, ``m1``, ``m2`` the mean pivots,
+    ``C = mean(p1 p2ᵀ)``."""
+    wn = w / jnp.sum(w)
+    s = jnp.sum(wn * (jnp.sum(p1 * p1, -1) + jnp.sum(p2 * p2, -1)))
+    return s, wn @ p1, wn @ p2, (p1 * wn[:, None]).T @ p2
+
+
+def mean_baseline2(R, t, moments):
+    """``mean ‖t + R p1 − p2‖²`` over the correspondences, from :func:`baseline_moments`:
+    the squared length of each pair's pivot baseline (``q`` of :func:`sampson`), which
+    for locally central pairs is the baseline of their camera between the frames,
+    ``t + R c − c``. Zero exactly at the spurious ``(I, 0)`` of locally central data."""
+    s, m1, m2, C = moments
+    return t @ t + 2 * t @ (R @ m1 - m2) + s - 2 * jnp.trace(R @ C)
+
+
+def _rsqrt_pos(x):
+    return jax.lax.rsqrt(jnp.maximum(x, jnp.finfo(x.dtype).tiny))
+
+
+def algebraic_normal_eq(P, Gamma, moments=None):
+    """``xᵀ P x`` with ``x = pose_vector(R, t)``, divided by
+    ``mean_baseline2(R, t, moments)`` when ``moments`` are given (the normalized
+    objective): N-independent iterations."""
+
+    def vec(R, t):
+        x = pose_vector(R, t)
+        return x if moments is None else x * _rsqrt_pos(mean_baseline2(R, t, moments))
 
     def normal_eq(R, t):
-        x_of = lambda xi: pose_vector(*pose_retract(R, t, Gamma, xi))
+        x_of = lambda xi: vec(*pose_retract(R, t, Gamma, xi))
         xi0 = jnp.zeros(6, t.dtype)
         x, J = x_of(xi0), jax.jacfwd(x_of)(xi0)
         PJ = P @ J
@@ -164,7 +192,12 @@ def cost_in_chart(cost):
 
     def fn(xi, R, t, Gamma, theta):
         l1, l2, w, gauge, p1, p2 = theta
-        r = residuals(cost, *pose_retract(R, t, Gamma, xi), l1, l2, p1, p2)
+        Rx, tx = pose_retract(R, t, Gamma, xi)
+        if cost == "normalized":
+            r = algebraic_residuals(Rx, tx, l1, l2)
+            r = r * _rsqrt_pos(mean_baseline2(Rx, tx, baseline_moments(p1, p2, w)))
+        else:
+            r = residuals(cost, Rx, tx, l1, l2, p1, p2)
         return 0.5 * jnp.sum(w * r * r) + 0.5 * gauge * xi[0] ** 2
 
     return fn
@@ -182,8 +215,8 @@ def residual_fn(cost):
     return fn
 
 
-COSTS = ("algebraic", "geometric")
-COST_IN_CHART = {c: cost_in_chart(c) for c in COSTS}
+COSTS = ("algebraic", "geometric")  # public; "normalized" is the constrained estimate's
+COST_IN_CHART = {c: cost_in_chart(c) for c in COSTS + ("normalized",)}
 RESIDUALS = {c: residual_fn(c) for c in COSTS}
 
 

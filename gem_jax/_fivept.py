@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._small import gauss_jordan
+
 _LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
 _QUAD = sorted({tuple(a + b for a, b in zip(p, q)) for p in _LIN for q in _LIN})
 _CUBIC = [(3, 0, 0), (0, 3, 0), (2, 1, 0), (1, 2, 0), (2, 0, 1), (2, 0, 0), (0, 2, 1),
@@ -61,21 +63,6 @@ def null_basis(A, k):
         out.append(n)
         P = P - jnp.outer(n, n @ P)
     return jnp.stack(out)
-
-
-def _gauss_jordan(M):
-    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination with
-    partial pivoting, unrolled (no LAPACK call: elementwise under ``jax.vmap``)."""
-    m = M.shape[0]
-    rows = jnp.arange(m)
-    for k in range(m):
-        p = k + jnp.argmax(jnp.abs(M[k:, k]))
-        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
-        M = M[perm]
-        piv = M[k] / M[k, k]
-        M = M - M[:, k:k + 1] * piv[None, :]
-        M = M.at[k].set(piv)
-    return M[:, m:]
 
 
 def _polymul(a, b):
@@ -185,7 +172,7 @@ def essentials(d1, d2):
                      for j in range(3)])
     det = jnp.einsum("jq,jp,pqr->r", Ep[0], cof, QL)
     M = jnp.concatenate([det[None], (2 * EEtE - trE).reshape(9, 20)], 0)
-    G = _gauss_jordan(M)
+    G = gauss_jordan(M)
     B = _bz(G)
     z, valid = _real_roots(_det_poly(B), iters=6)
 

@@ -3,9 +3,11 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import RESULTS, check_lines_pair, maybe_throw
+from ._small import det3, eigh, solve3
 from . import _vec as V
 from ._so3 import frame_from_direction, safe_normalize, skew
 from ._solution import PoseEstimate, nan_if, prepare_lines
@@ -25,7 +27,7 @@ def lines_center(lines: Float[Array, "n 6"]):
     S = jnp.stack([jnp.stack([jnp.sum(d[i] * d[j]) for j in range(3)]) for i in range(3)])
     A = jnp.eye(3, dtype=lines.dtype) * n - S
     b = jnp.stack([jnp.sum(x) for x in V.cross(d, m)])
-    p = jnp.linalg.solve(A, b[:, None])[:, 0]
+    p = solve3(A, b)
     r = V.add(V.cross(d, V.const(p)), m)
     return p, jnp.sqrt(jnp.mean(V.dot(r, r)))
 
@@ -42,7 +44,7 @@ def is_axial(lines):
     """True when one line meets all ``lines`` (the smallest singular value of the N×6
     matrix ``[m | d]``, whose null vector ``(a, m_a)`` is that line, vanishes)."""
     Q = jnp.concatenate([lines[:, 3:], lines[:, :3]], -1)
-    w = jnp.linalg.eigvalsh(Q.T @ Q)
+    w, _ = eigh(Q.T @ Q)
     return w[0] <= 10 * jnp.finfo(lines.dtype).eps ** 0.75 * w[-1]
 
 
@@ -102,7 +104,7 @@ def design_matrix(lines1, lines2):
 
 
 def _pinv_psd(P, rtol):
-    w, V = jnp.linalg.eigh(P)
+    w, V = eigh(P)
     keep = w > rtol * jnp.max(w)
     winv = jnp.where(keep, 1.0 / jnp.where(keep, w, 1.0), 0.0)
     return (V * winv) @ V.T
@@ -114,7 +116,7 @@ def _rotations_from_essential(E):
     ``det U = det V = +1`` built from the 3×3 eigendecomposition of ``EᵀE``
     (``u_i = E v_i / σ_i``, third columns by cross products): any such SVD gives the
     same pair of rotations, and a batched 3×3 ``eigh`` costs less than an ``svd``."""
-    _, Vv = jnp.linalg.eigh(E.T @ E)  # ascending
+    _, Vv = eigh(E.T @ E)  # ascending
     v1, v2 = Vv[:, 2], Vv[:, 1]
     e1 = jnp.zeros(3, E.dtype).at[0].set(1.0)
     u1, _ = safe_normalize(E @ v1, e1)
@@ -142,7 +144,7 @@ def translation_given_rotation(R, P):
     H = B.T @ P[:9, :9] @ B
     g = -B.T @ (P[:9, 9:] @ r)
     reg = jnp.finfo(H.dtype).eps * jnp.trace(H)
-    t = jnp.linalg.solve(H + reg * jnp.eye(3, dtype=H.dtype), g[:, None])[:, 0]
+    t = solve3(H + reg * jnp.eye(3, dtype=H.dtype), g)
     x = jnp.concatenate([B @ t, r])
     return t, x @ P @ x
 
@@ -181,10 +183,11 @@ def _real_cubic_roots(c):
 
 def _essential_candidates(E1, E2):
     """``E1`` and the members ``E1 + λ E2`` with ``det = 0`` (unit norm)."""
-    lam = jnp.array([-1.0, 0.0, 1.0, 2.0], E1.dtype)
-    dets = jax.vmap(lambda x: jnp.linalg.det(E1 + x * E2))(lam)
-    V = lam[:, None] ** jnp.arange(4, dtype=E1.dtype)[None, :]
-    coef = jnp.linalg.solve(V, dets)
+    lam = np.array([-1.0, 0.0, 1.0, 2.0])
+    dets = jax.vmap(lambda x: det3(E1 + x * E2))(jnp.asarray(lam, E1.dtype))
+    # The cubic through the four values: the Vandermonde inverse is a constant.
+    Vinv = np.linalg.inv(lam[:, None] ** np.arange(4)[None, :])
+    coef = jnp.asarray(Vinv, E1.dtype) @ dets
     roots = _real_cubic_roots(coef)
     Es = jnp.concatenate([E1[None], E1 + roots[:, None, None] * E2], 0)
     Es = Es / jnp.linalg.norm(Es, axis=(1, 2), keepdims=True)
@@ -255,7 +258,7 @@ def linear_core(l1, l2, w, ok, code, central):
     Prr_pinv = _pinv_psd(Prr, _rtol(dtype))
     S = Pee - Per @ Prr_pinv @ Per.T
     S = 0.5 * (S + S.T)
-    sw, sV = jnp.linalg.eigh(S)
+    sw, sV = eigh(S)
     E1, E2 = sV[:, 0].reshape(3, 3), sV[:, 1].reshape(3, 3)
 
     # Non-central: candidates E (the least eigenvector and, only where the reduced

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from ._manifold import pose_retract
+from ._small import inverse
 from ._so3 import skew
 
 
@@ -135,5 +136,5 @@ def _at_solution_jvp(cost, primals, tangents):
     grad = lambda xi, th: jax.grad(cost)(xi, R, t, Gamma, th)
     H = jax.jacfwd(grad)(xi0, theta)
     _, b = jax.jvp(lambda th: grad(xi0, th), (theta,), (dtheta,))
-    dxi = -jnp.linalg.solve(H, b)
+    dxi = -(inverse(H) @ b)
     return (R, t), (R @ skew(dxi[3:]), Gamma @ dxi[:3])

@@ -16,7 +16,8 @@ from jaxtyping import Array, Float
 
 from . import _vec as V
 from ._costs import (
-    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, check_cost, check_origins,
+    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, check_cost,
+    check_origins,
     geometric_normal_eq, moment_matrix, pivots,
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
@@ -63,8 +64,8 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value).
     ``P``: the moment matrix of the lines, when the caller has it (algebraic cost);
     ``origins``: the rays' camera centres (geometric cost, see
-    :func:`gem_jax._costs.pivots`)."""
-    check_cost(cost)
+    :func:`gem_jax._costs.pivots`); ``cost="normalized"``: the algebraic cost over
+    the mean squared pivot baseline (built-in solvers only)."""
     p1, p2 = pivots(l1, l2, origins)
     if not _is_builtin(solver):
         return _solve_optimistix(l1, l2, w, p1, p2, R0, t0, cost=cost, solver=solver,
@@ -78,7 +79,8 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
         normal_eq = geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0)
     else:
         P = moment_matrix(sl1, sl2, sw_) if P is None else jax.lax.stop_gradient(P)
-        normal_eq = algebraic_normal_eq(P, G0)
+        moments = baseline_moments(sp1, sp2, sw_) if cost == "normalized" else None
+        normal_eq = algebraic_normal_eq(P, G0, moments)
     R, t, c, steps, converged = minimize_pose(
         normal_eq, R0, t0, G0, max_steps=max_steps,
         damped=solver == "levenberg_marquardt", gauge=gauge,

@@ -30,6 +30,7 @@ from ._gem import translation_frame
 from ._linear import is_central
 from ._lsq import minimize_pose
 from ._refine import check_input, refine_core
+from ._small import cofactor3, det3
 from ._so3 import skew
 from ._solution import nan_if
 
@@ -56,11 +57,6 @@ class RobustPoseEstimate(eqx.Module):
     samples: Int[Array, ""]
 
 
-def _cofactor(M):
-    """Cofactor matrix of a 3×3 matrix (rows: cross products of the other rows)."""
-    return jnp.stack([jnp.cross(M[1], M[2]), jnp.cross(M[2], M[0]), jnp.cross(M[0], M[1])])
-
-
 def _poses_from_essential(E):
     """The two rotations and the unit baseline of ``E ∝ [b]× R`` in closed form:
     ``b`` is ``E``'s left null vector (the largest cross product of two columns) and,
@@ -72,12 +68,12 @@ def _poses_from_essential(E):
     xs = jnp.stack([jnp.cross(c[0], c[1]), jnp.cross(c[0], c[2]), jnp.cross(c[1], c[2])])
     b = xs[jnp.argmax(jnp.sum(xs * xs, -1))]
     b = b / jnp.linalg.norm(b)
-    cof, bxE = _cofactor(E), skew(b) @ E
+    cof, bxE = cofactor3(E), skew(b) @ E
     Rs = jnp.stack([cof - bxE, cof + bxE])
 
     def polish(R):
         for _ in range(3):
-            R = 0.5 * (R + _cofactor(R) / jnp.linalg.det(R))
+            R = 0.5 * (R + cofactor3(R) / det3(R))
         return R
 
     return jax.vmap(polish)(Rs), b

@@ -184,3 +184,27 @@ def test_project_to_gem_exact_and_not_worse_than_naive():
     assert np.mean(np.asarray(out.distance) < np.asarray(out.naive_distance) - 1e-6) > 0.5
     Mp = out.scale[:, None, None] * jax.vmap(gj.gem_matrix)(out.R, out.t)
     np.testing.assert_allclose(np.sqrt(np.sum(np.asarray(noisy - Mp) ** 2, (1, 2))), out.distance, rtol=1e-9)
+
+
+def test_small_linear_algebra_matches_numpy():
+    """The LAPACK-free kernels of gem_jax._small (Jacobi eigh, det, solves)."""
+    from gem_jax import _small
+
+    rng = np.random.default_rng(0)
+    for n in (3, 6, 9):
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        w = np.concatenate([[0.0, 1e-9], np.logspace(-3, 3, n - 2)])
+        A = (Q * w) @ Q.T
+        wj, Vj = (np.asarray(x) for x in _small.eigh(jnp.asarray(A)))
+        assert np.all(np.diff(wj) >= 0)
+        np.testing.assert_allclose(wj, np.linalg.eigvalsh(A), atol=1e-12 * w.max())
+        assert np.abs(Vj.T @ Vj - np.eye(n)).max() < 1e-14
+        assert np.abs(A @ Vj - Vj * wj).max() < 1e-12 * w.max()
+    A, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    assert abs(float(_small.det3(jnp.asarray(A))) - np.linalg.det(A)) < 1e-14
+    np.testing.assert_allclose(_small.solve3(jnp.asarray(A), jnp.asarray(b)),
+                               np.linalg.solve(A, b), atol=1e-13)
+    A = rng.normal(size=(6, 6))
+    np.testing.assert_allclose(_small.inverse(jnp.asarray(A)), np.linalg.inv(A), atol=1e-12)
+    g = jax.grad(lambda M: _small.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
+    assert np.all(np.isfinite(np.asarray(g)))

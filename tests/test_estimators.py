@@ -100,6 +100,42 @@ def test_accuracy_under_noise_constrained_beats_linear():
     assert med[1] < med[0] and med[2] < med[1]
 
 
+plain_constrained = jax.jit(jax.vmap(
+    lambda a, b: gj.constrained_17pt(a, b, objective="algebraic", throw=False)))
+
+
+def test_constrained_normalized_objective_is_not_pulled_toward_identity():
+    """Locally central data: ``(R, t) = (I, 0)`` zeroes every residual ``l2ᵀ 𝓔 l1``
+    whatever the noise (each pair of lines meets), so the plain algebraic objective
+    has an exact zero there and at high noise pulls the estimate toward it: ``‖t‖``
+    shrinks. Normalized by ``‖[t]× R‖`` (the default) the zero is gone and ``‖t‖`` is
+    unbiased to a few percent; the rotation error drops below the linear one's."""
+    probs = _problems(B, seed=5, num_points=N, noise_px=8.0, fov_deg=120.0)
+    at_identity = jax.vmap(lambda a, b: jnp.sum(
+        gj.algebraic_residuals(jnp.eye(3), jnp.zeros(3), a, b) ** 2))(probs.lines1, probs.lines2)
+    plain = plain_constrained(probs.lines1, probs.lines2)
+    lin, norm, _ = pipeline(probs.lines1, probs.lines2)
+    assert np.all(_codes(plain) == 0) and np.all(_codes(norm) == 0)
+    assert np.all(np.asarray(at_identity) < 1e-20 * np.asarray(plain.cost))
+    tn = np.linalg.norm(np.asarray(probs.t), axis=1)
+    shrink = {k: np.median(np.linalg.norm(np.asarray(e.t), axis=1) / tn)
+              for k, e in (("plain", plain), ("normalized", norm))}
+    assert shrink["plain"] < 0.8 and 0.9 < shrink["normalized"] < 1.2, shrink
+    rot = {k: np.median(_errors(e, probs)[0]) for k, e in
+           (("linear", lin), ("plain", plain), ("normalized", norm))}
+    assert rot["normalized"] < 0.6 * min(rot["linear"], rot["plain"]), rot
+    # A rig rotating in place (t = 0, R ≠ I): the normalization must stay regular
+    # there (dividing by ‖[t]× R‖² instead failed on 8 of 256 such problems).
+    probs = _problems(B, seed=6, num_points=N, noise_px=1.0, fov_deg=120.0,
+                      translation=jnp.zeros(3))
+    plain = plain_constrained(probs.lines1, probs.lines2)
+    _, norm, _ = pipeline(probs.lines1, probs.lines2)
+    # (one of these 8 needs 43 Gauss-Newton steps, more than the default 30)
+    assert np.sum(_codes(norm) == 0) >= 7 and np.all(np.isfinite(np.asarray(norm.t)))
+    assert np.median(_errors(norm, probs)[0]) < 1.2 * np.median(_errors(plain, probs)[0])
+    assert np.median(_errors(norm, probs)[1]) < 0.05
+
+
 def test_eager_jit_vmap_agree():
     probs = _problems(B, seed=2, num_points=N, noise_px=1.0)
     batched = pipeline(probs.lines1, probs.lines2)

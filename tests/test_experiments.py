@@ -15,7 +15,7 @@ import benchmark  # noqa: E402
 import noise_sweep  # noqa: E402
 
 SWEEP_ARGS = ["--trials", "6", "--points", "30", "--noise-levels", "0", "1", "--no-progress"]
-ALL = ["--methods", "linear", "constrained", "refined_algebraic", "refined_geometric"]
+ALL = ["--methods", "linear", "constrained", "constrained_algebraic", "refined_geometric"]
 
 
 def _run(cmd, env_extra=None):
@@ -47,7 +47,7 @@ def one_device_sweep(tmp_path_factory):
 def test_noise_sweep_outputs(one_device_sweep):
     rows, meta = _read(one_device_sweep)
     methods = {r["method"] for r in rows}
-    assert methods == {"linear", "constrained", "refined_algebraic", "refined_geometric"}
+    assert methods == {"linear", "constrained", "constrained_algebraic", "refined_geometric"}
     assert len(rows) == 4 * 2 * 6
     for r in rows:
         assert np.isfinite(float(r["rot_err_deg"])) and np.isfinite(float(r["t_err"]))

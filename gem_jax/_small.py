@@ -1,0 +1,130 @@
+"""Small dense linear algebra without LAPACK: determinants, solves and symmetric
+eigendecompositions of fixed small sizes, written as elementwise operations.
+
+Why: under ``jax.vmap`` on CPU, ``jnp.linalg.eigh``/``solve``/``det`` of a batch of
+3×3..9×9 matrices are LAPACK custom calls that cost far more than their arithmetic,
+and jaxlib 0.10's CPU LAPACK kernels split a batch over XLA's intra-op thread pool and
+block waiting for the pieces: when as many independent batched LAPACK calls run at
+once as the pool has threads, every thread waits and the process hangs (measured
+here on 2 cores, see the README). Everything in the estimators' path uses these
+instead.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def det3(A):
+    """Determinant of a 3×3 matrix (cofactor expansion)."""
+    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+
+
+def cofactor3(A):
+    """The cofactor matrix of a 3×3 matrix (``adj(A)ᵀ``; ``det(A) A⁻ᵀ``): its columns
+    are cross products of the columns of ``A``."""
+    c0, c1, c2 = A[:, 0], A[:, 1], A[:, 2]
+    return jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)], 1)
+
+
+def solve3(A, b):
+    """``A⁻¹ b`` for a 3×3 ``A`` by the adjugate (Cramer's rule)."""
+    C = cofactor3(A)
+    return (C.T @ b) / det3(A)
+
+
+def gauss_jordan(M):
+    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination with
+    partial pivoting, unrolled (elementwise under ``jax.vmap``)."""
+    m = M.shape[0]
+    rows = jnp.arange(m)
+    for k in range(m):
+        p = k + jnp.argmax(jnp.abs(M[k:, k]))
+        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
+        M = M[perm]
+        piv = M[k] / M[k, k]
+        M = M - M[:, k:k + 1] * piv[None, :]
+        M = M.at[k].set(piv)
+    return M[:, m:]
+
+
+def inverse(A):
+    """``A⁻¹`` for a small square ``A`` (n, n) (:func:`gauss_jordan`). Used as
+    ``inverse(A) @ b`` where ``b`` carries tangents, so that the result is linear in
+    them (transposable)."""
+    return gauss_jordan(jnp.concatenate([A, jnp.eye(A.shape[0], dtype=A.dtype)], 1))
+
+
+def _rotation(app, aqq, apq):
+    """``(c, s)`` of the Jacobi rotation that zeroes ``apq``, in a form whose
+    derivative stays finite where ``apq`` is already zero:
+    ``t = 2 apq sgn(d) / (|d| + sqrt(d² + 4 apq²))``, ``d = aqq − app``."""
+    d = aqq - app
+    r2 = d * d + 4 * apq * apq
+    zero = r2 == 0
+    r = jnp.sqrt(jnp.where(zero, 1.0, r2))
+    sgn = jnp.where(d >= 0, 1.0, -1.0)
+    t = jnp.where(zero, 0.0, 2 * apq * sgn / jnp.where(zero, 1.0, jnp.abs(d) + r))
+    c = 1.0 / jnp.sqrt(1 + t * t)
+    return c, t * c
+
+
+def _round_robin(m):
+    """Partners (m−1, m) of the circle-method schedule for even ``m``: in every
+    round each index is paired with one other, and over the m−1 rounds with every
+    other exactly once; ``first`` (m−1, m): the index is the smaller of its pair."""
+    idx = list(range(m))
+    partner = np.zeros((m - 1, m), np.int32)
+    for r in range(m - 1):
+        for i in range(m // 2):
+            a, b = idx[i], idx[m - 1 - i]
+            partner[r, a], partner[r, b] = b, a
+        idx = [idx[0], idx[-1]] + idx[1:-1]
+    first = np.arange(m)[None, :] < partner
+    return partner, first
+
+
+def eigh(A, sweeps=None):
+    """Eigenvalues (ascending) and eigenvectors (columns) of a small symmetric ``A``
+    (n, n) by Jacobi sweeps: ``A = V diag(w) Vᵀ``. Each sweep runs n−1 rounds (n
+    padded to even) of n/2 disjoint rotations applied at once (round-robin order),
+    so a round is a few elementwise operations and gathers. Jacobi computes the small
+    eigenvalues of a positive semi-definite matrix to high relative accuracy, which
+    is what the near-null spaces of the linear estimate need. ``sweeps`` defaults to
+    enough for float64 at n ≤ 10 (convergence is quadratic; 6 sweeps measured to
+    reach the rounding floor at n = 9)."""
+    n = A.shape[0]
+    dtype = A.dtype
+    if sweeps is None:
+        sweeps = 5 if n <= 3 else 7
+    m = n + n % 2
+    partner, first = _round_robin(m)
+    partner, first = jnp.asarray(partner), jnp.asarray(first)
+    A = 0.5 * (A + A.T)
+    A = jnp.pad(A, ((0, m - n), (0, m - n)))
+    rows = jnp.arange(m)
+
+    def body(i, AV):
+        A, V = AV
+        r = i % (m - 1)
+        pk, fk = partner[r], first[r]
+        dg = jnp.diagonal(A)
+        app = jnp.where(fk, dg, dg[pk])
+        aqq = jnp.where(fk, dg[pk], dg)
+        # Both members of a pair must compute the same rotation: symmetrize apq
+        # (rounding makes A[p, q] and A[q, p] differ in their last bits).
+        c, s = _rotation(app, aqq, 0.5 * (A[rows, pk] + A[pk, rows]))
+        s = jnp.where(fk, -s, s)
+        # rows k ← c_k row k + σ_k s_k row partner(k), then the same for columns.
+        A = c[:, None] * A + s[:, None] * A[pk]
+        A = A * c[None, :] + A[:, pk] * s[None, :]
+        V = V * c[None, :] + V[:, pk] * s[None, :]
+        return A, V
+
+    D, V = jax.lax.fori_loop(0, sweeps * (m - 1), body, (A, jnp.eye(m, dtype=dtype)))
+    w = jnp.diagonal(D)[:n]
+    V = V[:n, :n]
+    order = jnp.argsort(w)
+    return w[order], V[:, order]
