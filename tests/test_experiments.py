@@ -70,8 +70,10 @@ def test_noise_sweep_same_numbers_on_two_devices(one_device_sweep, tmp_path):
     assert len(meta2["devices"]) == 2 and len(rows1) == len(rows2) == 24
     for a, b in zip(rows1, rows2):
         assert a["method"] == b["method"] and a["trial"] == b["trial"]
-        np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-12)
-        np.testing.assert_allclose(float(a["t_err"]), float(b["t_err"]), rtol=1e-6, atol=1e-12)
+        # atol: noise-free trials sit at the rounding floor (~1e-12), where a different
+        # chunking of the batch changes the last bits.
+        np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(float(a["t_err"]), float(b["t_err"]), rtol=1e-6, atol=1e-9)
 
 
 def test_failed_trial_is_counted_not_fatal(tmp_path):
