@@ -7,14 +7,10 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._small import det3, eigh, solve3
+from ._small import det3, eigh, smallest_eigh, solve3, spd_solve
 from . import _vec as V
 from ._so3 import frame_from_direction, safe_normalize, skew
 from ._solution import PoseEstimate, nan_if, prepare_lines
-
-
-def _rtol(dtype):
-    return jnp.sqrt(jnp.finfo(dtype).eps) * 0.1
 
 
 def lines_center(lines: Float[Array, "n 6"]):
@@ -44,8 +40,8 @@ def is_axial(lines):
     """True when one line meets all ``lines`` (the smallest singular value of the N×6
     matrix ``[m | d]``, whose null vector ``(a, m_a)`` is that line, vanishes)."""
     Q = jnp.concatenate([lines[:, 3:], lines[:, :3]], -1)
-    w, _ = eigh(Q.T @ Q)
-    return w[0] <= 10 * jnp.finfo(lines.dtype).eps ** 0.75 * w[-1]
+    w, _, scale = smallest_eigh(Q.T @ Q, 1)
+    return w[0] <= 10 * jnp.finfo(lines.dtype).eps ** 0.75 * scale
 
 
 def pairs_meet(lines1, lines2):
@@ -101,13 +97,6 @@ def design_matrix(lines1, lines2):
     aE = jnp.einsum("ni,nj->nij", d2, d1).reshape(-1, 9)
     aR = (jnp.einsum("ni,nj->nij", d2, m1) + jnp.einsum("ni,nj->nij", m2, d1)).reshape(-1, 9)
     return jnp.concatenate([aE, aR], -1)
-
-
-def _pinv_psd(P, rtol):
-    w, V = eigh(P)
-    keep = w > rtol * jnp.max(w)
-    winv = jnp.where(keep, 1.0 / jnp.where(keep, w, 1.0), 0.0)
-    return (V * winv) @ V.T
 
 
 def _rotations_from_essential(E):
@@ -209,7 +198,7 @@ def linear_17pt(
     Stacks ``l2ᵀ [[E, R], [R, 0]] l1 = 0`` as ``A (vec E, vec R) = 0`` (N × 18) on
     conditioned lines (each frame's origin at its lines' meeting point, unit RMS
     distance). Following Li, Hartley & Kim (CVPR 2008), ``R`` is eliminated,
-    ``min ‖A_E e + A_R r‖`` over ``r`` with a pseudo-inverse, and ``e`` is the least
+    ``min ‖A_E e + A_R r‖`` over ``r`` (a slightly regularized solve), and ``e`` is the least
     eigenvector of the reduced 9×9 system subject to ``‖e‖ = 1``. This handles the
     2-dimensional null space of locally central rigs (``(E, R) = (0, I)`` always
     solves the system). The pose: the two rotations of the essential matrix ``E``;
@@ -255,10 +244,14 @@ def linear_core(l1, l2, w, ok, code, central):
     A = design_matrix(c1l, c2l)
     P = (A * w[:, None]).T @ A
     Pee, Per, Prr = P[:9, :9], P[:9, 9:], P[9:, 9:]
-    Prr_pinv = _pinv_psd(Prr, _rtol(dtype))
-    S = Pee - Per @ Prr_pinv @ Per.T
-    S = 0.5 * (S + S.T)
-    sw, sV = eigh(S)
+    # r minimizing ‖A_E e + A_R r‖ is −Z e, Z = Prr⁻¹ Perᵀ, regularized by
+    # δ = ε^¾ trace P: Prr is singular for locally central data (A_R vec I = 0), and
+    # zero up to rounding for central data, where Per is too.
+    eps = jnp.finfo(dtype).eps
+    delta = eps * jnp.trace(P) + jnp.finfo(dtype).tiny
+    Z = spd_solve(Prr + delta * jnp.eye(9, dtype=dtype), Per.T)
+    S = Pee - Per @ Z
+    sw, sV, s_scale = smallest_eigh(S, 3)  # the three smallest; s_scale = trace S
     E1, E2 = sV[:, 0].reshape(3, 3), sV[:, 1].reshape(3, 3)
 
     # Non-central: candidates E (the least eigenvector and, only where the reduced
@@ -266,7 +259,7 @@ def linear_core(l1, l2, w, ok, code, central):
     # matrices in the span of the two least); two rotations each; t by least squares;
     # least residual wins. (Offering span members when the second direction is mere
     # noise was measured to over-fit: wrong rotations with lower residuals.)
-    two_dim = sw[1] <= 100.0 * jnp.abs(sw[0]) + 10 * jnp.finfo(dtype).eps ** 0.75 * sw[-1]
+    two_dim = sw[1] <= 100.0 * jnp.abs(sw[0]) + 10 * eps**0.75 * s_scale
     Es = jnp.where(two_dim, _essential_candidates(E1, E2), E1)
     Ra, Rb, tdirs = jax.vmap(_rotations_from_essential)(Es)
     Rs = jnp.concatenate([Ra, Rb], 0)
@@ -285,7 +278,7 @@ def linear_core(l1, l2, w, ok, code, central):
     _, t = cond.pose_from_conditioned(R, t_cond)  # k = 1 for central data
 
     E3 = E1
-    r = -Prr_pinv @ Per.T @ sV[:, 0]
+    r = -Z @ sV[:, 0]
     # The linear 6×6 in input coordinates, unit Frobenius norm.
     Rm = r.reshape(3, 3)
     M_cond = jnp.block([[E3, Rm], [Rm, jnp.zeros_like(Rm)]])
@@ -293,10 +286,9 @@ def linear_core(l1, l2, w, ok, code, central):
     M = T.T @ M_cond @ T
     M = M / jnp.linalg.norm(M)
 
-    eps = jnp.finfo(dtype).eps
     tol = 10 * eps**0.75
     null_dim_bad = jnp.where(central, sw[1], sw[2])
-    rank_def = (null_dim_bad <= tol * jnp.maximum(sw[-1], eps)) | (
+    rank_def = (null_dim_bad <= tol * jnp.maximum(s_scale, eps)) | (
         ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
     )
     code = RESULTS.where(ok & rank_def, RESULTS.rank_deficient, code)

@@ -35,19 +35,27 @@ def solve3(A, b):
     return (C.T @ b) / det3(A)
 
 
-def gauss_jordan(M):
-    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination with
-    partial pivoting, unrolled (elementwise under ``jax.vmap``)."""
+def gauss_jordan(M, pivot=True):
+    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination, unrolled
+    (elementwise under ``jax.vmap``). ``pivot``: partial pivoting; without it (the
+    cheaper form) ``M[:, :m]`` must be symmetric positive definite, for which
+    elimination in order is stable (it is Cholesky's)."""
     m = M.shape[0]
     rows = jnp.arange(m)
     for k in range(m):
-        p = k + jnp.argmax(jnp.abs(M[k:, k]))
-        perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
-        M = M[perm]
+        if pivot:
+            p = k + jnp.argmax(jnp.abs(M[k:, k]))
+            perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
+            M = M[perm]
         piv = M[k] / M[k, k]
         M = M - M[:, k:k + 1] * piv[None, :]
         M = M.at[k].set(piv)
     return M[:, m:]
+
+
+def spd_solve(A, B):
+    """``A⁻¹ B`` for a small symmetric positive definite ``A`` (n, n), ``B`` (n, k)."""
+    return gauss_jordan(jnp.concatenate([A, B], 1), pivot=False)
 
 
 def inverse(A):
@@ -128,3 +136,49 @@ def eigh(A, sweeps=None):
     V = V[:n, :n]
     order = jnp.argsort(w)
     return w[order], V[:, order]
+
+
+def _orthonormalize(X):
+    """Orthonormal columns spanning those of ``X`` (n, k): modified Gram-Schmidt,
+    twice ("twice is enough")."""
+    tiny = jnp.finfo(X.dtype).tiny
+    out = []
+    for j in range(X.shape[1]):
+        v = X[:, j]
+        for _ in range(2):
+            for q in out:
+                v = v - q * (q @ v)
+        out.append(v / jnp.maximum(jnp.linalg.norm(v), tiny))
+    return jnp.stack(out, 1)
+
+
+def _start(n, k):
+    """A fixed start subspace (n, k) in general position."""
+    X = np.random.default_rng(20261214).normal(size=(n, k))
+    return np.linalg.qr(X)[0]
+
+
+def smallest_eigh(A, k, iters=3):
+    """The ``k`` smallest eigenvalues (ascending) and their eigenvectors (columns) of a
+    small symmetric positive semi-definite ``A`` (n, n), and ``trace(A)`` (a scale
+    between ``λ_max`` and ``n λ_max``).
+
+    Shifted inverse subspace iteration: ``X ← orth((A + δI)⁻¹ X)`` from a fixed start,
+    ``iters`` times, then Rayleigh-Ritz (``eigh`` of the k×k ``XᵀAX``). The i-th
+    vector converges by ``(λ_i + δ)/(λ_{k+1} + δ)`` per iteration, so the near-null
+    directions the linear estimate needs converge in one or two iterations; a Ritz
+    value is never below its eigenvalue, so a rank test ``λ_i ≤ tol`` on them never
+    reports a large eigenvalue as null. ``δ = 100 n ε trace(A)`` keeps the
+    elimination positive definite; one n×n inverse and ``iters`` n×n×k products, no
+    iteration to convergence (cf. :func:`eigh`'s 7 Jacobi sweeps)."""
+    n, dtype = A.shape[0], A.dtype
+    A = 0.5 * (A + A.T)
+    scale = jnp.trace(A)
+    eye = jnp.eye(n, dtype=dtype)
+    shift = 100 * n * jnp.finfo(dtype).eps * scale + jnp.finfo(dtype).tiny
+    Ainv = spd_solve(A + shift * eye, eye)
+    X = jnp.asarray(_start(n, k), dtype)
+    for _ in range(iters):
+        X = _orthonormalize(Ainv @ X)
+    w, U = eigh(X.T @ A @ X)
+    return w, X @ U, scale

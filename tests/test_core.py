@@ -200,6 +200,16 @@ def test_small_linear_algebra_matches_numpy():
         np.testing.assert_allclose(wj, np.linalg.eigvalsh(A), atol=1e-12 * w.max())
         assert np.abs(Vj.T @ Vj - np.eye(n)).max() < 1e-14
         assert np.abs(A @ Vj - Vj * wj).max() < 1e-12 * w.max()
+        # The three smallest by inverse subspace iteration: the near-null pair to the
+        # rounding floor; the Ritz values never below the eigenvalues.
+        ws, Vs, scale = (np.asarray(x) for x in _small.smallest_eigh(jnp.asarray(A), 3))
+        np.testing.assert_allclose(scale, np.trace(A), rtol=1e-12)
+        assert np.all(ws >= np.sort(w)[:3] - 1e-12 * w.max())
+        np.testing.assert_allclose(ws[:2], [0.0, 1e-9], atol=1e-12 * w.max())
+        assert np.abs(A @ Vs - Vs * ws)[:, :2].max() < 1e-12 * w.max()
+        assert np.abs(Q[:, :2].T @ Vs[:, 2]).max() < 1e-9  # the null pair's span
+        np.testing.assert_allclose(_small.spd_solve(jnp.asarray(A + np.eye(n)), jnp.eye(n)),
+                                   np.linalg.inv(A + np.eye(n)), atol=1e-11)
     A, b = rng.normal(size=(3, 3)), rng.normal(size=3)
     assert abs(float(_small.det3(jnp.asarray(A))) - np.linalg.det(A)) < 1e-14
     np.testing.assert_allclose(_small.solve3(jnp.asarray(A), jnp.asarray(b)),
