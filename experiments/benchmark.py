@@ -32,6 +32,9 @@ import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
 
+STAGES = ("linear", "constrained", "refine", "pipeline")
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="gem_jax benchmark")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 256, 4096])
@@ -41,6 +44,7 @@ def parse_args(argv=None):
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
     ap.add_argument("--poselib-problems", type=int, default=500)
     ap.add_argument("--backend-problems", type=int, default=256)
+    ap.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
     ap.add_argument("--no-poselib", action="store_true")
     ap.add_argument("--no-backends", action="store_true")
     ap.add_argument("--batching", choices=["batched", "vmap"], default="batched",
@@ -99,6 +103,8 @@ def stage_table(args):
             big.lines1, big.lines2)
         used[dname] = (big, con_all)
         for stage, fn in _stage_fns().items():
+            if stage not in args.stages:
+                continue
             f = jax.jit(batch(fn, args))
             for b in args.batch_sizes:
                 sl = lambda a: a[:b]

@@ -45,8 +45,11 @@ def sampson(R, t, d1, d2, p1, p2, jacobian):
     c = V.cross(a, d2)
     num, qd, qa = V.dot(q, c), V.dot(q, d2), V.dot(q, a)
     den2 = 2 * V.dot(q, q) - qd * qd - qa * qa - 2 * num * num
-    tiny = jnp.finfo(num.dtype).tiny
-    inv = jax.lax.rsqrt(den2 + tiny)
+    # A pair whose pivot baseline vanishes (q = 0: a locally central pair at zero
+    # motion) constrains nothing and its residual is 0/0: the floor ε makes it 0
+    # with a finite derivative, and leaves every baseline above ~√ε (the estimators
+    # call this in conditioned units) unchanged.
+    inv = jax.lax.rsqrt(den2 + jnp.finfo(num.dtype).eps)
     r = num * inv
     if not jacobian:
         return r

@@ -29,7 +29,12 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       correspondences a sample needs, or the best pose explains fewer than
       ``min_inliers``.
     - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
-    - inherited from optimistix: ``max_steps_reached``, ``nonlinear_divergence``, ...
+    - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did
+      not converge within ``max_steps``), ...
+
+    Every code except ``successful`` and ``nonlinear_max_steps_reached`` comes with a
+    NaN pose (and matrix and cost): a failure never returns a plausible-looking pose.
+    With ``nonlinear_max_steps_reached`` the pose is the last iterate.
     """
 
     degenerate_lines = "A line has a zero-length direction."

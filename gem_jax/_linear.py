@@ -10,22 +10,23 @@ from ._errors import RESULTS, check_lines_pair, maybe_throw
 from ._small import det3, eigh, smallest_eigh, solve3, spd_solve
 from . import _vec as V
 from ._so3 import frame_from_direction, safe_normalize, skew
-from ._solution import PoseEstimate, nan_if, prepare_lines
+from ._solution import PoseEstimate, nan_if, no_estimate, prepare_lines
 
 
-def lines_center(lines: Float[Array, "n 6"]):
-    """Least-squares meeting point ``p`` of lines (minimizes ``Σ ‖d × p + m‖²``, the
-    squared distances for unit ``d``) and the RMS distance of the lines from it.
+def lines_center(lines: Float[Array, "n 6"], w: Float[Array, " n"] | None = None):
+    """Least-squares meeting point ``p`` of lines (minimizes ``Σ w ‖d × p + m‖²``, the
+    squared distances for unit ``d``) and the (weighted) RMS distance of the lines
+    from it; ``w`` defaults to ones.
 
     The RMS distance is 0 exactly when all lines pass through one point (central)."""
     d, m = V.cols(lines[:, :3]), V.cols(lines[:, 3:])
-    n = lines.shape[0]
-    S = jnp.stack([jnp.stack([jnp.sum(d[i] * d[j]) for j in range(3)]) for i in range(3)])
-    A = jnp.eye(3, dtype=lines.dtype) * n - S
-    b = jnp.stack([jnp.sum(x) for x in V.cross(d, m)])
+    w = jnp.ones(lines.shape[:1], lines.dtype) if w is None else w
+    S = jnp.stack([jnp.stack([jnp.sum(w * d[i] * d[j]) for j in range(3)]) for i in range(3)])
+    A = jnp.eye(3, dtype=lines.dtype) * jnp.sum(w) - S
+    b = jnp.stack([jnp.sum(w * x) for x in V.cross(d, m)])
     p = solve3(A, b)
     r = V.add(V.cross(d, V.const(p)), m)
-    return p, jnp.sqrt(jnp.mean(V.dot(r, r)))
+    return p, jnp.sqrt(jnp.sum(w * V.dot(r, r)) / jnp.sum(w))
 
 
 def is_central(lines1, lines2):
@@ -73,6 +74,10 @@ class Conditioning(eqx.Module):
     def pose_from_conditioned(self, R, t):
         return R, t / self.k - R @ self.c + self.c
 
+    def points(self, X):
+        """Points (N, 3) in conditioned coordinates."""
+        return self.k * (X - self.c)
+
     def line_transform(self):
         """``T`` with ``l' = T l`` (6, 6)."""
         Z = jnp.zeros((3, 3), self.c.dtype)
@@ -80,11 +85,14 @@ class Conditioning(eqx.Module):
         return jnp.block([[I, Z], [-self.k * skew(self.c), self.k * I]])
 
 
-def condition(lines1, lines2) -> Conditioning:
+def condition(lines1, lines2, w=None) -> Conditioning:
     """Move the origin to the lines' least-squares meeting point and scale so that the
-    RMS distance of the lines from it is 1 (``k = 1`` for central data)."""
+    RMS distance of the lines from it is 1 (``k = 1`` for central data): the same
+    numbers whatever the origin and the unit of length of the input. Rows of weight
+    0 (padding) are left out."""
     both = jnp.concatenate([lines1, lines2], 0)
-    c, r = lines_center(both)
+    mask = None if w is None else jnp.concatenate([w > 0, w > 0]).astype(lines1.dtype)
+    c, r = lines_center(both, mask)
     ok = r > 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(c))
     k = jnp.where(ok, 1.0 / jnp.where(ok, r, 1.0), 1.0)
     return Conditioning(c, k)
@@ -183,6 +191,7 @@ def _essential_candidates(E1, E2):
     return jnp.where(jnp.all(jnp.isfinite(Es), axis=(1, 2), keepdims=True), Es, E1)
 
 
+@eqx.filter_jit
 def linear_17pt(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],
@@ -238,7 +247,7 @@ def linear_core(l1, l2, w, ok, code, central):
     """:func:`linear_17pt` on prepared lines (see :func:`prepare_lines`); returns the
     estimate (not thrown) and the :class:`LinearSystem`."""
     dtype = l1.dtype
-    cond = condition(l1, l2)
+    cond = condition(l1, l2, w)
     c1l, c2l = cond.lines(l1), cond.lines(l2)
 
     A = design_matrix(c1l, c2l)
@@ -288,13 +297,17 @@ def linear_core(l1, l2, w, ok, code, central):
 
     tol = 10 * eps**0.75
     null_dim_bad = jnp.where(central, sw[1], sw[2])
+    # The Schur complement of a PSD matrix is PSD: a clearly negative eigenvalue
+    # means the elimination of R was ill-posed (e.g. one line repeated: rank 6);
+    # measured ≥ −7e-17 (float64) and −4e-8 (float32) of the trace on valid problems.
     rank_def = (null_dim_bad <= tol * jnp.maximum(s_scale, eps)) | (
+        sw[0] < -1e3 * eps * s_scale) | (
         ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
     )
     code = RESULTS.where(ok & rank_def, RESULTS.rank_deficient, code)
     finite_out = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite_out, RESULTS.nonfinite_estimate, code)
-    bad = ~ok
+    bad = ~ok | no_estimate(code)
     # Residuals on conditioned lines are k times those on the input lines.
     x = pose_vector(R, t_cond)
     cost = x @ P @ x / cond.k**2

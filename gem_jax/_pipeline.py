@@ -2,6 +2,7 @@
 
 from typing import Literal
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -10,7 +11,7 @@ from ._costs import check_cost
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, refine_core
-from ._solution import PoseEstimate
+from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
 
@@ -31,10 +32,12 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
     R0 = jnp.where(con_ok, con.R, jnp.eye(3, dtype=l1.dtype))
     t0 = jnp.where(con_ok, con.t, 0.0)
     ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
-                      max_steps=max_steps, origins=origins)
+                      max_steps=max_steps, origins=origins, cond=system.cond)
     code = RESULTS.where(con_ok, ref.result, con.result)
-    return PoseEstimate(ref.R, ref.t, code, ref.matrix, ref.scale_observable,
-                        ref.steps, ref.cost)
+    bad = no_estimate(code)
+    return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
+                        nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
+                        nan_if(bad, ref.cost))
 
 
 def check_method(method):
@@ -44,6 +47,7 @@ def check_method(method):
         )
 
 
+@eqx.filter_jit
 def estimate_relative_pose(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],

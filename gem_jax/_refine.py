@@ -9,6 +9,7 @@ atol)``), which then works on the N residuals with autodiff Jacobians, more slow
 
 from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
@@ -22,10 +23,12 @@ from ._costs import (
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
-from ._linear import is_central
+from ._linear import condition, is_central
 from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
-from ._solution import PoseEstimate, nan_if, prepare_lines, stop_gradient_tree
+from ._solution import (
+    PoseEstimate, nan_if, no_estimate, prepare_lines, stop_gradient_tree,
+)
 
 Cost = Literal["algebraic", "geometric"]
 Solver = Literal["gauss_newton", "levenberg_marquardt"] | optx.AbstractLeastSquaresSolver
@@ -94,7 +97,7 @@ def finish(R, t, code, ok, central, steps, cost):
     """The :class:`PoseEstimate`, NaN where the input was bad (``~ok``)."""
     finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite, RESULTS.nonfinite_estimate, code)
-    bad = ~ok
+    bad = ~ok | no_estimate(code)
     return PoseEstimate(
         nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, gem_matrix(R, t)), ~central,
         jnp.asarray(steps), nan_if(bad, cost),
@@ -114,6 +117,7 @@ def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
     return l1, l2, w, ok, code, origins
 
 
+@eqx.filter_jit
 def refine(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],
@@ -174,14 +178,23 @@ def refine(
 
 
 def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps,
-                origins=None):
-    """:func:`refine` on prepared input; not thrown."""
+                origins=None, cond=None):
+    """:func:`refine` on prepared input; not thrown. The cost is minimized in the
+    conditioned coordinates ``cond`` (:func:`gem_jax._linear.condition` of the lines
+    unless given), so that the iterations and their convergence tests do not depend
+    on the origin or the unit of length of the input: the geometric cost (radians)
+    is the same there, the algebraic one is ``k`` times larger per residual."""
     dtype = l1.dtype
     R0 = jnp.where(ok, R0, jnp.eye(3, dtype=dtype))
     t0 = jnp.where(ok, t0, 0.0)
+    cond = condition(l1, l2, w) if cond is None else cond
+    corigins = None if origins is None else tuple(cond.points(o) for o in origins)
+    Rc, tc = cond.pose_to_conditioned(R0, t0)
     R, t, res, steps, c = solve(
-        l1, l2, w, R0, t0, cost=cost, solver=solver, max_steps=max_steps,
-        central=central, origins=origins,
+        cond.lines(l1), cond.lines(l2), w, Rc, tc, cost=cost, solver=solver,
+        max_steps=max_steps, central=central, origins=corigins,
     )
+    R, t = cond.pose_from_conditioned(R, t)
+    c = c / cond.k**2 if cost == "algebraic" else c
     code = RESULTS.where(ok, res, code)
     return finish(R, t, code, ok, central, steps, c)

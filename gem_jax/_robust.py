@@ -32,7 +32,7 @@ from ._lsq import minimize_pose
 from ._refine import check_input, refine_core
 from ._small import cofactor3, det3
 from ._so3 import skew
-from ._solution import nan_if
+from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
 
@@ -336,6 +336,15 @@ def estimate_relative_pose_robust(
     """
     if isinstance(threshold, (int, float)) and not (np.isfinite(threshold) and threshold > 0):
         raise ValueError(f"`threshold` must be a positive number of radians, got {threshold!r}.")
+    # An array, so that a new threshold value does not compile anew.
+    return _robust(lines1, lines2, weights, jnp.asarray(threshold), origins1, origins2, key,
+                   confidence=confidence, max_samples=max_samples, min_samples=min_samples,
+                   chunk=chunk, min_inliers=min_inliers, max_steps=max_steps, throw=throw)
+
+
+@eqx.filter_jit
+def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, confidence,
+            max_samples, min_samples, chunk, min_inliers, max_steps, throw):
     for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),
                         ("chunk", chunk, 1), ("min_inliers", min_inliers, SAMPLE + 1)):
         if not (isinstance(v, int) and v >= lo):
@@ -371,8 +380,9 @@ def estimate_relative_pose_robust(
     r = sampson(ref.R, ref.t, *scols, False)
     inl = ok & (sw > 0) & (r * r < c2)
     code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, ref.result)
-    none = ~enough  # no pose explains the data: NaN, never a plausible-looking pose
-    inl = inl & enough
+    # No pose explains the data, or refinement failed: NaN, never a plausible pose.
+    none = ~enough | no_estimate(code)
+    inl = inl & ~none
     out = RobustPoseEstimate(
         nan_if(none, ref.R), nan_if(none, ref.t), code, nan_if(none, ref.matrix),
         ref.scale_observable, ref.steps, nan_if(none, ref.cost), inl, jnp.sum(inl),

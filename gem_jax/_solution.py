@@ -78,6 +78,12 @@ def prepare_lines(lines1, lines2, weights, *extra):
     return l1, l2, w, ok, code
 
 
+def no_estimate(code):
+    """True for the result codes that come without a pose (NaN is returned): every
+    failure except ``nonlinear_max_steps_reached``, whose pose is the last iterate."""
+    return ~((code == RESULTS.successful) | (code == RESULTS.nonlinear_max_steps_reached))
+
+
 def nan_if(bad, x):
     """``x`` with NaN where ``bad`` (a scalar bool)."""
     return jnp.where(bad, jnp.nan, x)

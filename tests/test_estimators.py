@@ -1,6 +1,8 @@
 """Estimators: noise-free recovery in every observable mode, accuracy under noise,
 gradients through the solution, bad input and degenerate geometry."""
 
+import types
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -145,9 +147,15 @@ def test_eager_jit_vmap_agree():
         np.testing.assert_allclose(b.t[1], e.t, atol=1e-10)
 
 
+def _near_truth(seed, num_points=N):
+    """A 1 px problem and a start 3° and 5 cm off its true pose."""
+    p = sim.make_problem(jax.random.key(seed), num_points=num_points, noise_px=1.0)
+    return p, types.SimpleNamespace(R=p.R @ gj.so3_exp(jnp.array([0.03, -0.04, 0.02])),
+                                    t=p.t + jnp.array([0.05, -0.03, 0.02]))
+
+
 def test_levenberg_marquardt_reaches_the_same_minimum():
-    p = sim.make_problem(jax.random.key(3), num_points=N, noise_px=1.0)
-    con = gj.constrained_17pt(p.lines1, p.lines2)
+    p, con = _near_truth(3)
     f = jax.jit(lambda a, b, R, t, s: gj.refine(a, b, R, t, solver=s, max_steps=60, throw=False),
                 static_argnums=4)
     gn = f(p.lines1, p.lines2, con.R, con.t, "gauss_newton")
@@ -161,8 +169,7 @@ def test_levenberg_marquardt_reaches_the_same_minimum():
 def test_optimistix_solvers_reach_the_same_minimum():
     import optimistix as optx
 
-    p = sim.make_problem(jax.random.key(3), num_points=N, noise_px=1.0)
-    con = gj.constrained_17pt(p.lines1, p.lines2)
+    p, con = _near_truth(3)
     gn = gj.refine(p.lines1, p.lines2, con.R, con.t)
     for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9)):
         ox = gj.refine(p.lines1, p.lines2, con.R, con.t, solver=solver, max_steps=100)
@@ -209,13 +216,14 @@ def _loss_refined(l1, l2, R0, t0):
 
 
 def test_gradients_through_the_solution_match_finite_differences():
-    p = sim.make_problem(jax.random.key(4), num_points=20, noise_px=1.0)
-    con = gj.constrained_17pt(p.lines1, p.lines2)
-    R0, t0 = con.R, con.t
+    """Reverse mode (``jax.grad``) and forward mode (``jax.jacfwd``, batched jvps)
+    of a loss of the refined pose against central finite differences."""
+    p, start = _near_truth(4, num_points=20)
+    R0, t0 = start.R, start.t
     g = jax.jit(jax.grad(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
     loss = jax.jit(_loss_refined)
-    jvp_fn = jax.jit(lambda a, b, va, vb: jax.jvp(
-        lambda x, y: _loss_refined(x, y, R0, t0), (a, b), (va, vb))[1])
+    J = jax.jit(jax.jacfwd(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
+    assert J[0].shape == (20, 6) and np.all(np.isfinite(J[0])) and np.all(np.isfinite(J[1]))
     rng = np.random.default_rng(0)
     for _ in range(2):
         v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
@@ -224,11 +232,9 @@ def test_gradients_through_the_solution_match_finite_differences():
         fd = (loss(p.lines1 + h * v1, p.lines2 + h * v2, R0, t0)
               - loss(p.lines1 - h * v1, p.lines2 - h * v2, R0, t0)) / (2 * h)
         vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
-        jvp = jvp_fn(p.lines1, p.lines2, v1, v2)
+        jvp = jnp.sum(J[0] * v1) + jnp.sum(J[1] * v2)
         assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
         assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
-    J = jax.jit(jax.jacfwd(lambda a: gj.refine(a, p.lines2, R0, t0, throw=False).t))(p.lines1)
-    assert J.shape == (3, 20, 6) and np.all(np.isfinite(J))
 
 
 @pytest.mark.parametrize("jit", [False, True])
@@ -286,7 +292,7 @@ def test_batched_matches_vmap_with_padding():
     probs = _problems(B - 1, seed=12, num_points=N, noise_px=1.0)
     fn = lambda a, b: gj.linear_17pt(a, b, throw=False)
     out = jax.jit(gj.batched(fn, batch_size=3))(probs.lines1, probs.lines2)
-    ref = jax.vmap(fn)(probs.lines1, probs.lines2)
+    ref = jax.jit(jax.vmap(fn))(probs.lines1, probs.lines2)
     assert out.R.shape == (B - 1, 3, 3)
     np.testing.assert_allclose(out.R, ref.R, atol=1e-12)
     np.testing.assert_allclose(out.t, ref.t, atol=1e-12)

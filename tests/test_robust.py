@@ -30,7 +30,7 @@ def _problems(n, seed=0, **kw):
 def _run(probs, thr, w=None, seed=1):
     w = jnp.ones(probs.lines1.shape[:2]) if w is None else w
     keys = jax.random.split(jax.random.key(seed), probs.lines1.shape[0])
-    thr = jnp.full((probs.lines1.shape[0],), thr)
+    thr = jnp.full((probs.lines1.shape[0],), thr, jnp.float64)  # not weakly typed: one compilation
     return robust(probs.lines1, probs.lines2, probs.origins1, probs.origins2, w, keys, thr)
 
 
@@ -112,7 +112,7 @@ def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
     """1 px noise and 25 % outliers; padded rows (weight 0, zero lines) are ignored;
     a problem of outliers only fails with a code and NaN, the others are unaffected."""
     probs = _problems(B, seed=8, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0)
-    hopeless = _problems(1, seed=9, outlier_fraction=1.0, noise_px=1.0)
+    hopeless = _problems(B, seed=9, outlier_fraction=1.0, noise_px=1.0)  # B: shapes seen before
     probs = jax.tree_util.tree_map(lambda a, b: a.at[0].set(b[0]), probs, hopeless)
     pad = jnp.arange(N) >= N - 10  # the last 10 rows are padding, full of zeros
     w = jnp.broadcast_to(~pad, (B, N)).astype(float)
@@ -174,5 +174,5 @@ def test_robust_float32_and_batched_and_gradient():
     loss = lambda l1: jnp.sum(gj.estimate_relative_pose_robust(
         l1, p.lines2, threshold=2.0 / 800, origins1=p.origins1, origins2=p.origins2,
         throw=False).R * jnp.arange(9.0).reshape(3, 3))
-    g = jax.grad(loss)(p.lines1)
+    g = jax.jit(jax.grad(loss))(p.lines1)
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)

@@ -1,0 +1,165 @@
+"""Property-based tests (hypothesis) of the public estimators: random rigs, poses and
+scenes, edge cases included (‖t‖ = 0, rotations up to π, far origins, tiny and huge
+units, corrupted rows). Every example runs through one compiled function of fixed
+shapes, so that the examples cost milliseconds, not compilations.
+
+Invariants:
+- with ``throw=False`` nothing raises; a success code comes with a finite,
+  orthonormal ``R`` and a finite ``t``; every failure code except
+  ``nonlinear_max_steps_reached`` comes with a NaN pose;
+- a noise-free, well-posed problem is solved to ~1e-9;
+- moving the origin of both frames and changing the unit of length changes the pose
+  only as geometry says (``t' = s (t + o − R o)``), for the linear, constrained and
+  refined estimates;
+- swapping the two frames gives the inverse pose.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+import gem_jax as gj
+from gem_jax import sim
+
+N = 30
+SETTINGS = settings(max_examples=30, deadline=None, derandomize=True)
+
+
+def _similar(lines, origins, off, s):
+    """Lines and origins in coordinates ``X' = s (X + off)``."""
+    d, m = lines[:, :3], lines[:, 3:]
+    return (jnp.concatenate([d, s * (m + jnp.cross(off, d))], -1), s * (origins + off))
+
+
+def _estimates(l1, l2, o1, o2):
+    kw = dict(origins1=o1, origins2=o2, throw=False)
+    return (gj.linear_17pt(l1, l2, throw=False), gj.constrained_17pt(l1, l2, throw=False),
+            gj.estimate_relative_pose(l1, l2, **kw))
+
+
+@jax.jit
+def _variants(key, omega, tvec, off, log_s, noise_px, mixed):
+    R = gj.so3_exp(omega)
+    p = sim.make_problem(key, num_points=N, noise_px=noise_px, noise="gaussian",
+                         fov_deg=120.0, mode="mixed", rotation=R, translation=tvec)
+    # ``mixed`` picks mixed (cross-camera and same-camera) or locally central rays.
+    q = sim.make_problem(key, num_points=N, noise_px=noise_px, noise="gaussian",
+                         fov_deg=120.0, rotation=R, translation=tvec)
+    p = jax.tree_util.tree_map(lambda a, b: jnp.where(mixed, a, b), p, q)
+    s = 10.0**log_s
+    l1s, o1s = _similar(p.lines1, p.origins1, off, s)
+    l2s, o2s = _similar(p.lines2, p.origins2, off, s)
+    t_s = s * (p.t + off - p.R @ off)
+    return dict(
+        truth=(p.R, p.t, t_s, s),
+        plain=_estimates(p.lines1, p.lines2, p.origins1, p.origins2),
+        similar=_estimates(l1s, l2s, o1s, o2s),
+        swapped=gj.estimate_relative_pose(p.lines2, p.lines1, origins1=p.origins2,
+                                          origins2=p.origins1, throw=False),
+    )
+
+
+def _angle(Ra, Rb):
+    return float(gj.rotation_angle(jnp.asarray(Ra).T @ jnp.asarray(Rb)))
+
+
+def _check_codes(est):
+    """Success: finite orthonormal R, finite t. Failure: NaN unless max steps."""
+    code = int(est.result._value)
+    R, t = np.asarray(est.R), np.asarray(est.t)
+    if code == gj.RESULTS.successful._value:
+        assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
+        assert np.abs(R.T @ R - np.eye(3)).max() < 1e-9 and abs(np.linalg.det(R) - 1) < 1e-9
+    elif code != gj.RESULTS.nonlinear_max_steps_reached._value:
+        assert np.all(np.isnan(R)) and np.all(np.isnan(t))
+    return code
+
+
+unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.1)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**31 - 1), axis=unit_vectors,
+       angle=st.sampled_from([0.0, 1e-9, 1e-4]) | st.floats(0.0, np.pi),
+       t_dir=unit_vectors, t_norm=st.sampled_from([0.0, 1e-6, 100.0]) | st.floats(0.0, 5.0),
+       off_dir=unit_vectors, off_norm=st.sampled_from([0.0, 1e4]) | st.floats(0.0, 100.0),
+       log_s=st.floats(-3.0, 3.0), noisy=st.booleans(), mixed=st.booleans())
+def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, log_s, noisy,
+                         mixed):
+    unit = lambda v: np.asarray(v) / np.linalg.norm(v)
+    omega = jnp.asarray(angle * unit(axis))
+    tvec = jnp.asarray(t_norm * unit(t_dir))
+    off = jnp.asarray(off_norm * unit(off_dir))
+    out = _variants(jax.random.key(seed), omega, tvec, off, log_s, 1.0 if noisy else 0.0,
+                    mixed)
+    R_true, t_true, t_sim, s = out["truth"]
+    for group in ("plain", "similar"):
+        for est in out[group]:
+            _check_codes(est)
+    ref = out["plain"][2]
+    if not mixed and angle < 1e-3:
+        # Locally central rays and (almost) no rotation: every camera's baseline is
+        # t + R c − c ≈ t, the same for all, so the metric scale of t is not
+        # determined (with t ≈ 0 the true GEM is the spurious (0, I) itself): a known
+        # degeneracy of generalized relative pose, left out here (README).
+        return
+    if noisy and angle < 1e-3 and t_norm < 1e-3:
+        # No motion at all, with noise: the Sampson residuals of the locally central
+        # pairs are homogeneous of degree 0 in their vanishing baselines and
+        # Gauss-Newton may not settle within max_steps (README); codes still hold.
+        return
+    assert _check_codes(ref) == 0 and _check_codes(out["swapped"]) == 0
+    tn = float(np.linalg.norm(t_true))
+    if not noisy:  # noise-free and well posed: exact
+        assert _angle(ref.R, R_true) < 1e-9
+        assert np.linalg.norm(np.asarray(ref.t - t_true)) < 1e-9 * (1 + tn)
+    # A similarity of both frames: the same rotations, translations mapped.
+    # (tolerances: near-degenerate draws, e.g. ‖t‖ = 100 m against a 6 m scene, are
+    # ill-conditioned: their minima are determined to ~1e-6 only)
+    scale_t = float(s) * (1 + tn + float(np.linalg.norm(off)) * 2)
+    for a, b in zip(out["plain"], out["similar"]):
+        if int(a.result._value) == 0 and int(b.result._value) == 0:
+            assert _angle(a.R, b.R) < 1e-6
+            t_mapped = float(s) * (np.asarray(a.t) + np.asarray(off) - np.asarray(a.R) @ np.asarray(off))
+            assert np.linalg.norm(np.asarray(b.t) - t_mapped) < 1e-5 * scale_t
+    assert int(out["similar"][2].result._value) == 0
+    # Swapping the frames: the inverse pose.
+    sw = out["swapped"]
+    assert _angle(sw.R, np.asarray(ref.R).T) < 1e-6
+    np.testing.assert_allclose(np.asarray(sw.t), -np.asarray(ref.R).T @ np.asarray(ref.t),
+                               atol=1e-5 * (1 + float(np.linalg.norm(ref.t))))
+
+
+CORRUPTIONS = ("nan", "inf", "zero_direction", "huge", "duplicate_all", "zero_weight_all")
+
+
+@jax.jit
+def _corrupted(key, kind, row, value):
+    p = sim.make_problem(key, num_points=N, noise_px=1.0, fov_deg=120.0, mode="mixed")
+    l1, w = p.lines1, jnp.ones(N)
+    bad = jnp.stack([
+        l1.at[row, 4].set(jnp.nan), l1.at[row, 1].set(jnp.inf),
+        l1.at[row, :3].set(0.0), l1.at[row, 3:].multiply(value),
+        jnp.broadcast_to(l1[row], l1.shape), l1])
+    l1 = bad[kind]
+    w = jnp.where(kind == 5, 0.0, w)
+    return _estimates(l1, p.lines2, p.origins1, p.origins2), gj.refine(
+        l1, p.lines2, p.R, p.t, w, throw=False)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**31 - 1), kind=st.sampled_from(range(len(CORRUPTIONS))),
+       row=st.integers(0, N - 1), value=st.sampled_from([1e30, 1e150, 1e300, -1e300]))
+def test_corrupted_input_gives_codes_not_crashes(seed, kind, row, value):
+    ests, ref = _corrupted(jax.random.key(seed), kind, row, value)
+    codes = [_check_codes(e) for e in (*ests, ref)]
+    name = CORRUPTIONS[kind]
+    expected = {"nan": gj.RESULTS.nonfinite_input, "inf": gj.RESULTS.nonfinite_input,
+                "zero_direction": gj.RESULTS.degenerate_lines}.get(name)
+    if expected is not None:
+        assert all(c == expected._value for c in codes), (name, codes)
+    elif name == "duplicate_all":  # one line repeated: nothing is determined
+        assert all(c != 0 for c in codes[:3]), codes
+    elif name == "zero_weight_all":
+        assert codes[3] != 0
