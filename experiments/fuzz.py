@@ -39,12 +39,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _code_names():
-    names = {}
-    for name in dir(gj.RESULTS):
-        v = getattr(gj.RESULTS, name)
-        if hasattr(v, "_value") and not name.startswith("_"):
-            names[int(v._value)] = name
-    return names
+    """Result code value -> name."""
+    return {int(item._value): name for name, item in gj.RESULTS._name_to_item.items()}
 
 
 def _shift(lines, origins, off, s):
@@ -77,7 +73,7 @@ CONFIGS = [
     ("row_inf", 2048, 100, dict(noise_px=1.0), ("inf",)),
     ("row_zero_direction", 2048, 100, dict(noise_px=1.0), ("zero_direction",)),
     ("row_huge_1e300", 2048, 100, dict(noise_px=1.0), ("huge",)),
-    ("rows_duplicated_half", 2048, 100, dict(noise_px=1.0), ("duplicate_half",)),
+    ("half_rows_mismatched", 2048, 100, dict(noise_px=1.0), ("duplicate_half",)),
     ("rows_all_identical", 2048, 100, dict(noise_px=1.0), ("identical",)),
 ]
 
@@ -91,7 +87,7 @@ def _corrupt(l1, kind):
         return l1.at[:, 5, :3].set(0.0)
     if kind == "huge":
         return l1.at[:, 2, 3:].multiply(1e300)
-    if kind == "duplicate_half":
+    if kind == "duplicate_half":  # frame-1 rows repeated against other frame-2 rows: 50 % wrong matches
         n = l1.shape[1]
         return l1.at[:, n // 2:].set(l1[:, : n - n // 2])
     if kind == "identical":
