@@ -4,8 +4,9 @@ Why not optimistix here: its solvers take the N residuals and build the Jacobian
 forward-mode autodiff, then a QR factorization of the N×6 Jacobian; under ``jax.vmap``
 that costs about 40 µs per problem and iteration at 100 correspondences on this CPU.
 The estimators instead hand over the 6×6 normal equations ``(cost, H, g)`` computed in
-closed form (:mod:`gem_jax._refine`), solved here by an unrolled Cholesky
-factorization, so that one iteration costs a few µs. optimistix solvers remain
+closed form (:mod:`gem_jax._costs`), solved here by unpivoted Gauss-Jordan
+elimination on whole rows (:func:`gem_jax._small.spd_solve`), so that one iteration
+costs a few µs. optimistix solvers remain
 available through ``refine(..., solver=optx.LevenbergMarquardt(...))``.
 
 Derivatives of the solution follow from the implicit function theorem at the optimum
@@ -20,27 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from ._manifold import pose_retract
-from ._small import inverse
+from ._small import inverse, spd_solve
 from ._so3 import skew
-
-
-def cholesky_solve(A, b):
-    """``A⁻¹ b`` for a small symmetric positive definite ``A`` (n, n), unrolled so that
-    under ``jax.vmap`` it is a handful of elementwise operations (LAPACK calls on
-    batches of 6×6 matrices cost more than the whole Gauss-Newton step)."""
-    n = A.shape[0]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        L[j][j] = jnp.sqrt(A[j, j] - sum(L[j][k] * L[j][k] for k in range(j)))
-        for i in range(j + 1, n):
-            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
-    y = [None] * n
-    for i in range(n):
-        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return jnp.stack(x)
 
 
 def tolerances(dtype):
@@ -82,9 +64,13 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
     pen = jnp.zeros(6, dtype).at[0].set(gauge)
 
     def solve(H, g, lam):
+        # The floor is relative to each diagonal entry, not to the largest: the
+        # curvature along the scale of t is often ~1e-6 of the largest (a rig small
+        # against its scene), and a floor of 10 ε max(D) in float32 damped that
+        # direction to linear convergence (ratio ~0.85, 10-30 steps; README).
         D = jnp.diagonal(H)
-        reg = lam * D + pen + 10 * eps * jnp.max(D)
-        return -cholesky_solve(H + jnp.diag(reg), g)
+        reg = lam * D + pen + 10 * eps * D + eps * eps * jnp.max(D)
+        return -spd_solve(H + jnp.diag(reg), g[:, None])[:, 0]
 
     c0, H0, g0 = normal_eq(R0, t0)
     lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype) + 0.0 * c0  # varies like c0
