@@ -78,7 +78,9 @@ def constrained_17pt(
 
     Both are ``xᵀ P x`` (``x`` scaled by the normalization, itself a quadratic in
     ``(R, t)`` from 3×3 moments of the pivots) with the linear system's 18×18 moment
-    matrix, so the iterations cost nothing per correspondence. ``cost``
+    matrix, so the iterations cost nothing per correspondence; in float32 they are
+    evaluated as ``‖F x‖²`` with the QR factor ``F`` of the weighted design matrix
+    (``xᵀ P x`` there loses most of its digits to cancellation). ``cost``
     is the objective's value, in the input coordinates for ``"algebraic"``
     (the normalized one is the same in any units).
 

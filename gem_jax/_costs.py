@@ -17,6 +17,7 @@ from ._errors import check_array
 from ._linear import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
+from ._small import qr_r
 
 
 def algebraic_residuals(
@@ -156,10 +157,14 @@ def _rsqrt_pos(x):
     return jax.lax.rsqrt(jnp.maximum(x, jnp.finfo(x.dtype).tiny))
 
 
-def algebraic_normal_eq(P, Gamma, moments=None):
-    """``xᵀ P x`` with ``x = pose_vector(R, t)``, divided by
+def algebraic_normal_eq(M, Gamma, moments=None):
+    """The algebraic objective ``xᵀ P x`` with ``x = pose_vector(R, t)``, divided by
     ``mean_baseline2(R, t, moments)`` when ``moments`` are given (the normalized
-    objective): N-independent iterations."""
+    objective), as its 6×6 normal equations: N-independent iterations. ``M``: the
+    :func:`moment_form` of the lines, ``P`` itself (float64) or a factor ``F`` with
+    ``FᵀF = P`` (float32), for which the objective is the sum of squares ``‖F x‖²``:
+    in float32 ``xᵀ P x`` loses ~5 % of the cost at 1 px to rounding and the
+    iterations never settled (README, "float32")."""
 
     def vec(R, t):
         x = pose_vector(R, t)
@@ -169,16 +174,31 @@ def algebraic_normal_eq(P, Gamma, moments=None):
         x_of = lambda xi: vec(*pose_retract(R, t, Gamma, xi))
         xi0 = jnp.zeros(6, t.dtype)
         x, J = x_of(xi0), jax.jacfwd(x_of)(xi0)
-        PJ = P @ J
-        return x @ P @ x, J.T @ PJ, PJ.T @ x
+        if _factored(M.dtype):
+            y, FJ = M @ x, M @ J
+            return y @ y, FJ.T @ FJ, FJ.T @ y
+        PJ = M @ J
+        return x @ M @ x, J.T @ PJ, PJ.T @ x
 
     return normal_eq
 
 
-def moment_matrix(l1, l2, w):
-    """``Σ w a aᵀ`` (18, 18) over the rows of :func:`gem_jax._linear.design_matrix`."""
-    A = design_matrix(l1, l2)
-    return (A * w[:, None]).T @ A
+def _factored(dtype):
+    return jnp.finfo(dtype).eps > 1e-10
+
+
+def moment_form(l1, l2, w, P=None):
+    """What :func:`algebraic_normal_eq` takes: the moment matrix ``P = Σ w a aᵀ`` over
+    the rows ``a`` of :func:`gem_jax._linear.design_matrix` (given, or formed) in
+    float64, and in float32 the upper triangular ``F`` with ``FᵀF = P`` from a QR
+    factorization of the weighted rows (:func:`gem_jax._small.qr_r`; measured 11 µs
+    per problem more than forming ``P`` on this CPU, which float64 does not need)."""
+    if _factored(l1.dtype):
+        return qr_r(design_matrix(l1, l2) * jnp.sqrt(w)[:, None])
+    if P is None:
+        A = design_matrix(l1, l2)
+        P = (A * w[:, None]).T @ A
+    return P
 
 
 def residuals(cost, R, t, l1, l2, p1, p2):

@@ -19,7 +19,7 @@ from . import _vec as V
 from ._costs import (
     COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, check_cost,
     check_origins,
-    geometric_normal_eq, moment_matrix, pivots,
+    geometric_normal_eq, moment_form, pivots,
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
@@ -81,9 +81,9 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
         cols = (V.cols(sl1[:, :3]), V.cols(sl2[:, :3]), V.cols(sp1), V.cols(sp2))
         normal_eq = geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0)
     else:
-        P = moment_matrix(sl1, sl2, sw_) if P is None else jax.lax.stop_gradient(P)
         moments = baseline_moments(sp1, sp2, sw_) if cost == "normalized" else None
-        normal_eq = algebraic_normal_eq(P, G0, moments)
+        P = None if P is None else jax.lax.stop_gradient(P)
+        normal_eq = algebraic_normal_eq(moment_form(sl1, sl2, sw_, P), G0, moments)
     R, t, c, steps, converged = minimize_pose(
         normal_eq, R0, t0, G0, max_steps=max_steps,
         damped=solver == "levenberg_marquardt", gauge=gauge,

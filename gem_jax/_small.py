@@ -58,6 +58,26 @@ def spd_solve(A, B):
     return gauss_jordan(jnp.concatenate([A, B], 1), pivot=False)
 
 
+def qr_r(M):
+    """The triangular factor ``R`` (n, n) of a QR factorization of ``M`` (m, n)
+    (``RᵀR = MᵀM``; zero rows are appended when m < n), by n Householder
+    reflections on whole columns, unrolled. Unlike forming ``MᵀM``, ``‖R x‖`` is
+    computed without cancellation: with ``MᵀM`` nearly singular (the linear system
+    of noisy correspondences: smallest eigenvalue ~1e-6 of the largest) ``xᵀ MᵀM x``
+    loses ~6 digits to rounding, all of float32's."""
+    m, n = M.shape
+    if m < n:
+        M = jnp.concatenate([M, jnp.zeros((n - m, n), M.dtype)], 0)
+    tiny = jnp.finfo(M.dtype).tiny
+    for j in range(n):
+        x = M[j:, j]
+        nx = jnp.sqrt(x @ x)
+        v = x.at[0].add(jnp.where(x[0] >= 0, nx, -nx))
+        Mj = M[j:, j:]
+        M = M.at[j:, j:].set(Mj - (2.0 / jnp.maximum(v @ v, tiny)) * v[:, None] * (v @ Mj)[None, :])
+    return jnp.triu(M[:n])
+
+
 def inverse(A):
     """``A⁻¹`` for a small square ``A`` (n, n) (:func:`gauss_jordan`). Used as
     ``inverse(A) @ b`` where ``b`` carries tangents, so that the result is linear in

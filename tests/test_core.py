@@ -216,5 +216,11 @@ def test_small_linear_algebra_matches_numpy():
                                np.linalg.solve(A, b), atol=1e-13)
     A = rng.normal(size=(6, 6))
     np.testing.assert_allclose(_small.inverse(jnp.asarray(A)), np.linalg.inv(A), atol=1e-12)
+    # The QR factor: RᵀR = MᵀM, upper triangular, also for m < n (zero rows added).
+    for m, n in ((30, 18), (6, 18)):
+        M = rng.normal(size=(m, n))
+        Rq = np.asarray(_small.qr_r(jnp.asarray(M)))
+        assert Rq.shape == (n, n) and np.all(np.tril(Rq, -1) == 0)
+        np.testing.assert_allclose(Rq.T @ Rq, M.T @ M, atol=1e-12)
     g = jax.grad(lambda M: _small.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
     assert np.all(np.isfinite(np.asarray(g)))

@@ -102,6 +102,20 @@ def test_accuracy_under_noise_constrained_beats_linear():
     assert med[1] < med[0] and med[2] < med[1]
 
 
+def test_float32_iterations_settle():
+    """float32, 100 points at 1 px: the constrained and refined iterations converge in
+    a few steps, as in float64. Before, the constrained one evaluated ``xᵀ P x`` with
+    ~5 % rounding error and the Gauss-Newton floor damped the weak scale-of-t
+    direction: 5 % of constrained and 1.5 % of refined estimates took 9-30 steps."""
+    probs = _problems(64, seed=5, num_points=100, noise_px=1.0, fov_deg=120.0,
+                      dtype=jnp.float32)
+    lin, con, ref = pipeline(probs.lines1, probs.lines2)
+    for est in (con, ref):
+        assert est.R.dtype == jnp.float32 and np.all(_codes(est) == 0)
+        assert np.max(est.steps) <= 8
+    assert np.median(_errors(ref, probs)[0]) < 0.05
+
+
 plain_constrained = jax.jit(jax.vmap(
     lambda a, b: gj.constrained_17pt(a, b, objective="algebraic", throw=False)))
 
