@@ -8,12 +8,17 @@ import time
 
 def use_all_cpu_cores():
     """Expose every CPU core as a JAX host device (``gem_jax.batched`` splits batches
-    across devices), unless ``XLA_FLAGS`` already says otherwise. Only effective
-    before JAX initializes its backend, so the scripts call it at import time."""
+    across devices), unless ``XLA_FLAGS`` already says otherwise, and compile with
+    ``gem_jax.COMPILER_OPTIONS`` (as a flag, so that every ``jax.jit`` of the scripts
+    gets them). Only effective before JAX initializes its backend, so the scripts call
+    it at import time."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+        flags = f"{flags} --xla_force_host_platform_device_count={n}"
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        flags = f"{flags} --xla_cpu_use_fusion_emitters=false"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 
 use_all_cpu_cores()

@@ -51,6 +51,10 @@ def parse_args(argv=None):
                     help="gem_jax.batched (chunks of --chunk, split across devices) or "
                          "one jax.vmap over the whole batch")
     ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument("--device", choices=["cpu", "gpu"], default="cpu",
+                    help="run gem_jax on this platform (the same code; where it has no "
+                         "such device the output says so and the run uses the CPU)")
+    ap.add_argument("--latency-calls", type=int, default=300)
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))), "results", "benchmark.json"))
     return ap.parse_args(argv)
@@ -89,7 +93,7 @@ def time_fn(f, args, repeats):
 def batch(fn, args, devices=None):
     if args.batching == "vmap":
         return jax.vmap(fn)
-    return gj.batched(fn, batch_size=args.chunk, devices=devices)
+    return gj.batched(fn, batch_size=args.chunk, devices=devices or args.devs)
 
 
 def stage_table(args):
@@ -126,7 +130,7 @@ def poselib_baseline(args, rows, used):
     time of the whole gem_jax pipeline at each batch size from the same run."""
     if args.no_poselib or not C.poselib_available():
         return None
-    n = args.poselib_problems
+    n = min(args.poselib_problems, max(args.batch_sizes))
     if "float64" not in used:
         big = problems(max(args.batch_sizes), args.points, args.noise_px, jnp.float64)
         used["float64"] = (big, jax.jit(batch(
@@ -181,7 +185,7 @@ def backends(args):
     import optimistix as optx
 
     # One device for every back end: optimistix's solvers fail inside jax.shard_map.
-    one_device = jax.devices()[:1]
+    one_device = args.devs[:1]
 
     solvers = {
         "gem_jax gauss_newton (default)": "gauss_newton",
@@ -235,12 +239,92 @@ def backends(args):
     return out
 
 
+def select_device(args):
+    """The devices gem_jax runs on: every device of ``--device``'s platform, or the
+    CPU's where there is none (said in the output and the JSON)."""
+    try:
+        devs = jax.devices(args.device)
+        note = None
+    except RuntimeError as e:
+        devs = jax.devices("cpu")
+        note = f"no {args.device} on this machine ({str(e).splitlines()[0]}): running on cpu"
+        print(note + "\n")
+    jax.config.update("jax_default_device", devs[0])
+    return devs, note
+
+
+def latency_and_compile(args):
+    """One problem through ``jax.jit(estimate_relative_pose)``: tracing and lowering,
+    XLA compile time, and the latency of a call (min and median of
+    --latency-calls), with XLA's default options and with gem_jax.COMPILER_OPTIONS;
+    then PoseLib's refinement on the same problem from the same start, per call."""
+    prob = problems(1, args.points, args.noise_px, jnp.float64, seed=3)
+    l1, l2 = prob.lines1[0], prob.lines2[0]
+    out = []
+    # gem_jax's options first: its trace + lower time is the cold one (the second
+    # configuration reuses equinox's trace caches).
+    for name, opts in (("gem_jax.COMPILER_OPTIONS", gj.COMPILER_OPTIONS),
+                       ("XLA default (fusion emitters on)", {"xla_cpu_use_fusion_emitters": True})):
+        f = jax.jit(lambda a, b: gj.estimate_relative_pose(a, b, throw=False),
+                    compiler_options=opts)
+        t0 = time.perf_counter()
+        lowered = f.trace(l1, l2).lower()
+        t1 = time.perf_counter()
+        comp = lowered.compile()
+        t2 = time.perf_counter()
+        jax.block_until_ready(comp(l1, l2))
+        ts = []
+        for _ in range(args.latency_calls):
+            t3 = time.perf_counter()
+            est = jax.block_until_ready(comp(l1, l2))
+            ts.append(time.perf_counter() - t3)
+        out.append(dict(options=name, trace_lower_s=t1 - t0, compile_s=t2 - t1,
+                        latency_min_us=min(ts) * 1e6,
+                        latency_median_us=float(np.median(ts)) * 1e6,
+                        steps=int(est.steps)))
+    pl = None
+    if not args.no_poselib and C.poselib_available():
+        con = gj.constrained_17pt(l1, l2, throw=False)
+        host = C.camera_bearings(prob)[0]
+        ts = [C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2]
+              for _ in range(args.latency_calls)]
+        pl = dict(latency_min_us=min(ts) * 1e6, latency_median_us=float(np.median(ts)) * 1e6)
+    print("\nOne problem through jax.jit(estimate_relative_pose) (float64, "
+          f"{args.points} points; latency over {args.latency_calls} calls):")
+    print("| options | trace + lower (s) | XLA compile (s) | latency min (us) | latency median (us) |")
+    print("|---|---|---|---|---|")
+    for r in out:
+        print(f"| {r['options']} | {r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | "
+              f"{r['latency_min_us']:.0f} | {r['latency_median_us']:.0f} |")
+    if pl:
+        print(f"| PoseLib refine_generalized_relative_pose, same problem and start | | | "
+              f"{pl['latency_min_us']:.0f} | {pl['latency_median_us']:.0f} |")
+        best = out[0]
+        print(f"gem_jax latency / PoseLib refine: {best['latency_min_us'] / pl['latency_min_us']:.1f}x "
+              f"(min), {best['latency_median_us'] / pl['latency_median_us']:.1f}x (median)")
+    return dict(gem_jax=out, poselib=pl)
+
+
+def versions():
+    import importlib.metadata as md
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "poselib", "pycolmap"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
 def main(argv=None):
     args = parse_args(argv)
-    print(f"backend {jax.default_backend()}, devices {jax.devices()}, {args.points} points, "
-          f"{args.noise_px} px noise\n")
+    devs, device_note = select_device(args)
+    args.devs = devs
+    print(f"backend {devs[0].platform}, devices {devs}, {args.points} points, "
+          f"{args.noise_px} px noise; {versions()}\n")
     rows, used = stage_table(args)
     base = poselib_baseline(args, rows, used)
+    lat = latency_and_compile(args)
     back = backends(args)
     print("\n| stage | dtype | batch | us/problem | problems/s | compile (s) |")
     print("|---|---|---|---|---|---|")
@@ -249,8 +333,9 @@ def main(argv=None):
               f"{r['problems_per_s']:.0f} | {r['compile_s']:.2f} |")
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as fh:
-        json.dump(dict(backend=jax.default_backend(), devices=[str(d) for d in jax.devices()],
-                       config=vars(args), rows=rows, poselib=base, backends=back), fh, indent=2)
+        json.dump(dict(backend=devs[0].platform, devices=[str(d) for d in devs],
+                       device_note=device_note, versions=versions(), config={k: v for k, v in vars(args).items() if k != "devs"},
+                       rows=rows, poselib=base, latency=lat, backends=back), fh, indent=2)
     print(f"\nwritten {args.json}")
 
 

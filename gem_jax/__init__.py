@@ -6,6 +6,7 @@ Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a
 """
 
 from ._batch import batched as batched
+from ._compile import COMPILER_OPTIONS as COMPILER_OPTIONS
 from ._conventions import (
     cam_from_rig as cam_from_rig,
     invert_pose as invert_pose,

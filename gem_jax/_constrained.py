@@ -3,10 +3,10 @@ GEMs only, the (σ+, Γ, Δ) manifold of Theorem 3."""
 
 from typing import Literal
 
-import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._compile import filter_jit
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
 from ._refine import check_input, finish, solve
@@ -45,7 +45,7 @@ def constrained_core(l1, l2, w, ok, central, lin, system, *, max_steps,
     return finish(R, t, code, ok, central, steps, c)
 
 
-@eqx.filter_jit
+@filter_jit
 def constrained_17pt(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],

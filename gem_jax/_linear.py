@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._compile import filter_jit
 from ._errors import RESULTS, check_lines_pair, maybe_throw
 from ._small import det3, eigh, smallest_eigh, solve3, spd_solve
 from . import _vec as V
@@ -191,7 +192,7 @@ def _essential_candidates(E1, E2):
     return jnp.where(jnp.all(jnp.isfinite(Es), axis=(1, 2), keepdims=True), Es, E1)
 
 
-@eqx.filter_jit
+@filter_jit
 def linear_17pt(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],

@@ -2,10 +2,10 @@
 
 from typing import Literal
 
-import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._compile import filter_jit
 from ._constrained import constrained_core
 from ._costs import check_cost
 from ._errors import RESULTS, maybe_throw
@@ -47,7 +47,7 @@ def check_method(method):
         )
 
 
-@eqx.filter_jit
+@filter_jit
 def estimate_relative_pose(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],

@@ -9,13 +9,13 @@ atol)``), which then works on the N residuals with autodiff Jacobians, more slow
 
 from typing import Literal
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
 from . import _vec as V
+from ._compile import filter_jit
 from ._costs import (
     COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, check_cost,
     check_origins,
@@ -117,7 +117,7 @@ def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
     return l1, l2, w, ok, code, origins
 
 
-@eqx.filter_jit
+@filter_jit
 def refine(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],

@@ -23,6 +23,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from . import _vec as V
+from ._compile import filter_jit
 from ._costs import geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
 from ._fivept import essentials as five_point_essentials
@@ -342,7 +343,7 @@ def estimate_relative_pose_robust(
                    chunk=chunk, min_inliers=min_inliers, max_steps=max_steps, throw=throw)
 
 
-@eqx.filter_jit
+@filter_jit
 def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, confidence,
             max_samples, min_samples, chunk, min_inliers, max_steps, throw):
     for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),

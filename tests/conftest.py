@@ -1,3 +1,10 @@
+import os
+
+# The estimators' compiler options (gem_jax.COMPILER_OPTIONS) for every compilation in
+# the tests, including the tests' own jax.jit: about half the XLA compile time.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                           + " --xla_cpu_use_fusion_emitters=false").strip()
+
 import jax
 
 jax.config.update("jax_enable_x64", True)

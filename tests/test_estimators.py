@@ -159,6 +159,12 @@ def test_eager_jit_vmap_agree():
     for b, e in zip(batched, eager):
         np.testing.assert_allclose(b.R[1], e.R, atol=1e-10)
         np.testing.assert_allclose(b.t[1], e.t, atol=1e-10)
+    # Inside a user's jax.jit that captures the data (no tracer among the arguments),
+    # with gem_jax.COMPILER_OPTIONS passed on: the outer jit's options rule, no error.
+    l1, l2 = probs.lines1[1], probs.lines2[1]
+    inner = jax.jit(lambda: gj.estimate_relative_pose(l1, l2, throw=False),
+                    compiler_options=gj.COMPILER_OPTIONS)()
+    np.testing.assert_allclose(inner.R, eager[2].R, atol=1e-10)
 
 
 def _near_truth(seed, num_points=N):

@@ -1,0 +1,40 @@
+"""XLA compiler options for the estimators.
+
+``COMPILER_OPTIONS`` turns off XLA:CPU's newer MLIR fusion emitters
+(``xla_cpu_use_fusion_emitters``), which on this code (about a thousand small fusions:
+unrolled 3×3..18×18 linear algebra and the solver loops) took longer to compile and
+ran no faster: ``jax.jit(estimate_relative_pose)`` for one problem compiled in 8.2 s
+of XLA time with them and 5.4 s without, with the same results and batched speed
+(README, "Compile time"). The public estimators are compiled with these options when
+called directly; called inside a ``jax.jit`` of yours they compile with *your*
+options (JAX accepts compiler options on the outermost ``jit`` only), so pass them
+on: ``jax.jit(f, compiler_options=gem_jax.COMPILER_OPTIONS)``. Other backends ignore
+the option (it is an XLA:CPU debug option).
+"""
+
+import functools
+
+import equinox as eqx
+import jax
+
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def filter_jit(fn):
+    """``eqx.filter_jit(fn)``, with :data:`COMPILER_OPTIONS` where it is the outermost
+    ``jit`` (called on concrete arrays, outside any trace)."""
+    top = eqx.filter_jit(fn, compiler_options=COMPILER_OPTIONS)
+    nested = eqx.filter_jit(fn)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+            return nested(*args, **kwargs)
+        try:
+            return top(*args, **kwargs)
+        except ValueError as e:  # inside a trace that none of the arguments shows
+            if "compiler_options" not in str(e):
+                raise
+            return nested(*args, **kwargs)
+
+    return call
