@@ -55,6 +55,8 @@ def parse_args(argv=None):
                     help="run gem_jax on this platform (the same code; where it has no "
                          "such device the output says so and the run uses the CPU)")
     ap.add_argument("--latency-calls", type=int, default=300)
+    ap.add_argument("--jaxopt", action="store_true",
+                    help="also time jaxopt's Levenberg-Marquardt among the back ends")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))), "results", "benchmark.json"))
     return ap.parse_args(argv)
@@ -184,7 +186,7 @@ def backends(args):
     out = []
     import optimistix as optx
 
-    # One device for every back end: optimistix's solvers fail inside jax.shard_map.
+    # One device for every back end (jaxopt's solver is not LAPACK-free).
     one_device = args.devs[:1]
 
     solvers = {
@@ -203,10 +205,12 @@ def backends(args):
                         compile_s=first - best, median_cost=float(np.median(est.cost)),
                         median_rot_deg=float(np.median(re)),
                         converged=float(np.mean(np.asarray(est.result._value) == 0))))
-    try:
-        import jaxopt
-    except ImportError:
-        jaxopt = None
+    jaxopt = None
+    if args.jaxopt:  # off by default: its Cholesky steps are batched LAPACK calls,
+        try:         # which can deadlock on jaxlib 0.10 (README)
+            import jaxopt
+        except ImportError:
+            pass
     if jaxopt is not None:
         fn = _RESIDUALS["geometric"]
 

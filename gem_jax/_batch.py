@@ -24,9 +24,9 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     last problem, whose results are dropped (one compiled chunk shape). Jittable:
     ``jax.jit(batched(fn))``.
 
-    Known limit: ``refine(..., solver=<optimistix solver>)`` fails inside
-    ``jax.shard_map`` (lineax 0.1.0 raises "pytree does not match out_structure");
-    pass ``devices=jax.devices()[:1]`` for it.
+    ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices
+    (its steps use :class:`gem_jax._lineax.NormalEquations`; lineax's default QR
+    solver failed inside ``jax.shard_map`` and its LAPACK call could deadlock).
     """
     if not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")

@@ -23,6 +23,7 @@ from ._costs import (
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
+from ._lineax import without_lapack
 from ._linear import condition, is_central
 from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
@@ -55,7 +56,7 @@ def _solve_optimistix(l1, l2, w, p1, p2, R0, t0, *, cost, solver, max_steps, cen
     args = (l1, l2, jnp.sqrt(w), p1, p2, R0, t0, G0, gauge)
     fn = RESIDUALS[cost]
     sol = optx.least_squares(
-        fn, solver, jnp.zeros(6, dtype), args=args,
+        fn, without_lapack(solver), jnp.zeros(6, dtype), args=args,
         max_steps=max_steps, throw=False,
     )
     R, t = pose_retract(R0, t0, G0, sol.value)
