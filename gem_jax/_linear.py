@@ -301,7 +301,13 @@ def linear_core(l1, l2, w, ok, code, central):
     # The Schur complement of a PSD matrix is PSD: a clearly negative eigenvalue
     # means the elimination of R was ill-posed (e.g. one line repeated: rank 6);
     # measured ≥ −7e-17 (float64) and −4e-8 (float32) of the trace on valid problems.
+    # And when the reduced system vanishes against the whole one (the E-part is
+    # explained by the R-part: every frame-1 line the same, rank 6), its own spectrum
+    # is rounding noise and the tests above, relative to its trace, can pass: on valid
+    # problems trace S / trace P was measured ≥ 0.014 (11 configurations, both dtypes),
+    # with all frame-1 rows identical ~1e-13.
     rank_def = (null_dim_bad <= tol * jnp.maximum(s_scale, eps)) | (
+        s_scale <= tol * jnp.trace(P)) | (
         sw[0] < -1e3 * eps * s_scale) | (
         ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
     )

@@ -314,6 +314,18 @@ def test_rank_deficient_axial_locally_central_is_reported():
         assert np.all(_codes(est) == gj.RESULTS.rank_deficient._value)
 
 
+def test_rank_deficient_identical_frame1_rows_is_reported():
+    """Every frame-1 line the same (rank 6): the reduced 9×9 system is rounding noise
+    (trace 1e-13 of the whole), whose own spectrum passed the rank tests relative to
+    its trace: problem 5 of this seed came back from the linear stage as a success."""
+    probs = _problems(B, seed=9, num_points=N, noise_px=1.0)
+    l1 = jnp.broadcast_to(probs.lines1[:, :1], probs.lines1.shape)
+    lin, con, ref = pipeline(l1, probs.lines2)
+    for est in (lin, con, ref):
+        assert np.all(_codes(est) == gj.RESULTS.rank_deficient._value)
+        assert np.all(np.isnan(est.R))
+
+
 def test_max_steps_reached_is_reported():
     p = sim.make_problem(jax.random.key(8), num_points=N, noise_px=2.0)
     est = gj.refine(p.lines1, p.lines2, p.R @ gj.so3_exp(jnp.array([0.05, 0.0, 0.0])),
