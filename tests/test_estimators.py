@@ -272,6 +272,39 @@ def test_gradients_through_the_solution_match_finite_differences():
         assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
 
 
+def _loss_constrained(l1, l2):
+    est = gj.constrained_17pt(l1, l2, throw=False)
+    return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+
+
+def test_gradients_of_the_constrained_estimate_match_finite_differences():
+    """The constrained estimate is differentiable too (implicit function theorem at
+    the minimum of its normalized objective, through the conditioning of the lines):
+    ``jax.grad`` and ``jax.jvp`` against central finite differences, 1 px, 20 points."""
+    p = sim.make_problem(jax.random.key(6), num_points=20, noise_px=1.0)
+    assert gj.constrained_17pt(p.lines1, p.lines2, throw=False).result == gj.RESULTS.successful
+    grad_fn = jax.jit(jax.grad(_loss_constrained, argnums=(0, 1)))
+    g = grad_fn(p.lines1, p.lines2)
+    jvp_fn = jax.jit(lambda v1, v2: jax.jvp(_loss_constrained, (p.lines1, p.lines2), (v1, v2))[1])
+    loss = jax.jit(_loss_constrained)
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
+        v2 = jnp.asarray(rng.normal(size=p.lines2.shape))
+        h = 1e-6
+        fd = (loss(p.lines1 + h * v1, p.lines2 + h * v2)
+              - loss(p.lines1 - h * v1, p.lines2 - h * v2)) / (2 * h)
+        vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
+        assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
+        assert abs(float(jvp_fn(v1, v2) - fd)) < 1e-4 * abs(float(fd)) + 1e-8
+    # At the identity pose with zero translation (cross-camera pairs: well posed there),
+    # the gradient is finite.
+    p0 = sim.make_problem(jax.random.key(7), num_points=20, noise_px=1.0, mode="cross_camera",
+                          rotation=jnp.eye(3), translation=jnp.zeros(3))
+    g0 = grad_fn(p0.lines1, p0.lines2)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g0)
+
+
 @pytest.mark.parametrize("jit", [False, True])
 def test_bad_shapes_raise_value_error(jit):
     wrap = jax.jit if jit else (lambda f: f)
