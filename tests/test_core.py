@@ -219,7 +219,7 @@ def test_small_linear_algebra_matches_numpy():
     # The QR factor: RᵀR = MᵀM, upper triangular, also for m < n (zero rows added).
     for m, n in ((30, 18), (6, 18)):
         M = rng.normal(size=(m, n))
-        Rq = np.asarray(_small.qr_r(jnp.asarray(M)))
+        Rq = np.asarray(jax.jit(_small.qr_r)(jnp.asarray(M)))
         assert Rq.shape == (n, n) and np.all(np.tril(Rq, -1) == 0)
         np.testing.assert_allclose(Rq.T @ Rq, M.T @ M, atol=1e-12)
     g = jax.grad(lambda M: _small.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
