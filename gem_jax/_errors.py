@@ -29,6 +29,9 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       correspondences a sample needs, or the best pose explains fewer than
       ``min_inliers``.
     - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
+    - ``scale_diverged``: the iterations ran off along the scale of ``t`` (more than
+      10⁶ times the size of the data): these correspondences do not determine the
+      metric scale (e.g. high noise on a rig that is small against its scene).
     - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did
       not converge within ``max_steps``), ...
 
@@ -46,6 +49,11 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
         "or origins right?)."
     )
     bad_threshold = "The inlier threshold must be a positive, finite number of radians."
+    scale_diverged = (
+        "The translation ran off to more than 1e6 times the size of the data: the "
+        "correspondences do not determine the metric scale of t (high noise on a rig "
+        "small against its scene?)."
+    )
 
 
 def check_array(x, name: str, shape: tuple, *, floating: bool = True):

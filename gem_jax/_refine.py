@@ -72,8 +72,9 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     the mean squared pivot baseline (built-in solvers only)."""
     p1, p2 = pivots(l1, l2, origins)
     if not _is_builtin(solver):
-        return _solve_optimistix(l1, l2, w, p1, p2, R0, t0, cost=cost, solver=solver,
-                                 max_steps=max_steps, central=central)
+        out = _solve_optimistix(l1, l2, w, p1, p2, R0, t0, cost=cost, solver=solver,
+                                max_steps=max_steps, central=central)
+        return _check_scale(*out)
     dtype = l1.dtype
     sl1, sl2, sw_, sp1, sp2, R0, t0 = stop_gradient_tree((l1, l2, w, p1, p2, R0, t0))
     G0, _ = translation_frame(t0)
@@ -91,7 +92,20 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     )
     R, t = at_solution(COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge, p1, p2))
     res = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
-    return R, t, res, steps, c
+    return _check_scale(R, t, res, steps, c)
+
+
+# In the conditioned coordinates the solvers work in (lines at unit RMS distance from
+# their meeting point), a translation this long means the cost decreased along the
+# scale of t without bound: measured on 1 of 1000 problems at 4-5 px in the default
+# sweep (the constrained estimate's ‖t‖ 1e9-1e10 m against ~1 m, from a linear start
+# with ‖t‖ 0.02-0.06); a legitimate 1000 m baseline over a 5 m scene is ~200 here.
+_MAX_CONDITIONED_T = 1e6
+
+
+def _check_scale(R, t, res, steps, c):
+    diverged = ~(jnp.linalg.norm(t) <= _MAX_CONDITIONED_T) & jnp.all(jnp.isfinite(t))
+    return R, t, RESULTS.where(diverged, RESULTS.scale_diverged, res), steps, c
 
 
 def finish(R, t, code, ok, central, steps, cost):

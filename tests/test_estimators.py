@@ -359,6 +359,17 @@ def test_rank_deficient_identical_frame1_rows_is_reported():
         assert np.all(np.isnan(est.R))
 
 
+def test_scale_running_off_is_reported():
+    """Problem 226 of the default sweep's 5 px level: the linear start has ‖t‖ 0.055
+    against 1.03, and the constrained objective decreases along the scale of t without
+    bound (Gauss-Newton reached ‖t‖ ~1e10 m and stopped on a flat cost, a success
+    code before). Now ``scale_diverged`` with a NaN pose."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(0), 10), 1000)
+    p = sim.make_problem(keys[226], num_points=100, noise_px=5.0, fov_deg=120.0)
+    est = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
+    assert est.result == gj.RESULTS.scale_diverged and np.all(np.isnan(est.t))
+
+
 def test_max_steps_reached_is_reported():
     p = sim.make_problem(jax.random.key(8), num_points=N, noise_px=2.0)
     est = gj.refine(p.lines1, p.lines2, p.R @ gj.so3_exp(jnp.array([0.05, 0.0, 0.0])),
