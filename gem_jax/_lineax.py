@@ -20,13 +20,13 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-from ._small import spd_solve
+from ._small import rounding_floor, spd_solve
 
 
 class NormalEquations(lx.AbstractLinearSolver):
     """Least squares ``min ‖A x − b‖`` through the normal equations ``AᵀA x = Aᵀb``
     (``A`` materialized, m × n with m ≥ n, full column rank), solved by unpivoted
-    Gauss-Jordan with a rounding-level floor ``10 ε diag(AᵀA)``. Squares the condition
+    Gauss-Jordan with the rounding floor of the built-in solvers. Squares the condition
     number: fine for the well-scaled 6-column pose Jacobians of :func:`refine`, not a
     general-purpose solver."""
 
@@ -34,9 +34,7 @@ class NormalEquations(lx.AbstractLinearSolver):
         del options
         A = operator.as_matrix()
         H = A.T @ A
-        eps = jnp.finfo(H.dtype).eps
-        d = jnp.diagonal(H)
-        H = H + jnp.diag(10 * eps * d + eps * eps * jnp.max(d))
+        H = H + jnp.diag(rounding_floor(jnp.diagonal(H)))
         return A, H, eqx.filter_eval_shape(lambda: operator.in_structure())
 
     def compute(self, state, vector, options: dict[str, Any]):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from ._manifold import pose_retract
-from ._small import inverse, spd_solve
+from ._small import inverse, rounding_floor, spd_solve
 from ._so3 import skew
 
 
@@ -60,16 +60,13 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
     """
     dtype = t0.dtype
     tol, ftol = tolerances(dtype)
-    eps = jnp.finfo(dtype).eps
     pen = jnp.zeros(6, dtype).at[0].set(gauge)
 
     def solve(H, g, lam):
-        # The floor is relative to each diagonal entry, not to the largest: the
-        # curvature along the scale of t is often ~1e-6 of the largest (a rig small
-        # against its scene), and a floor of 10 ε max(D) in float32 damped that
-        # direction to linear convergence (ratio ~0.85, 10-30 steps; README).
+        # (A floor of 10 ε max(D) instead damped the scale of t in float32 to linear
+        # convergence: ratio ~0.85 per step, 10-30 steps.)
         D = jnp.diagonal(H)
-        reg = lam * D + pen + 10 * eps * D + eps * eps * jnp.max(D)
+        reg = lam * D + pen + rounding_floor(D)
         return -spd_solve(H + jnp.diag(reg), g[:, None])[:, 0]
 
     c0, H0, g0 = normal_eq(R0, t0)

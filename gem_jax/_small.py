@@ -58,6 +58,15 @@ def spd_solve(A, B):
     return gauss_jordan(jnp.concatenate([A, B], 1), pivot=False)
 
 
+def rounding_floor(D):
+    """The diagonal added to a Gauss-Newton matrix with diagonal ``D`` before an
+    unpivoted solve: ``10 ε D`` (relative to each entry: a weak direction, such as the
+    scale of t at ~1e-6 of the largest entry, is not damped; README "Reliability")
+    plus ``ε² max(D)`` against an exactly zero column."""
+    eps = jnp.finfo(D.dtype).eps
+    return 10 * eps * D + eps * eps * jnp.max(D)
+
+
 def qr_r(M):
     """The triangular factor ``R`` (n, n) of a QR factorization of ``M`` (m, n)
     (``RᵀR = MᵀM``; zero rows are appended when m < n), by n Householder
