@@ -31,6 +31,27 @@ def algebraic_residuals(
     return V.dot(d2, V.add(V.cross(V.const(t), Rd1), V.mv(R, m1))) + V.dot(m2, Rd1)
 
 
+def _pivot_baseline(R, t, d1, p1, p2):
+    """Ray 1 in frame 2 (direction ``a = R d1``, pivot ``R p1 + t``; ``u = R p1``) and
+    the baseline ``q = t + u − p2`` from pivot 2 to it."""
+    a, u = V.mv(R, d1), V.mv(R, p1)
+    return a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
+
+
+def behind(R, t, d1, d2, p1, p2, min_parallax):
+    """Cheirality: ``True`` (N,) where the two rays, triangulated at ``(R, t)`` (the
+    closest points ``p2 + λ2 d2`` and ``R (p1 + λ1 d1) + t``), meet behind either
+    pivot (``λ1 < 0`` or ``λ2 < 0``) although they cross at an angle whose sine
+    exceeds ``min_parallax``. Below that angle the sign of a depth is noise (distant
+    points, zero baseline) and nothing is claimed. Meaningful where the pivots are the
+    camera centres (the ``origins``). With ``c = a · d2``, ``(1 − c²) λ1 = c (q·d2) −
+    q·a`` and ``(1 − c²) λ2 = q·d2 − c (q·a)``."""
+    a, _, q = _pivot_baseline(R, t, d1, p1, p2)
+    c, qd, qa = V.dot(a, d2), V.dot(q, d2), V.dot(q, a)
+    crossing = 1.0 - c * c > min_parallax * min_parallax
+    return crossing & ((c * qd - qa < 0) | (qd - c * qa < 0))
+
+
 def sampson(R, t, d1, d2, p1, p2, jacobian):
     """Sampson residuals (tuple-vector inputs, see :mod:`gem_jax._vec`) and, if asked,
     their derivatives with respect to ``(δt, ω)`` with ``t → t + δt`` and
@@ -41,8 +62,7 @@ def sampson(R, t, d1, d2, p1, p2, jacobian):
     and ``d2 · (q × a)`` both equal ``num`` the Sampson denominator collapses to
     ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
     """
-    a, u = V.mv(R, d1), V.mv(R, p1)
-    q = V.add(V.const(t), u, V.scale(-1.0, p2))
+    a, u, q = _pivot_baseline(R, t, d1, p1, p2)
     c = V.cross(a, d2)
     num, qd, qa = V.dot(q, c), V.dot(q, d2), V.dot(q, a)
     den2 = 2 * V.dot(q, q) - qd * qd - qa * qa - 2 * num * num

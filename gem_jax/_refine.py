@@ -103,9 +103,14 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
 _MAX_CONDITIONED_T = 1e6
 
 
+def scale_ran_off(t):
+    """True for a finite translation ``t`` (conditioned coordinates) beyond
+    ``_MAX_CONDITIONED_T``."""
+    return ~(jnp.linalg.norm(t) <= _MAX_CONDITIONED_T) & jnp.all(jnp.isfinite(t))
+
+
 def _check_scale(R, t, res, steps, c):
-    diverged = ~(jnp.linalg.norm(t) <= _MAX_CONDITIONED_T) & jnp.all(jnp.isfinite(t))
-    return R, t, RESULTS.where(diverged, RESULTS.scale_diverged, res), steps, c
+    return R, t, RESULTS.where(scale_ran_off(t), RESULTS.scale_diverged, res), steps, c
 
 
 def finish(R, t, code, ok, central, steps, cost):

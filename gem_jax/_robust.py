@@ -24,18 +24,19 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from . import _vec as V
 from ._compile import filter_jit
-from ._costs import geometric_normal_eq, pivots, sampson
+from ._costs import behind, geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
 from ._fivept import essentials as five_point_essentials
-from ._gem import translation_frame
-from ._linear import is_central
+from ._gem import gem_matrix, translation_frame
+from ._linear import condition, is_central
 from ._lsq import minimize_pose
-from ._refine import check_input, refine_core
+from ._refine import check_input, refine_core, scale_ran_off
 from ._small import cofactor3, det3
 from ._so3 import skew
 from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
+PARALLAX = 4.0  # the cheirality test's smallest crossing angle, in thresholds
 
 
 class RobustPoseEstimate(eqx.Module):
@@ -43,8 +44,11 @@ class RobustPoseEstimate(eqx.Module):
     :class:`gem_jax.PoseEstimate` (``R``, ``t``, ``result``, ``matrix``,
     ``scale_observable``, ``steps``, ``cost`` of the final refinement on the inliers),
     plus ``inliers`` (N,) bool (geometric error below the threshold at the returned
-    pose; never true where the weight is 0), ``num_inliers`` and ``samples`` (the
-    number of RANSAC samples drawn, up to ten hypotheses each)."""
+    pose; never true where the weight is 0), ``num_inliers``, ``samples`` (the
+    number of RANSAC samples drawn, up to ten hypotheses each) and ``refined``
+    (False where the final refinement did not converge and the LO-RANSAC pose is
+    returned instead; ``steps`` and ``cost`` are then the refinement's steps and the
+    cost at the returned pose)."""
 
     R: Float[Array, "3 3"]
     t: Float[Array, "3"]
@@ -56,6 +60,7 @@ class RobustPoseEstimate(eqx.Module):
     inliers: Bool[Array, " n"]
     num_inliers: Int[Array, ""]
     samples: Int[Array, ""]
+    refined: Bool[Array, ""]
 
 
 def _poses_from_essential(E):
@@ -179,10 +184,22 @@ def _draw(key, cdf, start, size, n_valid):
     return members, y, others > 0
 
 
-def _scores(R, t, cols, w, c2):
-    """MSAC score ``Σ w min(r², c²)`` and inlier count of one pose."""
+def _errors2(R, t, cols, parallax):
+    """Squared Sampson errors of one pose, ``inf`` where not finite and, with
+    ``parallax`` (the rays' origins known), where the pair triangulates behind a camera
+    at a crossing angle above ``parallax`` (:func:`gem_jax._costs.behind`): the Sampson
+    error is blind to the sign of depth, which is what tells a pose from its twisted
+    pair."""
     r = sampson(R, t, *cols, False)
     r2 = jnp.where(jnp.isfinite(r), r * r, jnp.inf)
+    if parallax is None:
+        return r2
+    return jnp.where(behind(R, t, *cols, parallax), jnp.inf, r2)
+
+
+def _scores(R, t, cols, w, c2, parallax):
+    """MSAC score ``Σ w min(r², c²)`` and inlier count of one pose."""
+    r2 = _errors2(R, t, cols, parallax)
     score = jnp.sum(w * jnp.minimum(r2, c2))
     return score, jnp.sum((w > 0) & (r2 < c2))
 
@@ -201,8 +218,8 @@ def _gather(cols, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], cols)
 
 
-def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_samples,
-            min_samples, chunk, preview=24, finalists=4):
+def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
+            max_samples, min_samples, chunk, preview=24, finalists=4):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
     camera pair had five correspondences.
@@ -221,7 +238,7 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_sample
     sampleable = cdf[-1] > 0
     cdf = jnp.where(sampleable, cdf, jnp.arange(1, cdf.shape[0] + 1, dtype=dtype))
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
-    score_all = jax.vmap(_scores, (0, 0, None, None, None))
+    score_all = jax.vmap(_scores, (0, 0, None, None, None, None))
 
     def hyp(k):
         mem, j, has_other = _draw(k, cdf, start, size, n_valid)
@@ -234,15 +251,16 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_sample
         Rs, ts = jax.vmap(hyp)(jax.random.split(kh, chunk))
         Rs, ts = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
         pv = jnp.floor(jax.random.uniform(kp, (preview,)) * n_valid).astype(jnp.int32)
-        psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2)
+        psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2, parallax)
         psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
         _, top = jax.lax.top_k(-psc, finalists)
-        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2)
+        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
         i = top[jnp.argmin(sc)]
         better = jnp.min(sc) < s.score
-        R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, rounds=1, steps=2)
-        sc1, cnt1 = _scores(R1, t1, scols, sw, c2)
+        R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
+                                     steps=2)
+        sc1, cnt1 = _scores(R1, t1, scols, sw, c2, parallax)
         R = jnp.where(better, R1, s.R)
         t = jnp.where(better, t1, s.t)
         score = jnp.where(better, sc1, s.score)
@@ -261,18 +279,17 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, key, central, *, confidence, max_sample
     return s.R, s.t, s.count, s.k, sampleable
 
 
-def _local_optimization(R, t, cols, w, c2, rounds, steps):
+def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps):
     """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers;
     a round is kept only if it lowers the MSAC score."""
-    score, _ = _scores(R, t, cols, w, c2)
+    score, _ = _scores(R, t, cols, w, c2, parallax)
     for _ in range(rounds):
-        r = sampson(R, t, *cols, False)
-        inl = (w > 0) & (r * r < c2)
+        inl = (w > 0) & (_errors2(R, t, cols, parallax) < c2)
         G, _ = translation_frame(t)
         ne = geometric_normal_eq(cols + (jnp.sqrt(w * inl),), G)
         R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
                                    gauge=jnp.zeros((), t.dtype))
-        s1, _ = _scores(R1, t1, cols, w, c2)
+        s1, _ = _scores(R1, t1, cols, w, c2, parallax)
         better = jnp.isfinite(s1) & (s1 < score)
         R, t, score = jnp.where(better, R1, R), jnp.where(better, t1, t), jnp.where(better, s1, score)
     return R, t
@@ -321,7 +338,13 @@ def estimate_relative_pose_robust(
     ``min_samples``, at most ``max_samples``). The best pose then gets three rounds
     of Gauss-Newton on its inliers (kept when the score drops), and the result is
     :func:`refine` (geometric cost) on the final inliers, which are recomputed at the
-    refined pose. Needs a camera pair with at least five correspondences; the metric
+    refined pose. With origins, a correspondence whose rays meet behind either camera
+    (crossing at more than four thresholds, below which the sign of a depth is noise)
+    is an outlier of every pose (cheirality: the Sampson error alone cannot tell a pose
+    from its twisted pair, 180° off). Where the final refinement does not converge (out
+    of steps, or its scale running off: a nearly central rig), the LO-RANSAC pose is
+    returned with a success code and ``refined`` False; where the scale of that pose has
+    run off too, ``t`` is its unit direction and ``scale_observable`` False. Needs a camera pair with at least five correspondences; the metric
     scale needs a second pair (non-central data). Under ``gem_jax.batched`` use
     ``batch_size=1``: the samples of one problem are already vectorized, and a
     vmapped loop runs as long as its slowest problem (measured 29 ms against 49 ms
@@ -333,7 +356,7 @@ def estimate_relative_pose_robust(
     best pose has fewer than ``min_inliers`` inliers (default 12: a pose fitted to a
     sample of six explains those six, whatever they are), ``RESULTS.bad_threshold``
     for a non-positive or non-finite traced ``threshold``. Gradients: through the
-    final refinement, with the inlier set held fixed.
+    final refinement, with the inlier set held fixed (zero where ``refined`` is False).
     """
     if isinstance(threshold, (int, float)) and not (np.isfinite(threshold) and threshold > 0):
         raise ValueError(f"`threshold` must be a positive number of radians, got {threshold!r}.")
@@ -369,23 +392,40 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     sl1, sl2, sw = jax.lax.stop_gradient((l1, l2, w))
     scols = jax.tree_util.tree_map(jax.lax.stop_gradient, cols)
 
+    # The cheirality test needs the camera centres; below this crossing angle (in
+    # thresholds) the sign of a triangulated depth is left to the noise.
+    parallax = None if origins is None else PARALLAX * jnp.sqrt(c2)
     R, t, count, samples, sampleable = _ransac(
-        sl1, sl2, p1, p2, sw, scols, c2, key, central, confidence=confidence,
+        sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, confidence=confidence,
         max_samples=max_samples, min_samples=min_samples, chunk=chunk)
-    R, t = _local_optimization(R, t, scols, sw, c2, rounds=3, steps=10)
-    r = sampson(R, t, *scols, False)
-    inl = (sw > 0) & (r * r < c2)
+    R, t = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3, steps=10)
+    e2 = _errors2(R, t, scols, parallax)
+    inl = (sw > 0) & (e2 < c2)
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
     ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
                       solver="gauss_newton", max_steps=max_steps, origins=origins)
-    r = sampson(ref.R, ref.t, *scols, False)
-    inl = ok & (sw > 0) & (r * r < c2)
-    code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, ref.result)
+    # A refinement that does not converge (out of steps, or its scale running off
+    # along a flat valley) leaves the LO-RANSAC pose standing: the better of it and the
+    # last iterate by the MSAC score, with a success code and ``refined`` False. Where
+    # that pose's scale has run off too, the data do not fix the metric scale: its
+    # direction is returned as a unit ``t`` with ``scale_observable`` False.
+    stalled = (ref.result == RESULTS.nonlinear_max_steps_reached) | (
+        ref.result == RESULTS.scale_diverged)
+    use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0]
+                         <= _scores(R, t, scols, sw, c2, parallax)[0])
+    Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
+    runaway = stalled & scale_ran_off(condition(l1, l2, w * inl).pose_to_conditioned(Rf, tf)[1])
+    tf = jnp.where(runaway, tf / jnp.linalg.norm(jnp.where(runaway, tf, 1.0)), tf)
+    e2f = _errors2(jax.lax.stop_gradient(Rf), jax.lax.stop_gradient(tf), scols, parallax)
+    cost = jnp.where(stalled, jnp.sum(sw * jnp.where(inl, e2f, 0.0)), ref.cost)
+    code = RESULTS.where(ok & stalled, RESULTS.successful, ref.result)
+    code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, code)
+    inl = ok & (sw > 0) & (e2f < c2)
     # No pose explains the data, or refinement failed: NaN, never a plausible pose.
     none = ~enough | no_estimate(code)
     inl = inl & ~none
     out = RobustPoseEstimate(
-        nan_if(none, ref.R), nan_if(none, ref.t), code, nan_if(none, ref.matrix),
-        ref.scale_observable, ref.steps, nan_if(none, ref.cost), inl, jnp.sum(inl),
-        samples)
+        nan_if(none, Rf), nan_if(none, tf), code, nan_if(none, gem_matrix(Rf, tf)),
+        ref.scale_observable & ~runaway, ref.steps, nan_if(none, cost), inl, jnp.sum(inl),
+        samples, ~stalled & ~none)
     return maybe_throw(out, code, throw)

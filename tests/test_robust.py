@@ -134,6 +134,50 @@ def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
     np.testing.assert_array_equal(again.R, est.R)
 
 
+def test_cheirality_tells_a_pose_from_its_twisted_pair():
+    """The Sampson error is blind to the sign of depth: on a central rig the twisted
+    pair (R turned by π about the baseline) fits every correspondence as well as the
+    true pose. `behind` flags it (most rays meet behind a camera) and not the true
+    pose, also at zero baseline, where every depth is noise (1 px here)."""
+    from gem_jax._costs import behind
+    from gem_jax import _vec as V
+    for t in (None, jnp.zeros(3)):
+        p = sim.make_problem(jax.random.key(3), num_points=N, rig="central", noise_px=1.0,
+                             fov_deg=120.0, translation=t)
+        d1, d2 = V.cols(p.lines1[:, :3]), V.cols(p.lines2[:, :3])
+        o1, o2 = V.cols(p.origins1), V.cols(p.origins2)
+        flags = lambda R, t: np.asarray(behind(R, t, d1, d2, o1, o2, 4 * 2.0 / 800))
+        assert not flags(p.R, p.t).any()
+        if t is None:
+            b = p.t / jnp.linalg.norm(p.t)
+            twisted = (2 * jnp.outer(b, b) - jnp.eye(3)) @ p.R  # rotation by π about b
+            r = gj.geometric_residuals(twisted, p.t, p.lines1, p.lines2, p.origins1,
+                                       p.origins2)
+            assert np.abs(np.asarray(r)).max() < 4 / 800  # as good a fit as the truth
+            assert flags(twisted, p.t).mean() > 0.9
+
+
+def test_robust_nearly_central_rig():
+    """Cameras 1 mm apart, 1 px noise, 25 % outliers: the metric scale is barely
+    determined and the final refinement may run off along it. The rotation is kept
+    (success, under 0.5°); a refinement that did not converge says so (`refined`
+    False), and a runaway scale comes back as a unit `t` with `scale_observable`
+    False. Before the cheirality test two of these twelve were silent twisted pairs,
+    180° off with a success code."""
+    for seed in (4, 5, 6):
+        probs = _problems(B, seed=seed, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
+                          offset=1e-3)
+        est = _run(probs, 2.0 / 800)
+        assert np.all(np.asarray(est.result._value) == 0)
+        assert _rot_err(est, probs).max() < 0.5
+        tn = np.linalg.norm(np.asarray(est.t), axis=1)
+        unobservable = ~np.asarray(est.scale_observable)
+        np.testing.assert_allclose(tn[unobservable], 1.0, rtol=1e-12)
+        assert np.all(tn < 100 * np.linalg.norm(np.asarray(probs.t), axis=1))
+        assert np.all(np.asarray(est.refined) | unobservable | (tn < 1e3))
+        assert np.all(np.isfinite(np.asarray(est.cost)))
+
+
 def test_robust_bad_input():
     p = sim.make_problem(jax.random.key(0), num_points=N)
     args = (p.lines1, p.lines2)
