@@ -1,6 +1,6 @@
 """Robust relative pose with wrong matches: gem_jax against PoseLib's and pycolmap's
-generalized relative pose (LO-RANSAC, 6-point minimal solver) on the same problems,
-in the same run.
+generalized relative pose (LO-RANSAC; PoseLib with the 5+1 minimal solver, COLMAP with the
+generalized 6-point one) on the same problems, in the same run.
 
 OpenGV's non-central protocol (gem_jax.sim: 4 cameras at 0.5 m, 120° field of view,
 100 correspondences, 1 px uniform noise of an 800 px camera); a fraction of the

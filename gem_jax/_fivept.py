@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _vec as V
 from ._small import gauss_jordan
 
 _LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
@@ -132,9 +133,7 @@ def _real_roots(n, iters):
     n = n / jnp.max(jnp.abs(n))
     q = jnp.asarray(_VQ, dtype) @ n
     change = (q[:-1] * q[1:]) < 0
-    rank = jnp.cumsum(change) - 1
-    slot = change[None, :] & (rank[None, :] == jnp.arange(ROOTS)[:, None])  # (10, GRID)
-    idx = jnp.sum(jnp.where(slot, jnp.arange(GRID)[None, :], 0), -1)
+    idx = jnp.nonzero(change, size=ROOTS, fill_value=0)[0]
     valid = jnp.arange(ROOTS) < jnp.sum(change)
     th, zb, wb = (jnp.asarray(a, dtype) for a in (_TH, _ZB, _WB))
     use_w = jnp.abs(th[idx] + th[idx + 1]) > jnp.pi / 2
@@ -176,14 +175,17 @@ def essentials(d1, d2):
     B = _bz(G)
     z, valid = _real_roots(_det_poly(B), iters=6)
 
-    def one(z):
-        Bz = jnp.stack([jnp.stack([_polyval(p, z)[0] for p in row]) for row in B])
-        xs = jnp.stack([jnp.cross(Bz[0], Bz[1]), jnp.cross(Bz[0], Bz[2]),
-                        jnp.cross(Bz[1], Bz[2])])
-        v = xs[jnp.argmax(jnp.sum(xs * xs, -1))]
-        E = (v[0] * X + v[1] * Y + v[2] * (z * Z + W))  # (x, y, 1) ∝ v
-        return E / jnp.linalg.norm(E)
-
-    Es = jax.vmap(one)(z)
+    # (x, y, 1) ∝ the null vector of B(z): the largest cross product of two rows,
+    # for all ten roots at once (selects, not gathers: cheaper under vmap).
+    Bz = [[_polyval(p, z)[0] for p in row] for row in B]  # 3 × 3 of (10,)
+    xs = [V.cross(Bz[0], Bz[1]), V.cross(Bz[0], Bz[2]), V.cross(Bz[1], Bz[2])]
+    n2 = [sum(c * c for c in x) for x in xs]
+    pick1 = n2[1] > n2[0]
+    v = [jnp.where(pick1, b, a) for a, b in zip(xs[0], xs[1])]
+    pick2 = n2[2] > jnp.maximum(n2[0], n2[1])
+    v = [jnp.where(pick2, b, a) for a, b in zip(v, xs[2])]
+    Es = (v[0][:, None, None] * X + v[1][:, None, None] * Y
+          + v[2][:, None, None] * (z[:, None, None] * Z + W))
+    Es = Es * jax.lax.rsqrt(jnp.sum(Es * Es, axis=(1, 2)))[:, None, None]
     valid = valid & jnp.all(jnp.isfinite(Es), axis=(1, 2))
     return Es, valid

@@ -8,12 +8,13 @@ problem, ``d2ᵀ [b]× R d1 = 0`` with the rig rotation ``R`` and the pair's bas
 ``b = R c_a + t − c_b`` (directions in the rig frames), so five of them give
 ``[b]× R`` by Nistér's five-point solver (:mod:`gem_jax._fivept`, up to ten roots),
 each root two rotations in closed form (the one that puts the five points in front
-of both cameras is kept), and one correspondence of another camera pair fixes the
-metric length of ``b``, hence ``t``. Groups of correspondences are found from the
-rays' origins (equal origins in frame 1 and in frame 2: one camera pair). PoseLib and
-COLMAP score their hypotheses on the same per-pair essential matrices; their minimal
-sampler takes six correspondences of any pairs (Stewénius' generalized 6-point solver,
-64 solutions), ours six, five of them from one pair.
+of both cameras is kept), and a correspondence of another camera pair fixes the
+metric length of ``b``, hence ``t`` (we try several per sample). Groups of
+correspondences are found from the rays' origins (equal origins in frame 1 and in
+frame 2: one camera pair). PoseLib's generalized relative pose samples the same "5+1"
+(``GeneralizedRelativePoseEstimator::generate_models``: a camera pair uniformly, five
+of its correspondences, one of another pair); COLMAP's takes six correspondences of
+any pairs (Stewénius' generalized six-point solver).
 """
 
 import equinox as eqx
@@ -97,41 +98,39 @@ def _depths_positive(R, B, d1, d2):
 
 
 def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
-    """Up to ten poses from five correspondences of one camera pair (centres ``ca``
-    in frame 1, ``cb`` in frame 2; lines (5, 6)) and one correspondence
-    ``(l1j, l2j)`` of another pair that fixes the length of the baseline (unit length
-    where there is none: the scale is then unobservable). Each real root of the
-    five-point problem gives two rotations; the one that puts more of the five points
-    in front of both cameras is kept. Invalid hypotheses are NaN."""
+    """Up to ``10 K`` poses from five correspondences of one camera pair (centres
+    ``ca`` in frame 1, ``cb`` in frame 2; lines (5, 6)) and ``K`` correspondences
+    ``(l1j, l2j)`` (K, 6) of other pairs, each of which fixes the length of the
+    baseline (unit length where there is none: the scale is then unobservable). Each
+    real root of the five-point problem gives two rotations and a baseline direction
+    up to sign; of the four, the one that puts most of the five points in front of
+    both cameras is kept, and a scale correspondence that puts the baseline the other
+    way round gives no hypothesis. Invalid hypotheses are NaN."""
     d1, d2 = l1s[:, :3], l2s[:, :3]
     Es, valid = five_point_essentials(d1, d2)
 
-    def translation(R, b):
-        t0 = cb - R @ ca  # t = t0 + s b
+    def translation(R, b, l1j, l2j):
+        t0 = cb - R @ ca  # t = t0 + s b, the pair's baseline R ca + t − cb = s b
         g = jnp.cross(R @ l1j[:3], l2j[:3])
         h = l2j[:3] @ (R @ l1j[3:]) + l2j[3:] @ (R @ l1j[:3])
         den = g @ b
         s = -(g @ t0 + h) / jnp.where(den == 0, 1.0, den)
-        return t0 + jnp.where(has_other, s, 1.0) * b
+        s = jnp.where(has_other, jnp.where(s > 0, s, jnp.nan), 1.0)
+        return t0 + s * b
 
     def one(E):
         Rs, b = _poses_from_essential(E)
-        ts = jax.vmap(translation, (0, None))(Rs, b)
-        B = ts + Rs @ ca - cb  # the baseline of the pair, in frame 2
-        # Central data: the sign of the unit baseline is free too.
-        B = jnp.concatenate([B, -B])
-        Rs4, ts4 = jnp.concatenate([Rs, Rs]), jnp.concatenate([ts, ts - 2 * B[:2]])
-        cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B, d1, d2)
-        cnt = jnp.where(jnp.arange(4) < 2, cnt, jnp.where(has_other, -1, cnt))
+        Rs4, B4 = jnp.concatenate([Rs, Rs]), jnp.stack([b, b, -b, -b])
+        cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B4, d1, d2)
         i = jnp.argmax(cnt)
-        return Rs4[i], ts4[i]
+        R, b = Rs4[i], B4[i]
+        ts = jax.vmap(translation, (None, None, 0, 0))(R, b, l1j, l2j)
+        return jnp.broadcast_to(R, ts.shape[:1] + (3, 3)), ts
 
-    Rs, ts = jax.vmap(one)(Es)
-    return nan_if_rows(~valid, Rs), nan_if_rows(~valid, ts)
-
-
-def nan_if_rows(bad, x):
-    return jnp.where(bad.reshape(bad.shape + (1,) * (x.ndim - 1)), jnp.nan, x)
+    Rs, ts = jax.vmap(one)(Es)  # (10, K, ...)
+    Rs = jnp.where(valid[:, None, None, None], Rs, jnp.nan)
+    ts = jnp.where(valid[:, None, None], ts, jnp.nan)
+    return Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
 
 
 def _groups(o1, o2, valid):
@@ -155,30 +154,34 @@ def _groups(o1, o2, valid):
     return order, start, size, jnp.sum(valid)
 
 
-def _distinct(key, count, size):
-    """``count`` distinct integers uniform in ``[0, size)`` (size ≥ count): each new
-    draw ranks among the values not yet drawn."""
-    u = jax.random.uniform(key, (count,))
-    chosen = jnp.zeros((0,), jnp.int32)
-    for j in range(count):
-        x = jnp.minimum(jnp.floor(u[j] * (size - j)).astype(jnp.int32), size - j - 1)
-        for i in range(j):  # chosen is sorted ascending
-            x = x + (x >= chosen[i])
-        chosen = jnp.sort(jnp.concatenate([chosen, x[None]]))
-    return chosen
+def _distinct(u, size):
+    """``len(u)`` distinct integers uniform in ``[0, size)`` (size ≥ len(u)) from as
+    many uniforms ``u`` in [0, 1): Floyd's algorithm (no sort, no rejection)."""
+    k = u.shape[0]
+    chosen = []
+    for i in range(k):
+        j = size - k + i
+        x = jnp.minimum(jnp.floor(u[i] * (j + 1)).astype(jnp.int32), j)
+        taken = jnp.any(jnp.stack([x == c for c in chosen])) if chosen else False
+        chosen.append(jnp.where(taken, j, x))
+    return jnp.stack(chosen)
 
 
-def _draw(key, cdf, start, size, n_valid):
-    """One sample: sorted positions of ``SAMPLE`` correspondences of one camera pair
-    (the anchor drawn uniformly among those whose pair has enough) and one of another
-    pair."""
-    ka, kb, kc = jax.random.split(key, 3)
-    p = jnp.searchsorted(cdf, jax.random.uniform(ka, (), cdf.dtype) * cdf[-1], side="right")
+DRAWS = 1 + SAMPLE  # uniforms per sample, plus one per scale correspondence
+
+
+def _draw(u, cdf, start, size, n_valid):
+    """One sample from the uniforms ``u`` (``DRAWS + K``,): positions (sorted by camera
+    pair) of ``SAMPLE`` correspondences of one camera pair (the anchor drawn uniformly
+    among those whose pair has enough) and ``K`` of other pairs (independently, so
+    possibly repeated)."""
+    p = jnp.searchsorted(cdf, u[0].astype(cdf.dtype) * cdf[-1], side="right",
+                         method="compare_all")
     p = jnp.minimum(p, cdf.shape[0] - 1)
     st, sz = start[p], size[p]
-    members = st + _distinct(kb, SAMPLE, sz)
+    members = st + _distinct(u[1:DRAWS], sz)
     others = n_valid - sz
-    y = jnp.floor(jax.random.uniform(kc, ()) * others).astype(jnp.int32)
+    y = jnp.floor(u[DRAWS:] * others).astype(jnp.int32)
     y = jnp.clip(y, 0, jnp.maximum(others - 1, 0))
     y = y + jnp.where(y >= st, sz, 0)
     return members, y, others > 0
@@ -219,7 +222,7 @@ def _gather(cols, idx):
 
 
 def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
-            max_samples, min_samples, chunk, preview=24, finalists=4):
+            max_samples, min_samples, chunk, scales, preview=24, finalists=4):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
     camera pair had five correspondences.
@@ -240,20 +243,26 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
     score_all = jax.vmap(_scores, (0, 0, None, None, None, None))
 
-    def hyp(k):
-        mem, j, has_other = _draw(k, cdf, start, size, n_valid)
+    def hyp(u):
+        mem, j, has_other = _draw(u, cdf, start, size, n_valid)
         has_other = has_other & ~central
         return _hypotheses(sl1[mem], sl2[mem], so1[mem[0]], so2[mem[0]], sl1[j], sl2[j],
                            has_other)
 
     def body(s):
-        key, kh, kp = jax.random.split(s.key, 3)
-        Rs, ts = jax.vmap(hyp)(jax.random.split(kh, chunk))
+        # One call of the generator per chunk (each call is a loop of its own on CPU).
+        key, kc = jax.random.split(s.key)
+        u = jax.random.uniform(kc, (chunk * (DRAWS + scales) + preview,), dtype)
+        Rs, ts = jax.vmap(hyp)(u[preview:].reshape(chunk, DRAWS + scales))
         Rs, ts = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
-        pv = jnp.floor(jax.random.uniform(kp, (preview,)) * n_valid).astype(jnp.int32)
+        pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
         psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2, parallax)
         psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
-        _, top = jax.lax.top_k(-psc, finalists)
+        top = []
+        for _ in range(finalists):  # a few argmins: cheaper than sorting for top_k
+            top.append(jnp.argmin(psc))
+            psc = psc.at[top[-1]].set(jnp.inf)
+        top = jnp.stack(top)
         sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
         i = top[jnp.argmin(sc)]
@@ -268,7 +277,8 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         k = s.k + chunk
         # Samples needed for `confidence` at the best inlier ratio (sample of 5 + 1).
         eps = jnp.clip(count / jnp.maximum(n_valid, 1), 1e-6, 1.0 - 1e-9).astype(dtype)
-        need = log1m / jnp.log1p(-(eps ** (SAMPLE + jnp.where(central, 0, 1))))
+        good = eps**SAMPLE * jnp.where(central, 1.0, -jnp.expm1(scales * jnp.log1p(-eps)))
+        need = log1m / jnp.log1p(-good)
         done = ((k >= need) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
         return _Search(k, key, R, t, score, count, done)
 
@@ -308,6 +318,7 @@ def estimate_relative_pose_robust(
     max_samples: int = 4096,
     min_samples: int = 32,
     chunk: int = 32,
+    scales: int = 4,
     min_inliers: int = 12,
     max_steps: int = 30,
     throw: bool = True,
@@ -328,13 +339,17 @@ def estimate_relative_pose_robust(
     ``max_epipolar_error`` and COLMAP's ``max_error`` are in pixels of the same
     two-sided Sampson error); with mixed cameras use the mean ``1/f``.
 
-    Method: LO-RANSAC. Samples of six correspondences, five of one camera pair
-    (frame-1 camera a, frame-2 camera b) and one of another, give up to ten poses
-    each (see the module notes); chunks of ``chunk`` samples are drawn and their
-    hypotheses scored in parallel, first on 24 random correspondences, the four best
+    Method: LO-RANSAC. A sample is five correspondences of one camera pair (frame-1
+    camera a, frame-2 camera b) and ``scales`` (default 4) of other pairs, each of
+    which fixes the metric scale of each of up to ten five-point roots (see the module
+    notes): up to ``10 scales`` poses per five-point solve, so that a sample needs
+    only one of its ``scales`` extra correspondences right (at 50 % outliers 460
+    instead of 882 samples, 38 against 52 ms per problem). Chunks of ``chunk``
+    samples are drawn and their hypotheses scored in parallel, first on 24 random correspondences, the four best
     then by the MSAC score ``Σ w min(r², threshold²)`` on all; a new best pose gets
     one round of Gauss-Newton on its inliers at once. Sampling stops when the number
-    of samples reaches what ``confidence`` needs at the best inlier ratio (at least
+    of samples reaches what ``confidence`` needs at the best inlier ratio ``ε``, for
+    a sample good with probability ``ε⁵ (1 − (1 − ε)^scales)`` (at least
     ``min_samples``, at most ``max_samples``). The best pose then gets three rounds
     of Gauss-Newton on its inliers (kept when the score drops), and the result is
     :func:`refine` (geometric cost) on the final inliers, which are recomputed at the
@@ -363,14 +378,16 @@ def estimate_relative_pose_robust(
     # An array, so that a new threshold value does not compile anew.
     return _robust(lines1, lines2, weights, jnp.asarray(threshold), origins1, origins2, key,
                    confidence=confidence, max_samples=max_samples, min_samples=min_samples,
-                   chunk=chunk, min_inliers=min_inliers, max_steps=max_steps, throw=throw)
+                   chunk=chunk, scales=scales, min_inliers=min_inliers, max_steps=max_steps,
+                   throw=throw)
 
 
 @filter_jit
 def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, confidence,
-            max_samples, min_samples, chunk, min_inliers, max_steps, throw):
+            max_samples, min_samples, chunk, scales, min_inliers, max_steps, throw):
     for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),
-                        ("chunk", chunk, 1), ("min_inliers", min_inliers, SAMPLE + 1)):
+                        ("chunk", chunk, 1), ("scales", scales, 1),
+                        ("min_inliers", min_inliers, SAMPLE + 1)):
         if not (isinstance(v, int) and v >= lo):
             raise ValueError(f"`{name}` must be an int ≥ {lo}, got {v!r}.")
     if not 0.0 < confidence < 1.0:
@@ -397,7 +414,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     parallax = None if origins is None else PARALLAX * jnp.sqrt(c2)
     R, t, count, samples, sampleable = _ransac(
         sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, confidence=confidence,
-        max_samples=max_samples, min_samples=min_samples, chunk=chunk)
+        max_samples=max_samples, min_samples=min_samples, chunk=chunk, scales=scales)
     R, t = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3, steps=10)
     e2 = _errors2(R, t, scols, parallax)
     inl = (sw > 0) & (e2 < c2)
