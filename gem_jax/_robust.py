@@ -315,7 +315,7 @@ def estimate_relative_pose_robust(
     origins2: Float[Array, "n 3"] | None = None,
     key: PRNGKeyArray | None = None,
     confidence: float = 0.999,
-    max_samples: int = 4096,
+    max_samples: int = 16384,
     min_samples: int = 32,
     chunk: int = 32,
     scales: int = 4,
