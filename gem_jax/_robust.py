@@ -46,7 +46,7 @@ class RobustPoseEstimate(eqx.Module):
     ``scale_observable``, ``steps``, ``cost`` of the final refinement on the inliers),
     plus ``inliers`` (N,) bool (geometric error below the threshold at the returned
     pose; never true where the weight is 0), ``num_inliers``, ``samples`` (the
-    number of RANSAC samples drawn, up to ten hypotheses each) and ``refined``
+    number of RANSAC samples drawn, up to ``10 scales`` hypotheses each) and ``refined``
     (False where the final refinement did not converge and the LO-RANSAC pose is
     returned instead; ``steps`` and ``cost`` are then the refinement's steps and the
     cost at the returned pose)."""
