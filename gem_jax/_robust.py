@@ -88,13 +88,10 @@ def _poses_from_essential(E):
 
 def _depths_positive(R, B, d1, d2):
     """Number of correspondences (rows of ``d1``, ``d2``) triangulated in front of both
-    cameras of the central pair ``λ2 d2 = λ1 R d1 + B``."""
-    u = d1 @ R.T
-    x = jnp.cross(d2, u)
-    nx = jnp.sum(x * x, -1)
-    lam2 = jnp.sum(jnp.cross(B, u) * x, -1) / nx
-    lam1 = jnp.sum(jnp.cross(B, d2) * x, -1) / nx
-    return jnp.sum((lam1 > 0) & (lam2 > 0))
+    cameras of the central pair ``λ2 d2 = λ1 R d1 + B``: :func:`behind` with the
+    pivots at the centres and no parallax margin."""
+    zero = (jnp.zeros((), B.dtype),) * 3
+    return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
 
 
 def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
@@ -429,7 +426,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     stalled = (ref.result == RESULTS.nonlinear_max_steps_reached) | (
         ref.result == RESULTS.scale_diverged)
     use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0]
-                         <= _scores(R, t, scols, sw, c2, parallax)[0])
+                         <= jnp.sum(sw * jnp.minimum(e2, c2)))
     Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
     runaway = stalled & scale_ran_off(condition(l1, l2, w * inl).pose_to_conditioned(Rf, tf)[1])
     tf = jnp.where(runaway, tf / jnp.linalg.norm(jnp.where(runaway, tf, 1.0)), tf)
