@@ -132,8 +132,8 @@ def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
 
 def _groups(o1, o2, valid):
     """Sort the correspondences by camera pair (equal origins in both frames):
-    returns ``order`` (N,), and per sorted position the group's first position,
-    its size, and the number of valid correspondences (sorted first)."""
+    returns ``order`` (N,), and per sorted position the group's first position, its
+    size and its index, and the number of valid correspondences (sorted first)."""
     n, dtype = o1.shape[0], o1.dtype
     v1 = jnp.asarray([0.5377, 1.8339, -2.2588], dtype)
     v2 = jnp.asarray([0.8622, 0.3188, -1.3077], dtype)
@@ -148,7 +148,7 @@ def _groups(o1, o2, valid):
     start = jax.lax.cummax(jnp.where(new, pos, 0))
     gid = jnp.cumsum(new) - 1
     size = jax.ops.segment_sum(jnp.ones((n,), jnp.int32), gid, n)[gid]
-    return order, start, size, jnp.sum(valid)
+    return order, start, size, gid, jnp.sum(valid)
 
 
 def _distinct(u, size):
@@ -169,8 +169,8 @@ DRAWS = 1 + SAMPLE  # uniforms per sample, plus one per scale correspondence
 
 def _draw(u, cdf, start, size, n_valid):
     """One sample from the uniforms ``u`` (``DRAWS + K``,): positions (sorted by camera
-    pair) of ``SAMPLE`` correspondences of one camera pair (the anchor drawn uniformly
-    among those whose pair has enough) and ``K`` of other pairs (independently, so
+    pair) of ``SAMPLE`` correspondences of one camera pair (the anchor drawn with the
+    probabilities whose running sum is ``cdf``) and ``K`` of other pairs (independently, so
     possibly repeated)."""
     p = jnp.searchsorted(cdf, u[0].astype(cdf.dtype) * cdf[-1], side="right",
                          method="compare_all")
@@ -198,10 +198,10 @@ def _errors2(R, t, cols, parallax):
 
 
 def _scores(R, t, cols, w, c2, parallax):
-    """MSAC score ``Σ w min(r², c²)`` and inlier count of one pose."""
+    """MSAC score ``Σ w min(r², c²)`` and inlier mask of one pose."""
     r2 = _errors2(R, t, cols, parallax)
     score = jnp.sum(w * jnp.minimum(r2, c2))
-    return score, jnp.sum((w > 0) & (r2 < c2))
+    return score, (w > 0) & (r2 < c2)
 
 
 class _Search(eqx.Module):
@@ -210,7 +210,8 @@ class _Search(eqx.Module):
     R: Array
     t: Array
     score: Array
-    count: Array
+    inliers: Array
+    drawn: Array
     done: Array
 
 
@@ -218,8 +219,27 @@ def _gather(cols, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], cols)
 
 
+def _good_chance(inl, gid, size, eligible, n_valid, central, scales):
+    """Per sorted position, the probability that a sample anchored in its camera pair
+    is good for the inlier set ``inl``: five distinct correspondences of the pair all
+    in it (``C(k, 5) / C(n, 5)`` for ``k`` of its ``n``), and of the ``scales``
+    correspondences of other pairs at least one (all of them inliers or not
+    independently, at the other pairs' inlier ratio; certain without other pairs or
+    for central data, whose scale is not sampled)."""
+    dtype = inl.dtype
+    k = jax.ops.segment_sum(inl, gid, inl.shape[0])[gid]
+    n = size.astype(dtype)
+    p = jnp.ones_like(k)
+    for i in range(SAMPLE):
+        p = p * jnp.clip((k - i) / jnp.maximum(n - i, 1.0), 0.0, 1.0)
+    others = n_valid - n
+    eo = jnp.clip((jnp.sum(inl) - k) / jnp.maximum(others, 1.0), 0.0, 1.0)
+    scale_ok = jnp.where(central | (others <= 0), 1.0, -jnp.expm1(scales * jnp.log1p(-eo)))
+    return jnp.where(eligible, p * scale_ok, 0.0)
+
+
 def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
-            max_samples, min_samples, chunk, scales, preview=24, finalists=4):
+            max_samples, min_samples, chunk, scales, preview=24, finalists=4, explore=0.2):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
     camera pair had five correspondences.
@@ -227,30 +247,48 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     Per chunk, the ``2 chunk`` hypotheses are first scored on ``preview`` random
     correspondences; the ``finalists`` best are scored on all, and a new best pose
     gets one round of local optimization (Gauss-Newton on its inliers) at once, so
-    that the inlier ratio that decides when to stop is that of a polished pose."""
+    that the inlier set that decides when to stop is that of a polished pose.
+
+    Sampling: until a pose has inliers, the anchor of a sample is uniform among the
+    correspondences whose camera pair has five; then a share ``1 − explore`` of the
+    draws picks the anchor with probability proportional to the chance that a sample
+    of its pair is good for the best pose's inliers (:func:`_good_chance`; the pairs'
+    inlier ratios differ, and the chance goes with its fifth power). Stopping: when
+    the probability that every sample drawn so far was bad, ``Π_pairs (1 − P_g)^m_g``
+    over the samples ``m_g`` drawn from each pair, falls below ``1 − confidence``
+    (exact for any sampling history, given the best pose's inliers)."""
     dtype = l1.dtype
+    n = l1.shape[0]
     valid = w > 0
-    order, start, size, n_valid = _groups(o1, o2, valid)
+    order, start, size, gid, n_valid = _groups(o1, o2, valid)
     sl1, sl2, so1, so2 = l1[order], l2[order], o1[order], o2[order]
     scols, sw = _gather(cols, order), w[order]
     vs = valid[order]
-    cdf = jnp.cumsum(jnp.where(vs & (size >= SAMPLE), 1.0, 0.0).astype(dtype))
-    sampleable = cdf[-1] > 0
-    cdf = jnp.where(sampleable, cdf, jnp.arange(1, cdf.shape[0] + 1, dtype=dtype))
+    eligible = vs & (size >= SAMPLE)
+    sampleable = jnp.any(eligible)
+    uniform = jnp.where(sampleable, eligible, True).astype(dtype)
+    uniform = uniform / jnp.sum(uniform)
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
     score_all = jax.vmap(_scores, (0, 0, None, None, None, None))
-
-    def hyp(u):
-        mem, j, has_other = _draw(u, cdf, start, size, n_valid)
-        has_other = has_other & ~central
-        return _hypotheses(sl1[mem], sl2[mem], so1[mem[0]], so2[mem[0]], sl1[j], sl2[j],
-                           has_other)
+    n_valid_f = n_valid.astype(dtype)
 
     def body(s):
+        chance = _good_chance(s.inliers.astype(dtype), gid, size, eligible, n_valid_f,
+                              central, scales)
+        total = jnp.sum(chance)
+        bias = jnp.where(total > 0, chance / jnp.where(total > 0, total, 1.0), uniform)
+        cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
+
+        def hyp(u):
+            mem, j, has_other = _draw(u, cdf, start, size, n_valid)
+            return _hypotheses(sl1[mem], sl2[mem], so1[mem[0]], so2[mem[0]], sl1[j],
+                               sl2[j], has_other & ~central), start[mem[0]]
+
         # One call of the generator per chunk (each call is a loop of its own on CPU).
         key, kc = jax.random.split(s.key)
         u = jax.random.uniform(kc, (chunk * (DRAWS + scales) + preview,), dtype)
-        Rs, ts = jax.vmap(hyp)(u[preview:].reshape(chunk, DRAWS + scales))
+        (Rs, ts), st = jax.vmap(hyp)(u[preview:].reshape(chunk, DRAWS + scales))
+        drawn = s.drawn.at[st].add(1.0)
         Rs, ts = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
         pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
         psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2, parallax)
@@ -264,26 +302,27 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
         i = top[jnp.argmin(sc)]
         better = jnp.min(sc) < s.score
-        R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
-                                     steps=2)
-        sc1, cnt1 = _scores(R1, t1, scols, sw, c2, parallax)
-        R = jnp.where(better, R1, s.R)
-        t = jnp.where(better, t1, s.t)
-        score = jnp.where(better, sc1, s.score)
-        count = jnp.where(better, cnt1, s.count)
+        def improve(_):
+            R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
+                                         steps=2)
+            return (R1, t1) + _scores(R1, t1, scols, sw, c2, parallax)
+
+        # A new best pose is polished at once; a branch, so that the chunks without one
+        # (most of them) skip it (under jax.vmap both sides run, as selects).
+        R, t, score, inliers = jax.lax.cond(better, improve,
+                                            lambda _: (s.R, s.t, s.score, s.inliers), None)
         k = s.k + chunk
-        # Samples needed for `confidence` at the best inlier ratio (sample of 5 + 1).
-        eps = jnp.clip(count / jnp.maximum(n_valid, 1), 1e-6, 1.0 - 1e-9).astype(dtype)
-        good = eps**SAMPLE * jnp.where(central, 1.0, -jnp.expm1(scales * jnp.log1p(-eps)))
-        need = log1m / jnp.log1p(-good)
-        done = ((k >= need) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
-        return _Search(k, key, R, t, score, count, done)
+        chance = _good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
+                              central, scales)
+        miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))
+        done = ((miss <= log1m) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
+        return _Search(k, key, R, t, score, inliers, drawn, done)
 
     inf = jnp.asarray(jnp.inf, dtype)
     s0 = _Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
-                 jnp.asarray(0), jnp.asarray(False))
+                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.asarray(False))
     s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
-    return s.R, s.t, s.count, s.k, sampleable
+    return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
 
 
 def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps):
@@ -340,13 +379,17 @@ def estimate_relative_pose_robust(
     camera a, frame-2 camera b) and ``scales`` (default 4) of other pairs, each of
     which fixes the metric scale of each of up to ten five-point roots (see the module
     notes): up to ``10 scales`` poses per five-point solve, so that a sample needs
-    only one of its ``scales`` extra correspondences right (at 50 % outliers 460
-    instead of 882 samples, 38 against 52 ms per problem). Chunks of ``chunk``
-    samples are drawn and their hypotheses scored in parallel, first on 24 random correspondences, the four best
-    then by the MSAC score ``Σ w min(r², threshold²)`` on all; a new best pose gets
-    one round of Gauss-Newton on its inliers at once. Sampling stops when the number
-    of samples reaches what ``confidence`` needs at the best inlier ratio ``ε``, for
-    a sample good with probability ``ε⁵ (1 − (1 − ε)^scales)`` (at least
+    only one of its ``scales`` extra correspondences right (at 50 % outliers about
+    half the samples of ``scales=1``). Chunks of ``chunk`` samples are drawn and
+    their hypotheses scored in parallel, first on 24 random correspondences, the four
+    best then by the MSAC score ``Σ w min(r², threshold²)`` on all; a new best pose gets
+    one round of Gauss-Newton on its inliers at once. Once a pose has inliers, four
+    in five samples are drawn from the camera pairs in proportion to their chance of
+    a good sample for its inlier set (``C(k, 5) / C(n, 5)`` for ``k`` of a pair's
+    ``n``, times the chance that one of the ``scales`` correspondences of other pairs
+    is an inlier; it varies several-fold between pairs), the rest uniformly. Sampling
+    stops when the probability that all samples drawn so far were bad for that inlier
+    set, ``Π (1 − P_pair)^samples_pair``, is below ``1 − confidence`` (at least
     ``min_samples``, at most ``max_samples``). The best pose then gets three rounds
     of Gauss-Newton on its inliers (kept when the score drops), and the result is
     :func:`refine` (geometric cost) on the final inliers, which are recomputed at the
