@@ -173,7 +173,7 @@ def essentials(d1, d2):
     M = jnp.concatenate([det[None], (2 * EEtE - trE).reshape(9, 20)], 0)
     G = gauss_jordan(M)
     B = _bz(G)
-    z, valid = _real_roots(_det_poly(B), iters=6)
+    z, valid = _real_roots(_det_poly(B), iters=4)
 
     # (x, y, 1) ∝ the null vector of B(z): the largest cross product of two rows,
     # for all ten roots at once (selects, not gathers: cheaper under vmap).

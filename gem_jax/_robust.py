@@ -27,6 +27,7 @@ from . import _vec as V
 from ._compile import filter_jit
 from ._costs import behind, geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
+from ._fivept import ROOTS
 from ._fivept import essentials as five_point_essentials
 from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
@@ -37,6 +38,7 @@ from ._so3 import skew
 from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
+ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
 PARALLAX = 4.0  # the cheirality test's smallest crossing angle, in thresholds
 
 
@@ -94,17 +96,15 @@ def _depths_positive(R, B, d1, d2):
     return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
 
 
-def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
-    """Up to ``10 K`` poses from five correspondences of one camera pair (centres
-    ``ca`` in frame 1, ``cb`` in frame 2; lines (5, 6)) and ``K`` correspondences
-    ``(l1j, l2j)`` (K, 6) of other pairs, each of which fixes the length of the
-    baseline (unit length where there is none: the scale is then unobservable). Each
-    real root of the five-point problem gives two rotations and a baseline direction
-    up to sign; of the four, the one that puts most of the five points in front of
-    both cameras is kept, and a scale correspondence that puts the baseline the other
-    way round gives no hypothesis. Invalid hypotheses are NaN."""
-    d1, d2 = l1s[:, :3], l2s[:, :3]
-    Es, valid = five_point_essentials(d1, d2)
+def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other):
+    """``K`` poses from one five-point essential matrix ``E`` of a camera pair
+    (centres ``ca`` in frame 1, ``cb`` in frame 2; its five bearings ``d1``, ``d2``
+    (5, 3)) and ``K`` correspondences ``(l1j, l2j)`` (K, 6) of other pairs, each of
+    which fixes the length of the baseline (unit length where there is none: the
+    scale is then unobservable). ``E`` gives two rotations and a baseline direction up
+    to sign; of the four, the one that puts most of the five points in front of both
+    cameras is kept, and a scale correspondence that puts the baseline the other way
+    round gives no hypothesis (NaN)."""
 
     def translation(R, b, l1j, l2j):
         t0 = cb - R @ ca  # t = t0 + s b, the pair's baseline R ca + t − cb = s b
@@ -115,19 +115,13 @@ def _hypotheses(l1s, l2s, ca, cb, l1j, l2j, has_other):
         s = jnp.where(has_other, jnp.where(s > 0, s, jnp.nan), 1.0)
         return t0 + s * b
 
-    def one(E):
-        Rs, b = _poses_from_essential(E)
-        Rs4, B4 = jnp.concatenate([Rs, Rs]), jnp.stack([b, b, -b, -b])
-        cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B4, d1, d2)
-        i = jnp.argmax(cnt)
-        R, b = Rs4[i], B4[i]
-        ts = jax.vmap(translation, (None, None, 0, 0))(R, b, l1j, l2j)
-        return jnp.broadcast_to(R, ts.shape[:1] + (3, 3)), ts
-
-    Rs, ts = jax.vmap(one)(Es)  # (10, K, ...)
-    Rs = jnp.where(valid[:, None, None, None], Rs, jnp.nan)
-    ts = jnp.where(valid[:, None, None], ts, jnp.nan)
-    return Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
+    Rs, b = _poses_from_essential(E)
+    Rs4, B4 = jnp.concatenate([Rs, Rs]), jnp.stack([b, b, -b, -b])
+    cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B4, d1, d2)
+    i = jnp.argmax(cnt)
+    R, b = Rs4[i], B4[i]
+    ts = jax.vmap(translation, (None, None, 0, 0))(R, b, l1j, l2j)
+    return jnp.broadcast_to(R, ts.shape[:1] + (3, 3)), ts
 
 
 def _groups(o1, o2, valid):
@@ -279,17 +273,29 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         bias = jnp.where(total > 0, chance / jnp.where(total > 0, total, 1.0), uniform)
         cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
 
-        def hyp(u):
+        def sample(u):
             mem, j, has_other = _draw(u, cdf, start, size, n_valid)
-            return _hypotheses(sl1[mem], sl2[mem], so1[mem[0]], so2[mem[0]], sl1[j],
-                               sl2[j], has_other & ~central), start[mem[0]]
+            Es, real = five_point_essentials(sl1[mem, :3], sl2[mem, :3])
+            return Es, real, mem, j, has_other & ~central
 
         # One call of the generator per chunk (each call is a loop of its own on CPU).
         key, kc = jax.random.split(s.key)
         u = jax.random.uniform(kc, (chunk * (DRAWS + scales) + preview,), dtype)
-        (Rs, ts), st = jax.vmap(hyp)(u[preview:].reshape(chunk, DRAWS + scales))
-        drawn = s.drawn.at[st].add(1.0)
-        Rs, ts = Rs.reshape(-1, 3, 3), ts.reshape(-1, 3)
+        Es, real, mem, j, has_other = jax.vmap(sample)(
+            u[preview:].reshape(chunk, DRAWS + scales))
+        drawn = s.drawn.at[start[mem[:, 0]]].add(1.0)
+        # The chunk's real roots (about 4.5 of the 10 slots per sample), at most
+        # `budget` of them: the poses and their scoring are computed for these only.
+        budget = min(ROOT_BUDGET * chunk, ROOTS * chunk)
+        pick = jnp.nonzero(real.reshape(-1), size=budget, fill_value=0)[0]
+        smp = pick // ROOTS
+        m = mem[smp]
+        Rs, ts = jax.vmap(_hypotheses)(
+            Es.reshape(-1, 3, 3)[pick], sl1[m, :3], sl2[m, :3],
+            so1[m[:, 0]], so2[m[:, 0]], sl1[j[smp]], sl2[j[smp]], has_other[smp])
+        ok = jnp.arange(budget) < jnp.sum(real)
+        Rs = jnp.where(ok[:, None, None, None], Rs, jnp.nan).reshape(-1, 3, 3)
+        ts = jnp.where(ok[:, None, None], ts, jnp.nan).reshape(-1, 3)
         pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
         psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2, parallax)
         psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
