@@ -205,6 +205,7 @@ class _Search(eqx.Module):
     t: Array
     score: Array
     inliers: Array
+    chance: Array
     drawn: Array
     done: Array
 
@@ -267,10 +268,8 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     n_valid_f = n_valid.astype(dtype)
 
     def body(s):
-        chance = _good_chance(s.inliers.astype(dtype), gid, size, eligible, n_valid_f,
-                              central, scales)
-        total = jnp.sum(chance)
-        bias = jnp.where(total > 0, chance / jnp.where(total > 0, total, 1.0), uniform)
+        total = jnp.sum(s.chance)
+        bias = jnp.where(total > 0, s.chance / jnp.where(total > 0, total, 1.0), uniform)
         cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
 
         def sample(u):
@@ -322,11 +321,12 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
                               central, scales)
         miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))
         done = ((miss <= log1m) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
-        return _Search(k, key, R, t, score, inliers, drawn, done)
+        return _Search(k, key, R, t, score, inliers, chance, drawn, done)
 
     inf = jnp.asarray(jnp.inf, dtype)
     s0 = _Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
-                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.asarray(False))
+                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
+                 jnp.asarray(False))
     s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
 
