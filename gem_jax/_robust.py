@@ -308,9 +308,8 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         i = top[jnp.argmin(sc)]
         better = jnp.min(sc) < s.score
         def improve(_):
-            R1, t1 = _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
-                                         steps=2)
-            return (R1, t1) + _scores(R1, t1, scols, sw, c2, parallax)
+            return _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
+                                       steps=2)
 
         # A new best pose is polished at once; a branch, so that the chunks without one
         # (most of them) skip it (under jax.vmap both sides run, as selects).
@@ -333,18 +332,19 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
 
 def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps):
     """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers;
-    a round is kept only if it lowers the MSAC score."""
-    score, _ = _scores(R, t, cols, w, c2, parallax)
+    a round is kept only if it lowers the MSAC score. Returns the pose, its score and
+    its inlier mask (:func:`_scores`)."""
+    score, inl = _scores(R, t, cols, w, c2, parallax)
     for _ in range(rounds):
-        inl = (w > 0) & (_errors2(R, t, cols, parallax) < c2)
         G, _ = translation_frame(t)
         ne = geometric_normal_eq(cols + (jnp.sqrt(w * inl),), G)
         R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
                                    gauge=jnp.zeros((), t.dtype))
-        s1, _ = _scores(R1, t1, cols, w, c2, parallax)
+        s1, inl1 = _scores(R1, t1, cols, w, c2, parallax)
         better = jnp.isfinite(s1) & (s1 < score)
         R, t, score = jnp.where(better, R1, R), jnp.where(better, t1, t), jnp.where(better, s1, score)
-    return R, t
+        inl = jnp.where(better, inl1, inl)
+    return R, t, score, inl
 
 
 def estimate_relative_pose_robust(
@@ -461,9 +461,8 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     R, t, count, samples, sampleable = _ransac(
         sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, confidence=confidence,
         max_samples=max_samples, min_samples=min_samples, chunk=chunk, scales=scales)
-    R, t = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3, steps=10)
-    e2 = _errors2(R, t, scols, parallax)
-    inl = (sw > 0) & (e2 < c2)
+    R, t, lo_score, inl = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3,
+                                              steps=10)
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
     ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
                       solver="gauss_newton", max_steps=max_steps, origins=origins)
@@ -474,8 +473,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # direction is returned as a unit ``t`` with ``scale_observable`` False.
     stalled = (ref.result == RESULTS.nonlinear_max_steps_reached) | (
         ref.result == RESULTS.scale_diverged)
-    use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0]
-                         <= jnp.sum(sw * jnp.minimum(e2, c2)))
+    use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0] <= lo_score)
     Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
     runaway = stalled & scale_ran_off(condition(l1, l2, w * inl).pose_to_conditioned(Rf, tf)[1])
     tf = jnp.where(runaway, tf / jnp.linalg.norm(jnp.where(runaway, tf, 1.0)), tf)
