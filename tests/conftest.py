@@ -1,9 +1,16 @@
 import os
 
 # The estimators' compiler options (gem_jax.COMPILER_OPTIONS) for every compilation in
-# the tests, including the tests' own jax.jit: about half the XLA compile time.
+# the tests, including the tests' own jax.jit: about half the XLA compile time. And
+# LLVM's optimization level 0 for the tests only: XLA's own (HLO) passes still run and
+# the arithmetic is the same, but the machine code is not optimized. Measured: the
+# vmapped robust estimator compiles in 15.4 s instead of 32.7 s, the pipeline in 6.2 s
+# instead of 14.2 s; the pipeline then runs 4x slower (1690 against 426 us per
+# problem), which small test batches do not feel; the suite took 8 min 10 s instead
+# of 14 min 26 s (same machine, same session). Users keep the default level.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                           + " --xla_cpu_use_fusion_emitters=false").strip()
+                           + " --xla_cpu_use_fusion_emitters=false"
+                           + " --xla_backend_optimization_level=0").strip()
 
 import jax
 

@@ -64,7 +64,8 @@ def test_noise_sweep_same_numbers_on_two_devices(one_device_sweep, tmp_path):
     out = str(tmp_path / "sweep2")
     methods = ["--methods", "linear", "refined_geometric"]
     _run([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
-         + methods + ["--out", out], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+         + methods + ["--out", out],
+         {"XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"})
     rows2, meta2 = _read(out)
     rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
     assert len(meta2["devices"]) == 2 and len(rows1) == len(rows2) == 24
