@@ -19,7 +19,9 @@ def _robust(l1, l2, o1, o2, w, key, thr):
         max_samples=8192)
 
 
-robust = jax.jit(jax.vmap(_robust))  # one compilation (N, B fixed) for every test
+# One compilation (N, B fixed) for every float64 test: `gem_jax.batched` in chunks of
+# two problems, each chunk vmapped (a hopeless problem shares its vmap with another).
+robust = jax.jit(gj.batched(_robust, batch_size=2))
 
 
 def _problems(n, seed=0, **kw):
@@ -203,20 +205,21 @@ def test_robust_bad_input():
     assert int(est.result._value[1]) == 0
 
 
-def test_robust_float32_and_batched_and_gradient():
-    probs = _problems(B, seed=2, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
+def test_robust_float32_vmapped_and_its_gradient():
+    """float32 under `jax.vmap`, and the gradient through the final refinement (the
+    inlier set held fixed) in the same compilation: finite and not zero."""
+    probs = _problems(2, seed=2, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
                       dtype=jnp.float32)
-    f = jax.jit(gj.batched(lambda a, b, o1, o2: gj.estimate_relative_pose_robust(
-        a, b, threshold=2.0 / 800, origins1=o1, origins2=o2, throw=False), batch_size=2))
-    est = f(probs.lines1, probs.lines2, probs.origins1, probs.origins2)
-    assert est.R.dtype == jnp.float32
+
+    def loss(l1, l2, o1, o2):
+        est = gj.estimate_relative_pose_robust(l1, l2, threshold=2.0 / 800, origins1=o1,
+                                               origins2=o2, throw=False)
+        return jnp.sum(est.R * jnp.arange(9.0, dtype=l1.dtype).reshape(3, 3)), est
+
+    g, est = jax.jit(jax.vmap(jax.grad(loss, has_aux=True)))(
+        probs.lines1, probs.lines2, probs.origins1, probs.origins2)
+    assert est.R.dtype == jnp.float32 and g.dtype == jnp.float32
     assert np.all(np.asarray(est.result._value) == 0)
     assert _rot_err(est, probs).max() < 0.5
-
-    p = jax.tree_util.tree_map(lambda x: x[0], _problems(1, seed=2, outlier_fraction=0.25,
-                                                          noise_px=1.0, fov_deg=120.0))
-    loss = lambda l1: jnp.sum(gj.estimate_relative_pose_robust(
-        l1, p.lines2, threshold=2.0 / 800, origins1=p.origins1, origins2=p.origins2,
-        throw=False).R * jnp.arange(9.0).reshape(3, 3))
-    g = jax.jit(jax.grad(loss))(p.lines1)
-    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert np.all(np.abs(np.asarray(g)).reshape(2, -1).max(1) > 0)
