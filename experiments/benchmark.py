@@ -35,6 +35,12 @@ from gem_jax import sim  # noqa: E402
 STAGES = ("linear", "constrained", "refine", "pipeline")
 
 
+LATENCY_OPTIONS = {
+    "gem_jax": ("gem_jax.COMPILER_OPTIONS", gj.COMPILER_OPTIONS),
+    "xla_default": ("XLA default (fusion emitters on)", {"xla_cpu_use_fusion_emitters": True}),
+}
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="gem_jax benchmark")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 256, 4096])
@@ -55,6 +61,9 @@ def parse_args(argv=None):
                     help="run gem_jax on this platform (the same code; where it has no "
                          "such device the output says so and the run uses the CPU)")
     ap.add_argument("--latency-calls", type=int, default=300)
+    ap.add_argument("--latency-options", nargs="+", default=list(LATENCY_OPTIONS),
+                    choices=list(LATENCY_OPTIONS),
+                    help="compiler options of the one-problem latency and compile rows")
     ap.add_argument("--jaxopt", action="store_true",
                     help="also time jaxopt's Levenberg-Marquardt among the back ends")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
@@ -102,16 +111,20 @@ def stage_table(args):
     """Times every stage; returns the rows and, per dtype, the problems and the
     constrained starts it used (the PoseLib baseline reuses the float64 ones)."""
     rows, used = [], {}
+    fns = {stage: jax.jit(batch(fn, args)) for stage, fn in _stage_fns().items()}
     for dname in args.dtypes:
         dtype = jnp.dtype(dname)
         big = problems(max(args.batch_sizes), args.points, args.noise_px, dtype)
-        con_all = jax.jit(batch(lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(
-            big.lines1, big.lines2)
+        n = big.lines1.shape[0]
+        # The constrained starts of the refine stage, by the constrained stage's own
+        # compiled function (its pose arguments are unused).
+        con_all = fns["constrained"](big.lines1, big.lines2,
+                                     jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)),
+                                     jnp.zeros((n, 3), dtype))
         used[dname] = (big, con_all)
-        for stage, fn in _stage_fns().items():
+        for stage, f in fns.items():
             if stage not in args.stages:
                 continue
-            f = jax.jit(batch(fn, args))
             for b in args.batch_sizes:
                 sl = lambda a: a[:b]
                 a = (sl(big.lines1), sl(big.lines2), sl(con_all.R), sl(con_all.t))
@@ -267,8 +280,8 @@ def latency_and_compile(args):
     out = []
     # gem_jax's options first: its trace + lower time is the cold one (the second
     # configuration reuses equinox's trace caches).
-    for name, opts in (("gem_jax.COMPILER_OPTIONS", gj.COMPILER_OPTIONS),
-                       ("XLA default (fusion emitters on)", {"xla_cpu_use_fusion_emitters": True})):
+    for key in args.latency_options:
+        name, opts = LATENCY_OPTIONS[key]
         f = jax.jit(lambda a, b: gj.estimate_relative_pose(a, b, throw=False),
                     compiler_options=opts)
         t0 = time.perf_counter()

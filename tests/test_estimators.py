@@ -162,9 +162,9 @@ def test_eager_jit_vmap_agree():
     # Inside a user's jax.jit that captures the data (no tracer among the arguments),
     # with gem_jax.COMPILER_OPTIONS passed on: the outer jit's options rule, no error.
     l1, l2 = probs.lines1[1], probs.lines2[1]
-    inner = jax.jit(lambda: gj.estimate_relative_pose(l1, l2, throw=False),
+    inner = jax.jit(lambda: gj.linear_17pt(l1, l2, throw=False),  # (all share filter_jit)
                     compiler_options=gj.COMPILER_OPTIONS)()
-    np.testing.assert_allclose(inner.R, eager[2].R, atol=1e-10)
+    np.testing.assert_allclose(inner.R, eager[0].R, atol=1e-10)
 
 
 def _near_truth(seed, num_points=N):
@@ -245,35 +245,48 @@ def test_sampson_closed_form_and_jacobian():
     np.testing.assert_allclose(jnp.stack(J, -1), J_ad, rtol=1e-9, atol=1e-12)
 
 
-def _loss_refined(l1, l2, R0, t0):
-    est = gj.refine(l1, l2, R0, t0, throw=False)
-    return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+def _value_grad_jvp(loss):
+    """One compilation of ``loss``, its gradient (reverse mode) and its derivative
+    along ``v`` (forward mode) at ``x`` (a tuple of arrays)."""
+
+    @jax.jit
+    def f(x, v):
+        value, jvp = jax.jvp(loss, (x,), (v,))
+        return value, jax.grad(loss)(x), jvp
+
+    return f
 
 
-def test_gradients_through_the_solution_match_finite_differences():
-    """Reverse mode (``jax.grad``) and forward mode (``jax.jacfwd``, batched jvps)
-    of a loss of the refined pose against central finite differences."""
-    p, start = _near_truth(4, num_points=20)
-    R0, t0 = start.R, start.t
-    g = jax.jit(jax.grad(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
-    loss = jax.jit(_loss_refined)
-    J = jax.jit(jax.jacfwd(_loss_refined, argnums=(0, 1)))(p.lines1, p.lines2, R0, t0)
-    assert J[0].shape == (20, 6) and np.all(np.isfinite(J[0])) and np.all(np.isfinite(J[1]))
-    rng = np.random.default_rng(0)
+def _check_against_fd(f, x, seed, h=1e-6):
+    """``f`` from :func:`_value_grad_jvp`: the vjp and the jvp along two random
+    directions against central finite differences of the value."""
+    rng = np.random.default_rng(seed)
     for _ in range(2):
-        v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
-        v2 = jnp.asarray(rng.normal(size=p.lines2.shape))
-        h = 1e-6
-        fd = (loss(p.lines1 + h * v1, p.lines2 + h * v2, R0, t0)
-              - loss(p.lines1 - h * v1, p.lines2 - h * v2, R0, t0)) / (2 * h)
-        vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
-        jvp = jnp.sum(J[0] * v1) + jnp.sum(J[1] * v2)
+        v = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in x)
+        _, g, jvp = f(x, v)
+        plus = tuple(a + h * b for a, b in zip(x, v))
+        minus = tuple(a - h * b for a, b in zip(x, v))
+        fd = (f(plus, v)[0] - f(minus, v)[0]) / (2 * h)
+        vjp = sum(jnp.sum(a * b) for a, b in zip(g, v))
+        assert all(np.all(np.isfinite(np.asarray(a))) for a in g)
         assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
         assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
 
 
-def _loss_constrained(l1, l2):
-    est = gj.constrained_17pt(l1, l2, throw=False)
+def test_gradients_through_the_solution_match_finite_differences():
+    """Reverse mode (``jax.grad``) and forward mode (``jax.jvp``) of a loss of the
+    refined pose against central finite differences."""
+    p, start = _near_truth(4, num_points=20)
+
+    def loss(x):
+        est = gj.refine(*x, start.R, start.t, throw=False)
+        return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+
+    _check_against_fd(_value_grad_jvp(loss), (p.lines1, p.lines2), seed=0)
+
+
+def _loss_constrained(x):
+    est = gj.constrained_17pt(*x, throw=False)
     return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
 
 
@@ -283,26 +296,15 @@ def test_gradients_of_the_constrained_estimate_match_finite_differences():
     ``jax.grad`` and ``jax.jvp`` against central finite differences, 1 px, 20 points."""
     p = sim.make_problem(jax.random.key(6), num_points=20, noise_px=1.0)
     assert gj.constrained_17pt(p.lines1, p.lines2, throw=False).result == gj.RESULTS.successful
-    grad_fn = jax.jit(jax.grad(_loss_constrained, argnums=(0, 1)))
-    g = grad_fn(p.lines1, p.lines2)
-    jvp_fn = jax.jit(lambda v1, v2: jax.jvp(_loss_constrained, (p.lines1, p.lines2), (v1, v2))[1])
-    loss = jax.jit(_loss_constrained)
-    rng = np.random.default_rng(1)
-    for _ in range(2):
-        v1 = jnp.asarray(rng.normal(size=p.lines1.shape))
-        v2 = jnp.asarray(rng.normal(size=p.lines2.shape))
-        h = 1e-6
-        fd = (loss(p.lines1 + h * v1, p.lines2 + h * v2)
-              - loss(p.lines1 - h * v1, p.lines2 - h * v2)) / (2 * h)
-        vjp = jnp.sum(g[0] * v1) + jnp.sum(g[1] * v2)
-        assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
-        assert abs(float(jvp_fn(v1, v2) - fd)) < 1e-4 * abs(float(fd)) + 1e-8
+    f = _value_grad_jvp(_loss_constrained)
+    _check_against_fd(f, (p.lines1, p.lines2), seed=1)
     # At the identity pose with zero translation (cross-camera pairs: well posed there),
     # the gradient is finite.
     p0 = sim.make_problem(jax.random.key(7), num_points=20, noise_px=1.0, mode="cross_camera",
                           rotation=jnp.eye(3), translation=jnp.zeros(3))
-    g0 = grad_fn(p0.lines1, p0.lines2)
-    assert all(np.all(np.isfinite(np.asarray(x))) for x in g0)
+    x0 = (p0.lines1, p0.lines2)
+    g0 = f(x0, x0)[1]
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in g0)
 
 
 @pytest.mark.parametrize("jit", [False, True])
@@ -380,11 +382,11 @@ def test_max_steps_reached_is_reported():
 def test_batched_matches_vmap_with_padding():
     """``gem_jax.batched`` gives vmap's values, also when the batch is not a whole
     number of chunks (padded, then dropped), and rejects bad arguments."""
-    probs = _problems(B - 1, seed=12, num_points=N, noise_px=1.0)
+    probs = _problems(B, seed=12, num_points=N, noise_px=1.0)
     fn = lambda a, b: gj.linear_17pt(a, b, throw=False)
-    out = jax.jit(gj.batched(fn, batch_size=3))(probs.lines1, probs.lines2)
-    ref = jax.jit(jax.vmap(fn))(probs.lines1, probs.lines2)
-    assert out.R.shape == (B - 1, 3, 3)
+    out = jax.jit(gj.batched(fn, batch_size=3))(probs.lines1, probs.lines2)  # 9 = 8 + 1 pad
+    ref = pipeline(probs.lines1, probs.lines2)[0]  # the same function under jax.vmap
+    assert out.R.shape == (B, 3, 3)
     np.testing.assert_allclose(out.R, ref.R, atol=1e-12)
     np.testing.assert_allclose(out.t, ref.t, atol=1e-12)
     np.testing.assert_array_equal(_codes(out), _codes(ref))

@@ -92,13 +92,15 @@ def test_failed_trial_is_counted_not_fatal(tmp_path):
 
 def test_benchmark_small(tmp_path):
     out = str(tmp_path / "bench.json")
-    # Two of the four stages (each is one compilation; the sweep above runs the others).
+    # Two of the four stages, each one compilation (the constrained one also gives the
+    # refine stage its starts); the sweep above runs the other estimators.
     benchmark.main(["--batch-sizes", "4", "--points", "30", "--repeats", "1",
-                    "--dtypes", "float64", "--stages", "linear", "refine", "--no-poselib",
-                    "--no-backends", "--json", out])
+                    "--dtypes", "float64", "--stages", "linear", "constrained", "--no-poselib",
+                    "--no-backends", "--latency-options", "gem_jax", "--latency-calls", "3",
+                    "--json", out])
     with open(out) as fh:
         data = json.load(fh)
-    assert {r["stage"] for r in data["rows"]} == {"linear", "refine"}
+    assert {r["stage"] for r in data["rows"]} == {"linear", "constrained"}
     for r in data["rows"]:
         assert r["per_problem_us"] > 0 and np.isfinite(r["problems_per_s"])
 
