@@ -51,13 +51,13 @@ def _variants(key, omega, tvec, off, log_s, noise_px, mixed):
     l1s, o1s = _similar(p.lines1, p.origins1, off, s)
     l2s, o2s = _similar(p.lines2, p.origins2, off, s)
     t_s = s * (p.t + off - p.R @ off)
-    return dict(
-        truth=(p.R, p.t, t_s, s),
-        plain=_estimates(p.lines1, p.lines2, p.origins1, p.origins2),
-        similar=_estimates(l1s, l2s, o1s, o2s),
-        swapped=gj.estimate_relative_pose(p.lines2, p.lines1, origins1=p.origins2,
-                                          origins2=p.origins1, throw=False),
-    )
+    # The three problems through one vmapped copy of the estimators (one third of the
+    # code to compile).
+    ins = [(p.lines1, p.lines2, p.origins1, p.origins2), (l1s, l2s, o1s, o2s),
+           (p.lines2, p.lines1, p.origins2, p.origins1)]
+    ests = jax.vmap(_estimates)(*jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ins))
+    plain, similar, swapped = (jax.tree_util.tree_map(lambda a: a[i], ests) for i in range(3))
+    return dict(truth=(p.R, p.t, t_s, s), plain=plain, similar=similar, swapped=swapped[2])
 
 
 def _angle(Ra, Rb):
