@@ -187,30 +187,32 @@ def test_levenberg_marquardt_reaches_the_same_minimum():
 
 
 def test_optimistix_solvers_reach_the_same_minimum():
+    """optimistix's Gauss-Newton and Levenberg-Marquardt reach the built-in solver's
+    minimum, and the optimistix path calls no LAPACK routine (jaxlib 0.10's batched
+    LAPACK kernels can deadlock; README): the default QR step is replaced by the
+    normal equations, and a linear solver the user chose is kept."""
+    import lineax as lx
     import optimistix as optx
+    from gem_jax._lineax import NormalEquations, without_lapack
 
     p, con = _near_truth(3)
     gn = gj.refine(p.lines1, p.lines2, con.R, con.t)
-    for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9)):
-        ox = gj.refine(p.lines1, p.lines2, con.R, con.t, solver=solver, max_steps=100)
+    for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9),
+                   optx.Dogleg(1e-9, 1e-12)):
+        assert isinstance(without_lapack(solver).descent.linear_solver, NormalEquations)
+        lowered = jax.jit(lambda a, b: gj.refine(
+            a, b, con.R, con.t, solver=solver, max_steps=100, throw=False)).lower(
+            p.lines1, p.lines2)
+        assert "lapack" not in lowered.as_text().lower()
+        if isinstance(solver, optx.Dogleg):
+            continue
+        ox = lowered.compile()(p.lines1, p.lines2)  # the same code, run
+        assert int(ox.result._value) == 0
         np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
         np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
         np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
     with pytest.raises(ValueError, match="solver"):
         gj.refine(p.lines1, p.lines2, con.R, con.t, solver="newton")
-    # The optimistix path calls no LAPACK routine (jaxlib 0.10's batched LAPACK kernels
-    # can deadlock; README): the default QR step is replaced by the normal equations,
-    # and a linear solver the user chose is kept.
-    import lineax as lx
-    from gem_jax._lineax import NormalEquations, without_lapack
-
-    for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9),
-                   optx.Dogleg(1e-9, 1e-12)):
-        assert isinstance(without_lapack(solver).descent.linear_solver, NormalEquations)
-        hlo = jax.jit(jax.vmap(lambda a, b: gj.refine(
-            a, b, con.R, con.t, solver=solver, throw=False))).lower(
-            p.lines1[None], p.lines2[None]).as_text()
-        assert "lapack" not in hlo.lower()
     mine = optx.GaussNewton(1e-9, 1e-12, linear_solver=lx.SVD())
     assert isinstance(without_lapack(mine).descent.linear_solver, lx.SVD)
 

@@ -16,7 +16,7 @@ B = 4
 def _robust(l1, l2, o1, o2, w, key, thr):
     return gj.estimate_relative_pose_robust(
         l1, l2, w, threshold=thr, origins1=o1, origins2=o2, key=key, throw=False,
-        max_samples=8192)
+        max_samples=2048)  # the cap: the hopeless problem runs to it
 
 
 # One compilation (N, B fixed) for every float64 test: `gem_jax.batched` in chunks of
