@@ -326,11 +326,11 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     # jax.vmap every part of the loop state is batched from the start: the while
     # loop's batching rule then batches the body once less (jax.jit of the vmapped
     # estimator, 4 problems: trace and lower 10.9 → 9.4 s, mean of 3 interleaved runs).
-    z = jnp.where(n_valid >= 0, 0, 1)
-    zf = z.astype(dtype)
-    s0 = _Search(z, key, jnp.eye(3, dtype=dtype) + zf, jnp.zeros(3, dtype) + zf,
-                 jnp.inf + zf, jnp.zeros((n,), bool) | (z > 0), jnp.zeros((n,), dtype) + zf,
-                 jnp.zeros((n,), dtype) + zf, z > 0)
+    inf = jnp.asarray(jnp.inf, dtype)
+    s0 = _Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
+                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
+                 jnp.asarray(False))
+    s0 = jax.tree_util.tree_map(lambda x: jnp.where(n_valid >= 0, x, x), s0)
     s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
 
