@@ -12,7 +12,10 @@ rotation, or, on a noise-free well-posed configuration, a success code with a
 rotation error above 1e-6 deg; a *failure with a pose* is a failure code (other
 than ``nonlinear_max_steps_reached``, whose pose is the last iterate) that comes
 with a finite pose. Both must be zero. ``gross`` counts successes more than 5 deg
-off (information, for the noisy configurations). Writes ``results/fuzz.json`` and a
+off (information, for the noisy configurations), ``t_dir`` successes whose ``t``
+points more than 5 deg away from the true direction (where ``t`` is not zero), and
+``scale unobservable`` the successes that return only the direction of ``t``
+(``scale_observable`` False: every problem of a central rig). Writes ``results/fuzz.json`` and a
 Markdown table.
 """
 
@@ -128,6 +131,13 @@ def run_config(name, count, points, kw, extra, seed):
     if "noise_free" in extra:
         t_err = np.linalg.norm(t - np.asarray(t_true), axis=1)
         silent |= ok & ((rot > 1e-6) | (t_err > 1e-6 * (1 + np.linalg.norm(np.asarray(t_true), axis=1))))
+    # The direction of t (the metric scale may be unobservable), where t is not zero.
+    tt = np.asarray(t_true, np.float64)
+    moving = np.linalg.norm(tt, axis=1) > 0
+    cos_t = np.sum(np.nan_to_num(t) * tt, 1) / np.maximum(
+        np.linalg.norm(np.nan_to_num(t), axis=1) * np.linalg.norm(tt, axis=1), 1e-300)
+    t_dir = np.degrees(np.arccos(np.clip(cos_t, -1.0, 1.0)))
+    direction_only = ok & ~np.asarray(est.scale_observable)
     max_steps = codes == gj.RESULTS.nonlinear_max_steps_reached._value
     pose_on_failure = ~ok & ~max_steps & finite
     names = _code_names()
@@ -146,6 +156,8 @@ def run_config(name, count, points, kw, extra, seed):
                 crashes=0, silent_failures=int(silent.sum()),
                 failures_with_pose=int(pose_on_failure.sum()), successes=int(ok.sum()),
                 failure_codes=by_code, gross_over_5deg=int(np.sum(ok & (rot > 5))),
+                t_dir_over_5deg=int(np.sum(ok & moving & (t_dir > 5))),
+                scale_unobservable=int(direction_only.sum()),
                 median_rot_deg=float(np.median(rot[ok])) if ok.any() else float("nan"),
                 seconds=wall, **extra_fields)
 
@@ -166,12 +178,14 @@ def main(argv=None):
         rows.append(r)
         print(json.dumps(r), flush=True)
     print("\n| configuration | problems | crashes | silent failures | failures with a pose "
-          "| failure codes | successes > 5° off | median rot. (deg) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| failure codes | successes > 5° off | t direction > 5° off | scale unobservable "
+          "| median rot. (deg) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         codes = ", ".join(f"{k} {v}" for k, v in r.get("failure_codes", {}).items()) or "none"
         print(f"| {r['config']} | {r['problems']} | {r['crashes']} | {r.get('silent_failures', '-')} "
               f"| {r.get('failures_with_pose', '-')} | {codes} | {r.get('gross_over_5deg', '-')} "
+              f"| {r.get('t_dir_over_5deg', '-')} | {r.get('scale_unobservable', '-')} "
               f"| {r.get('median_rot_deg', float('nan')):.3g} |")
     total = sum(r["problems"] for r in rows)
     print(f"\n{total} problems in all; crashes {sum(r['crashes'] for r in rows)}, silent failures "

@@ -25,6 +25,14 @@ def check_objective(objective):
 def constrained_core(l1, l2, w, ok, central, lin, system, *, max_steps,
                      objective="normalized"):
     """The constrained estimate from the linear one and its :class:`LinearSystem`."""
+    return finish(*constrained_solve(l1, l2, w, ok, central, lin, system,
+                                     max_steps=max_steps, objective=objective))
+
+
+def constrained_solve(l1, l2, w, ok, central, lin, system, *, max_steps,
+                      objective="normalized"):
+    """The arguments of :func:`finish` for :func:`constrained_core`: the pose is the
+    last iterate also where the result code will make it NaN (a runaway scale)."""
     dtype = l1.dtype
     lin_ok = lin.result == RESULTS.successful
     R0 = jnp.where(lin_ok, lin.R, jnp.eye(3, dtype=dtype))
@@ -42,7 +50,7 @@ def constrained_core(l1, l2, w, ok, central, lin, system, *, max_steps,
     # Residuals on conditioned lines are k times those on the input lines; the
     # normalized objective is a ratio, the same in both.
     c = c / cond.k**2 if objective == "algebraic" else c
-    return finish(R, t, code, ok, central, steps, c)
+    return R, t, code, ok, central, steps, c
 
 
 @filter_jit

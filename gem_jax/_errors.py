@@ -32,6 +32,9 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     - ``scale_diverged``: the iterations ran off along the scale of ``t`` (more than
       10⁶ times the size of the data): these correspondences do not determine the
       metric scale (e.g. high noise on a rig that is small against its scene).
+      Returned by :func:`constrained_17pt`; :func:`refine` and
+      :func:`estimate_relative_pose` return the rotation and the direction of ``t``
+      instead (success, ``scale_observable`` False).
     - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did
       not converge within ``max_steps``), ...
 

@@ -6,11 +6,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._compile import filter_jit
-from ._constrained import constrained_core
+from ._constrained import constrained_solve
 from ._costs import check_cost
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
-from ._refine import Cost, Solver, _is_builtin, check_input, refine_core
+from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
 from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -22,15 +22,19 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
     lin, system = linear_core(l1, l2, w, ok, code, central)
     if method == "linear":
         return lin
-    con = constrained_core(l1, l2, w, ok, central, lin, system, max_steps=max_steps)
+    con_raw = constrained_solve(l1, l2, w, ok, central, lin, system, max_steps=max_steps)
+    con = finish(*con_raw)
     if method == "constrained":
         return con
-    # A constrained estimate that merely ran out of steps is still a good start; the
-    # refined estimate's own result then decides.
+    # A constrained estimate that merely ran out of steps is still a good start, and so
+    # is one whose scale ran off (its last iterate: the refinement then either finds
+    # the scale or returns the direction of t). The refined estimate's own result
+    # then decides.
     con_ok = (con.result == RESULTS.successful) | (
-        con.result == RESULTS.nonlinear_max_steps_reached)
-    R0 = jnp.where(con_ok, con.R, jnp.eye(3, dtype=l1.dtype))
-    t0 = jnp.where(con_ok, con.t, 0.0)
+        con.result == RESULTS.nonlinear_max_steps_reached) | (
+        con.result == RESULTS.scale_diverged)
+    R0 = jnp.where(con_ok, con_raw[0], jnp.eye(3, dtype=l1.dtype))
+    t0 = jnp.where(con_ok, con_raw[1], 0.0)
     ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
                       max_steps=max_steps, origins=origins, cond=system.cond)
     code = RESULTS.where(con_ok, ref.result, con.result)
@@ -71,8 +75,10 @@ def estimate_relative_pose(
     points where its lines come closest). The input is checked and prepared once for
     all stages. The first failing stage's result code is returned; with
     ``throw=True`` it raises, with ``throw=False`` it is returned (per problem under
-    ``jax.vmap``). Assumes every correspondence is right: with wrong matches use
-    :func:`estimate_relative_pose_robust`.
+    ``jax.vmap``). Where the data do not determine the metric scale (see
+    :func:`refine`), the refined estimate is the rotation and the unit direction of
+    ``t`` with ``scale_observable`` False. Assumes every correspondence is right: with
+    wrong matches use :func:`estimate_relative_pose_robust`.
     """
     check_method(method)
     check_cost(cost)

@@ -17,9 +17,8 @@ from jaxtyping import Array, Float
 from . import _vec as V
 from ._compile import filter_jit
 from ._costs import (
-    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, check_cost,
-    check_origins,
-    geometric_normal_eq, moment_form, pivots,
+    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, behind, check_cost,
+    check_origins, geometric_normal_eq, moment_form, pivots, residuals,
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
@@ -113,15 +112,51 @@ def _check_scale(R, t, res, steps, c):
     return R, t, RESULTS.where(scale_ran_off(t), RESULTS.scale_diverged, res), steps, c
 
 
-def finish(R, t, code, ok, central, steps, cost):
-    """The :class:`PoseEstimate`, NaN where the input was bad (``~ok``)."""
+def finish(R, t, code, ok, central, steps, cost, observable=None):
+    """The :class:`PoseEstimate`, NaN where the input was bad (``~ok``);
+    ``observable`` (default ``~central``): its ``scale_observable``."""
     finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite, RESULTS.nonfinite_estimate, code)
     bad = ~ok | no_estimate(code)
+    observable = ~central if observable is None else observable
     return PoseEstimate(
-        nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, gem_matrix(R, t)), ~central,
+        nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, gem_matrix(R, t)), observable,
         jnp.asarray(steps), nan_if(bad, cost),
     )
+
+
+def direction_only(R, t, res, l1, l2, w, central, origins=None):
+    """Where the data determine the rotation and the direction of ``t`` but not the
+    metric scale: returns ``(t, res, flagged)``, with ``t`` the unit direction (sign
+    by cheirality) and ``res`` successful where ``flagged``, both unchanged elsewhere
+    (conditioned coordinates). Flagged:
+
+    - a runaway scale (``res`` is ``scale_diverged``). Measured on a rig 1 mm wide
+      (1,024 problems, 1 px): the runaway's rotation as accurate as the converged
+      ones' (median 0.023° against 0.025°);
+    - a converged metric pose that most rays contradict: more than half of the weight
+      triangulates behind a camera at ``(R, t)`` and less at ``(R, −t)``. On the same
+      nearly central rig 288 of 735 successes had ``t`` within 0.1° of ``−t_true``
+      (metric scale ~0.5 m): the Sampson error of a nearly central rig hardly tells
+      ``t`` from ``−t``, and the least-squares scale from the rig's millimetre
+      offsets takes its sign from the noise. A correct pose has few rays behind.
+
+    Sign: the one with the smaller weighted count of rays meeting behind their pivots
+    (:func:`gem_jax._costs.behind`, no parallax margin). No gradient flows through
+    the flagged branch."""
+    runaway = res == RESULTS.scale_diverged
+    p1, p2 = jax.lax.stop_gradient(pivots(l1, l2, origins))
+    cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
+    R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
+    count = lambda tt: jnp.sum(jnp.where(behind(R_, tt, *cols, 0.0), w, 0.0))
+    n_plus, n_minus = count(t_), count(-t_)
+    wrong_sign = (res == RESULTS.successful) & ~central & (n_plus > 0.5 * jnp.sum(w)) & (
+        n_minus < n_plus)
+    flagged = runaway | wrong_sign
+    unit = t_ / jnp.linalg.norm(t_)
+    unit = jnp.where(n_minus < n_plus, -unit, unit)
+    return (jnp.where(flagged, unit, t), RESULTS.where(flagged, RESULTS.successful, res),
+            flagged)
 
 
 def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
@@ -176,6 +211,13 @@ def refine(
     by ``optx.least_squares`` on the N residuals. ``result`` is
     ``nonlinear_max_steps_reached`` when ``max_steps`` steps did not converge.
 
+    Where the data do not determine the metric scale of ``t`` (the iterations run off
+    along it, or converge to a pose that has most rays meeting behind the cameras
+    while ``−t`` has fewer: a nearly central rig), the result is the rotation and the
+    unit direction of ``t`` with the sign that puts fewer rays behind, a success code
+    and ``scale_observable`` False; ``cost`` is then the cost of that pose, and no
+    gradient flows through it.
+
     Differentiable: ``jax.grad``/``jax.jacfwd`` of the result with respect to the lines,
     weights and origins use the implicit function theorem at the solution (exact
     Hessian of the cost), meaningful when ``result`` is successful. The start gets no
@@ -198,23 +240,38 @@ def refine(
 
 
 def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps,
-                origins=None, cond=None):
+                origins=None, cond=None, keep_direction=True):
     """:func:`refine` on prepared input; not thrown. The cost is minimized in the
     conditioned coordinates ``cond`` (:func:`gem_jax._linear.condition` of the lines
     unless given), so that the iterations and their convergence tests do not depend
     on the origin or the unit of length of the input: the geometric cost (radians)
-    is the same there, the algebraic one is ``k`` times larger per residual."""
+    is the same there, the algebraic one is ``k`` times larger per residual.
+    ``keep_direction``: where the metric scale is not determined (a runaway, or a
+    pose that the rays' cheirality contradicts) the rotation and the unit direction
+    of ``t`` are returned, with ``scale_observable`` False (:func:`direction_only`)."""
     dtype = l1.dtype
     R0 = jnp.where(ok, R0, jnp.eye(3, dtype=dtype))
     t0 = jnp.where(ok, t0, 0.0)
     cond = condition(l1, l2, w) if cond is None else cond
     corigins = None if origins is None else tuple(cond.points(o) for o in origins)
     Rc, tc = cond.pose_to_conditioned(R0, t0)
-    R, t, res, steps, c = solve(
-        cond.lines(l1), cond.lines(l2), w, Rc, tc, cost=cost, solver=solver,
+    cl1, cl2 = cond.lines(l1), cond.lines(l2)
+    R, tc, res, steps, c = solve(
+        cl1, cl2, w, Rc, tc, cost=cost, solver=solver,
         max_steps=max_steps, central=central, origins=corigins,
     )
-    R, t = cond.pose_from_conditioned(R, t)
+    _, t = cond.pose_from_conditioned(R, tc)
     c = c / cond.k**2 if cost == "algebraic" else c
+    observable = ~central
+    if keep_direction:
+        # The direction of the translation of the lines' meeting point (the
+        # conditioned origin) as its length grows without bound; no gradient there.
+        tdir, res, runaway = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
+        R = jnp.where(runaway, jax.lax.stop_gradient(R), R)
+        t = jnp.where(runaway, tdir, t)
+        p1, p2 = pivots(l1, l2, origins)
+        r = residuals(cost, R, t, l1, l2, p1, p2)
+        c = jnp.where(runaway, jax.lax.stop_gradient(jnp.sum(w * r * r)), c)
+        observable = observable & ~runaway
     code = RESULTS.where(ok, res, code)
-    return finish(R, t, code, ok, central, steps, c)
+    return finish(R, t, code, ok, central, steps, c, observable)

@@ -470,7 +470,8 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
                                               steps=10)
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
     ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
-                      solver="gauss_newton", max_steps=max_steps, origins=origins)
+                      solver="gauss_newton", max_steps=max_steps, origins=origins,
+                      keep_direction=False)
     # A refinement that does not converge (out of steps, or its scale running off
     # along a flat valley) leaves the LO-RANSAC pose standing: the better of it and the
     # last iterate by the MSAC score, with a success code and ``refined`` False. Where

@@ -19,7 +19,12 @@ class PoseEstimate(eqx.Module):
       ``gem_matrix(R, t)``.
     - ``scale_observable``: False for central data (all lines of a frame through one
       point): then only the direction of ``t`` is determined and ``‖t‖ = 1`` is
-      returned.
+      returned. :func:`refine` and :func:`estimate_relative_pose` also return False,
+      with a unit ``t`` (the direction of the translation of the lines' meeting
+      point) and a success code, where the data determine the rotation and the
+      direction of ``t`` but not its length: the scale ran off during the iterations,
+      or the metric pose they converged to has most rays meeting behind the cameras
+      (a nearly central rig: a rig small against its scene, high noise).
     - ``steps``: iterations of the nonlinear solver (0 for the linear estimate).
     - ``cost``: the final cost (sum of squared residuals of the method's cost).
     """

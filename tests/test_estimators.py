@@ -252,39 +252,78 @@ def _value_grad_jvp(loss):
     along ``v`` (forward mode) at ``x`` (a tuple of arrays)."""
 
     @jax.jit
-    def f(x, v):
-        value, jvp = jax.jvp(loss, (x,), (v,))
-        return value, jax.grad(loss)(x), jvp
+    def f(x, v, *args):
+        value, jvp = jax.jvp(lambda y: loss(y, *args), (x,), (v,))
+        return value, jax.grad(loss)(x, *args), jvp
 
     return f
 
 
-def _check_against_fd(f, x, seed, h=1e-6):
+def _check_against_fd(f, x, seed, *args, h=1e-6):
     """``f`` from :func:`_value_grad_jvp`: the vjp and the jvp along two random
     directions against central finite differences of the value."""
     rng = np.random.default_rng(seed)
     for _ in range(2):
         v = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in x)
-        _, g, jvp = f(x, v)
+        _, g, jvp = f(x, v, *args)
         plus = tuple(a + h * b for a, b in zip(x, v))
         minus = tuple(a - h * b for a, b in zip(x, v))
-        fd = (f(plus, v)[0] - f(minus, v)[0]) / (2 * h)
+        fd = (f(plus, v, *args)[0] - f(minus, v, *args)[0]) / (2 * h)
         vjp = sum(jnp.sum(a * b) for a, b in zip(g, v))
         assert all(np.all(np.isfinite(np.asarray(a))) for a in g)
         assert abs(float(vjp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
         assert abs(float(jvp - fd)) < 1e-4 * abs(float(fd)) + 1e-8
 
 
+def _loss_refined(x, R0, t0):
+    est = gj.refine(*x, R0, t0, throw=False)
+    return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+
+
+_refined_value_grad_jvp = _value_grad_jvp(_loss_refined)
+
+
 def test_gradients_through_the_solution_match_finite_differences():
     """Reverse mode (``jax.grad``) and forward mode (``jax.jvp``) of a loss of the
     refined pose against central finite differences."""
     p, start = _near_truth(4, num_points=20)
+    _check_against_fd(_refined_value_grad_jvp, (p.lines1, p.lines2), 0, start.R, start.t)
 
-    def loss(x):
-        est = gj.refine(*x, start.R, start.t, throw=False)
-        return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
 
-    _check_against_fd(_value_grad_jvp(loss), (p.lines1, p.lines2), seed=0)
+def _direction_error_deg(t, t_true):
+    t, t_true = np.atleast_2d(t), np.atleast_2d(t_true)
+    c = np.sum(t * t_true, 1) / np.linalg.norm(t, axis=1) / np.linalg.norm(t_true, axis=1)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def test_nearly_central_rig_gives_the_rotation_and_the_direction_of_t():
+    """Cameras 1 mm apart, 1 px: the metric scale is barely determined. Of this
+    batch's constrained estimates two ran off along the scale (``scale_diverged``)
+    and four converged with ``t`` pointing the wrong way (a nearly central rig's
+    Sampson error hardly tells ``t`` from ``−t``); the pipeline used to return those
+    as they were (measured on 1,024 such problems: 289 ``scale_diverged``, 288 of
+    the 735 successes with ``t`` reversed). Now every refined estimate is a success
+    with the right rotation and the right direction of ``t``; where the scale is not
+    determined, a unit ``t`` with ``scale_observable`` False."""
+    probs = _problems(B, seed=6, num_points=N, noise_px=1.0, offset=1e-3)
+    _, con, ref = pipeline(probs.lines1, probs.lines2)
+    assert np.sum(_codes(con) == gj.RESULTS.scale_diverged._value) == 2
+    assert np.sum((_codes(con) == 0) & (_direction_error_deg(con.t, probs.t) > 90)) == 4
+    assert np.all(_codes(ref) == 0)
+    re, _ = _errors(ref, probs)
+    assert re.max() < 0.5 and _direction_error_deg(ref.t, probs.t).max() < 2.0
+    unobservable = ~np.asarray(ref.scale_observable)
+    assert 0 < unobservable.sum() < B
+    np.testing.assert_allclose(np.linalg.norm(ref.t, axis=1)[unobservable], 1.0, rtol=1e-12)
+    # Refinement from the reversed translation: the cheirality vote turns it round,
+    # and no gradient (zero, not NaN) flows through the direction-only result.
+    p = sim.make_problem(jax.random.key(0), num_points=20, noise_px=1.0, offset=1e-3)
+    x = (p.lines1, p.lines2)
+    est = gj.refine(*x, p.R, -p.t, throw=False)
+    assert est.result == gj.RESULTS.successful and not est.scale_observable
+    assert _direction_error_deg(est.t, p.t)[0] < 2.0
+    _, g, _ = _refined_value_grad_jvp(x, x, p.R, -p.t)
+    assert all(np.all(np.asarray(a) == 0) for a in g)
 
 
 def _loss_constrained(x):
@@ -299,7 +338,7 @@ def test_gradients_of_the_constrained_estimate_match_finite_differences():
     p = sim.make_problem(jax.random.key(6), num_points=20, noise_px=1.0)
     assert gj.constrained_17pt(p.lines1, p.lines2, throw=False).result == gj.RESULTS.successful
     f = _value_grad_jvp(_loss_constrained)
-    _check_against_fd(f, (p.lines1, p.lines2), seed=1)
+    _check_against_fd(f, (p.lines1, p.lines2), 1)
     # At the identity pose with zero translation (cross-camera pairs: well posed there),
     # the gradient is finite.
     p0 = sim.make_problem(jax.random.key(7), num_points=20, noise_px=1.0, mode="cross_camera",
