@@ -269,9 +269,11 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
         tdir, res, runaway = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
         R = jnp.where(runaway, jax.lax.stop_gradient(R), R)
         t = jnp.where(runaway, tdir, t)
-        p1, p2 = pivots(l1, l2, origins)
-        r = residuals(cost, R, t, l1, l2, p1, p2)
-        c = jnp.where(runaway, jax.lax.stop_gradient(jnp.sum(w * r * r)), c)
+        # Its cost, evaluated where solve evaluated its own (the same pivots).
+        r = residuals(cost, R, cond.pose_to_conditioned(R, t)[1], cl1, cl2,
+                      *pivots(cl1, cl2, corigins))
+        c_dir = jnp.sum(w * r * r) / (cond.k**2 if cost == "algebraic" else 1.0)
+        c = jnp.where(runaway, jax.lax.stop_gradient(c_dir), c)
         observable = observable & ~runaway
     code = RESULTS.where(ok, res, code)
     return finish(R, t, code, ok, central, steps, c, observable)
