@@ -76,9 +76,12 @@ def t_scale(t_est, t_true):
             / np.linalg.norm(np.asarray(t_true), axis=-1))
 
 
-def summarize(rows, methods, levels):
+def summarize(rows, methods, levels, metric=True):
     """Median / mean / 90th percentile of the errors of successful trials and the
-    failure rate, per method and level."""
+    failure rate, per method and level. With ``metric`` (a non-central rig) the
+    translation errors and scales are over the successes that have a metric scale;
+    those that return only the direction of ``t`` (``scale_observable`` False) are
+    counted as ``direction_only``."""
     table = []
     for m in methods:
         for lv in levels:
@@ -87,12 +90,14 @@ def summarize(rows, methods, levels):
                 continue
             ok = [r for r in sel if r["result"] == 0]
             re = np.array([r["rot_err_deg"] for r in ok])
-            te = np.array([r["t_err"] for r in ok])
-            ts = np.array([r["t_scale"] for r in ok])
+            ok_t = [r for r in ok if r["scale_observable"] or not metric]
+            te = np.array([r["t_err"] for r in ok_t])
+            ts = np.array([r["t_scale"] for r in ok_t])
             stat = lambda a, f: float(f(a)) if a.size else float("nan")
             table.append(dict(
                 method=m, noise_px=lv, trials=len(sel), failures=len(sel) - len(ok),
                 failure_rate=(len(sel) - len(ok)) / len(sel),
+                direction_only=sum(not r["scale_observable"] for r in ok),
                 rot_median=stat(re, np.median), rot_mean=stat(re, np.mean),
                 rot_p90=stat(re, lambda a: np.percentile(a, 90)),
                 t_median=stat(te, np.median), t_mean=stat(te, np.mean),
@@ -104,14 +109,14 @@ def summarize(rows, methods, levels):
 
 def markdown(table, note):
     lines = [note, "",
-             "| method | noise (px) | rot. median (deg) | rot. mean | rot. p90 | t median (m) | t mean | t p90 | ‖t‖/‖t_true‖ median | failures |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | noise (px) | rot. median (deg) | rot. mean | rot. p90 | t median (m) | t mean | t p90 | ‖t‖/‖t_true‖ median | failures | direction only |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         lines.append(
             f"| {r['method']} | {r['noise_px']:g} | {r['rot_median']:.4g} | {r['rot_mean']:.4g} | "
             f"{r['rot_p90']:.4g} | {r['t_median']:.4g} | {r['t_mean']:.4g} | {r['t_p90']:.4g} | "
             f"{r['t_scale_median']:.3f} | "
-            f"{r['failures']}/{r['trials']} |")
+            f"{r['failures']}/{r['trials']} | {r['direction_only']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -206,12 +211,14 @@ def run(args):
             re, ta, tr, tang = (np.asarray(a) for a in errs(est.R, est.t, probs.R, probs.t))
             code = np.asarray(est.result._value)
             steps = np.asarray(est.steps)
+            obs = np.asarray(est.scale_observable)
             scale = t_scale(est.t, probs.t)
             for i in range(args.trials):
                 rows.append(dict(noise_px=lv, trial=i, method=m, rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
                                  t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
-                                 result=int(code[i]), steps=int(steps[i])))
+                                 result=int(code[i]), steps=int(steps[i]),
+                                 scale_observable=bool(obs[i])))
         if have_poselib:
             con = results["constrained"]
             n_pl = min(args.trials, args.poselib_trials or args.trials)
@@ -238,19 +245,21 @@ def run(args):
                 rows.append(dict(noise_px=lv, trial=i, method="poselib", rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
                                  t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
-                                 result=int(code[i]), steps=-1))
+                                 result=int(code[i]), steps=-1, scale_observable=True))
             bar.update(1)
     bar.close()
     wall = time.perf_counter() - t_start
     methods_out = jax_methods + (["poselib"] if have_poselib else [])
-    table = summarize(rows, methods_out, args.noise_levels)
+    table = summarize(rows, methods_out, args.noise_levels, metric=args.rig != "central")
     scale_note = ("metric scale of t is unobservable (central rig): translation errors "
                   "compare unit directions" if args.rig == "central" else
                   "non-central rig: the metric scale of t is observable")
     note = (f"{args.trials} trials per level, {args.points} points, {args.cameras} cameras, "
             f"{args.rig} rig, {args.mode}, field of view {args.fov_deg or 'all directions'} deg, "
             f"{args.noise} noise, outliers {args.outlier_fraction}, {args.dtype}, seed {args.seed}; "
-            f"{scale_note}. Errors over successful trials; failures counted from result codes."
+            f"{scale_note}. Errors over successful trials (translation: over those with a "
+            f"metric scale; 'direction only': successes that return the direction of t "
+            f"only); failures counted from result codes."
             + ("" if have_poselib or not want_poselib else " PoseLib not installed: skipped."))
     with open(os.path.join(args.out, "trials.csv"), "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))

@@ -134,12 +134,17 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
     - a runaway scale (``res`` is ``scale_diverged``). Measured on a rig 1 mm wide
       (1,024 problems, 1 px): the runaway's rotation as accurate as the converged
       ones' (median 0.023° against 0.025°);
-    - a converged metric pose that most rays contradict: more than half of the weight
-      triangulates behind a camera at ``(R, t)`` and less at ``(R, −t)``. On the same
-      nearly central rig 288 of 735 successes had ``t`` within 0.1° of ``−t_true``
-      (metric scale ~0.5 m): the Sampson error of a nearly central rig hardly tells
-      ``t`` from ``−t``, and the least-squares scale from the rig's millimetre
-      offsets takes its sign from the noise. A correct pose has few rays behind.
+    - a converged metric pose that most rays contradict while its reversal does not:
+      more than half of the weight triangulates behind a camera at ``(R, t)``, less
+      than a tenth at ``(R, −t)``. On the same nearly central rig 288 of 735
+      successes had ``t`` within 0.1° of ``−t_true`` (metric scale ~0.5 m): the
+      Sampson error of a nearly central rig hardly tells ``t`` from ``−t``, and the
+      least-squares scale from the rig's millimetre offsets takes its sign from the
+      noise. At the true pose at most 17 % of the rays were behind (512 problems
+      each of seven configurations, with and without origins; 17 % with points
+      200-400 m away, 13 % for a generic rig without origins, ≤ 1 % at 10 px). A pose
+      that is wrong in more than the sign of ``t`` (many rays behind at both signs)
+      is left as it is.
 
     Sign: the one with the smaller weighted count of rays meeting behind their pivots
     (:func:`gem_jax._costs.behind`, no parallax margin). No gradient flows through
@@ -150,8 +155,9 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
     R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
     count = lambda tt: jnp.sum(jnp.where(behind(R_, tt, *cols, 0.0), w, 0.0))
     n_plus, n_minus = count(t_), count(-t_)
-    wrong_sign = (res == RESULTS.successful) & ~central & (n_plus > 0.5 * jnp.sum(w)) & (
-        n_minus < n_plus)
+    total = jnp.sum(w)
+    wrong_sign = (res == RESULTS.successful) & ~central & (n_plus > 0.5 * total) & (
+        n_minus < 0.1 * total)
     flagged = runaway | wrong_sign
     unit = t_ / jnp.linalg.norm(t_)
     unit = jnp.where(n_minus < n_plus, -unit, unit)
