@@ -146,8 +146,9 @@ def main(argv=None):
         # The peers on the first problems of the same set; gem_jax's figures there too.
         probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
         sub = slice(0, args.peer_trials)
-        rows.append(_row(f"gem_jax (first {args.peer_trials})", frac, re[sub][solved[sub]],
-                         te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials))
+        if args.peer_trials > 0:
+            rows.append(_row(f"gem_jax (first {args.peer_trials})", frac, re[sub][solved[sub]],
+                             te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials))
         for name, fn, n_peer, have in (("PoseLib", poselib_robust, args.peer_trials, have_poselib),
                                        ("pycolmap", colmap_robust, args.colmap_trials, have_colmap)):
             if not have or n_peer <= 0:
