@@ -141,15 +141,22 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
       Sampson error of a nearly central rig hardly tells ``t`` from ``−t``, and the
       least-squares scale from the rig's millimetre offsets takes its sign from the
       noise. At the true pose at most 17 % of the rays were behind (512 problems
-      each of seven configurations, with and without origins; 17 % with points
-      200-400 m away, 13 % for a generic rig without origins, ≤ 1 % at 10 px). A pose
+      each of nine configurations, with and without origins; 17 % with points
+      200-400 m away, ≤ 1 % at 10 px, 9 % at zero translation). A pose
       that is wrong in more than the sign of ``t`` (many rays behind at both signs)
       is left as it is.
 
-    Sign: the one with the smaller weighted count of rays meeting behind their pivots
-    (:func:`gem_jax._costs.behind`, no parallax margin). No gradient flows through
+    Sign: the one with the smaller weighted count of rays meeting behind their camera
+    centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
+    behind the points of the lines nearest the lines' meeting point). No gradient flows through
     the flagged branch."""
     runaway = res == RESULTS.scale_diverged
+    # Without the camera centres, each line's point nearest the conditioned origin
+    # (the lines' meeting point, inside the rig) stands in for its camera: the points
+    # where a pair's lines come closest would be the scene point itself for a
+    # cross-camera pair at zero motion, with no depth to sign.
+    if origins is None:
+        origins = (jnp.zeros(3, l1.dtype),) * 2
     p1, p2 = jax.lax.stop_gradient(pivots(l1, l2, origins))
     cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
     R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))

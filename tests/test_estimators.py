@@ -324,6 +324,16 @@ def test_nearly_central_rig_gives_the_rotation_and_the_direction_of_t():
     assert _direction_error_deg(est.t, p.t)[0] < 2.0
     _, g, _ = _refined_value_grad_jvp(x, x, p.R, -p.t)
     assert all(np.all(np.asarray(a) == 0) for a in g)
+    # From the identity pose with zero translation (t = 0 has no direction to vote on)
+    # the gradient stays finite. (Without origins the cross-camera pairs of a rig at
+    # rest pivot about their scene points, where the Sampson error degenerates; this
+    # refinement then runs off along the scale and returns a direction.)
+    p0 = sim.make_problem(jax.random.key(7), num_points=20, noise_px=1.0, mode="cross_camera",
+                          rotation=jnp.eye(3), translation=jnp.zeros(3))
+    x0 = (p0.lines1, p0.lines2)
+    value0, g0, _ = _refined_value_grad_jvp(x0, x0, jnp.eye(3), jnp.zeros(3))
+    assert np.isfinite(float(value0))
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in g0)
 
 
 def _loss_constrained(x):
