@@ -148,8 +148,8 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
 
     Sign: the one with the smaller weighted count of rays meeting behind their camera
     centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
-    behind the points of the lines nearest the lines' meeting point). No gradient flows through
-    the flagged branch."""
+    behind the points of the lines nearest the lines' meeting point). No gradient
+    flows through the flagged branch."""
     runaway = res == RESULTS.scale_diverged
     # Without the camera centres, each line's point nearest the conditioned origin
     # (the lines' meeting point, inside the rig) stands in for its camera: the points
@@ -274,19 +274,18 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
         max_steps=max_steps, central=central, origins=corigins,
     )
     _, t = cond.pose_from_conditioned(R, tc)
-    c = c / cond.k**2 if cost == "algebraic" else c
     observable = ~central
     if keep_direction:
         # The direction of the translation of the lines' meeting point (the
         # conditioned origin) as its length grows without bound; no gradient there.
-        tdir, res, runaway = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
-        R = jnp.where(runaway, jax.lax.stop_gradient(R), R)
-        t = jnp.where(runaway, tdir, t)
+        tdir, res, flagged = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
+        R = jnp.where(flagged, jax.lax.stop_gradient(R), R)
+        t = jnp.where(flagged, tdir, t)
         # Its cost, evaluated where solve evaluated its own (the same pivots).
         r = residuals(cost, R, cond.pose_to_conditioned(R, t)[1], cl1, cl2,
                       *pivots(cl1, cl2, corigins))
-        c_dir = jnp.sum(w * r * r) / (cond.k**2 if cost == "algebraic" else 1.0)
-        c = jnp.where(runaway, jax.lax.stop_gradient(c_dir), c)
-        observable = observable & ~runaway
+        c = jnp.where(flagged, jax.lax.stop_gradient(jnp.sum(w * r * r)), c)
+        observable = observable & ~flagged
+    c = c / cond.k**2 if cost == "algebraic" else c
     code = RESULTS.where(ok, res, code)
     return finish(R, t, code, ok, central, steps, c, observable)
