@@ -15,8 +15,8 @@ with a finite pose. Both must be zero. ``gross`` counts successes more than 5 de
 off (information, for the noisy configurations), ``t_dir`` successes whose ``t``
 points more than 5 deg away from the true direction (where ``t`` is not zero), and
 ``scale unobservable`` the successes that return only the direction of ``t``
-(``scale_observable`` False: every problem of a central rig). Writes ``results/fuzz.json`` and a
-Markdown table.
+(``scale_observable`` False: every problem of a central rig). Writes
+``results/fuzz.json`` and a Markdown table.
 """
 
 import argparse
@@ -132,11 +132,9 @@ def run_config(name, count, points, kw, extra, seed):
         t_err = np.linalg.norm(t - np.asarray(t_true), axis=1)
         silent |= ok & ((rot > 1e-6) | (t_err > 1e-6 * (1 + np.linalg.norm(np.asarray(t_true), axis=1))))
     # The direction of t (the metric scale may be unobservable), where t is not zero.
-    tt = np.asarray(t_true, np.float64)
-    moving = np.linalg.norm(tt, axis=1) > 0
-    cos_t = np.sum(np.nan_to_num(t) * tt, 1) / np.maximum(
-        np.linalg.norm(np.nan_to_num(t), axis=1) * np.linalg.norm(tt, axis=1), 1e-300)
-    t_dir = np.degrees(np.arccos(np.clip(cos_t, -1.0, 1.0)))
+    moving = np.linalg.norm(np.asarray(t_true), axis=1) > 0
+    t_dir = np.asarray(jax.vmap(sim.translation_errors)(jnp.asarray(np.nan_to_num(t)),
+                                                        jnp.asarray(t_true, jnp.float64))[2])
     direction_only = ok & ~np.asarray(est.scale_observable)
     max_steps = codes == gj.RESULTS.nonlinear_max_steps_reached._value
     pose_on_failure = ~ok & ~max_steps & finite

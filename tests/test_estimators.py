@@ -291,9 +291,8 @@ def test_gradients_through_the_solution_match_finite_differences():
 
 
 def _direction_error_deg(t, t_true):
-    t, t_true = np.atleast_2d(t), np.atleast_2d(t_true)
-    c = np.sum(t * t_true, 1) / np.linalg.norm(t, axis=1) / np.linalg.norm(t_true, axis=1)
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    t, t_true = jnp.atleast_2d(t), jnp.atleast_2d(t_true)
+    return np.asarray(jax.vmap(sim.translation_errors)(t, t_true)[2])
 
 
 def test_nearly_central_rig_gives_the_rotation_and_the_direction_of_t():
