@@ -205,17 +205,32 @@ def backends(args):
     solvers = {
         "gem_jax gauss_newton (default)": "gauss_newton",
         "gem_jax levenberg_marquardt": "levenberg_marquardt",
-        "optimistix GaussNewton": optx.GaussNewton(1e-9, 1e-12),
-        "optimistix LevenbergMarquardt": optx.LevenbergMarquardt(1e-9, 1e-12),
+        "optimistix GaussNewton (solver='optimistix')": "optimistix",
+        "optimistix GaussNewton(1e-9, 1e-12)": optx.GaussNewton(1e-9, 1e-12),
+        "optimistix LevenbergMarquardt(1e-9, 1e-12)": optx.LevenbergMarquardt(1e-9, 1e-12),
     }
+    # Compiled first, then timed round-robin (best of `rounds` calls each): this
+    # machine's speed drifts by 1.5x within minutes, which back-to-back timing of one
+    # back end after the other turns into false ratios.
+    a = (probs.lines1, probs.lines2, con.R, con.t)
+    fns, first, ests = {}, {}, {}
     for name, solver in solvers.items():
-        f = jax.jit(batch(lambda a, b, R0, t0: gj.refine(
+        fns[name] = jax.jit(batch(lambda a, b, R0, t0, solver=solver: gj.refine(
             a, b, R0, t0, solver=solver, max_steps=100, throw=False), args, one_device))
-        first, best, est = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
+        t0 = time.perf_counter()
+        ests[name] = jax.block_until_ready(fns[name](*a))
+        first[name] = time.perf_counter() - t0
+    best = {name: float("inf") for name in solvers}
+    for _ in range(max(args.repeats, 10)):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            best[name] = min(best[name], time.perf_counter() - t0)
+    for name, est in ests.items():
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         out.append(dict(backend=name, mean_steps=float(np.mean(est.steps)),
-                        max_steps=int(np.max(est.steps)), per_problem_us=best / n * 1e6,
-                        compile_s=first - best, median_cost=float(np.median(est.cost)),
+                        max_steps=int(np.max(est.steps)), per_problem_us=best[name] / n * 1e6,
+                        compile_s=first[name] - best[name], median_cost=float(np.median(est.cost)),
                         median_rot_deg=float(np.median(re)),
                         converged=float(np.mean(np.asarray(est.result._value) == 0))))
     jaxopt = None
@@ -247,11 +262,14 @@ def backends(args):
                         max_steps=int(np.max(it)), per_problem_us=best / n * 1e6,
                         compile_s=first - best, median_cost=float(np.median(cost)),
                         median_rot_deg=float(np.median(re)), converged=float("nan")))
-    print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}, one device):")
-    print("| back end | mean steps | max steps | us/problem | compile (s) | median cost | median rot. err (deg) |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}, one "
+          f"device; best of {max(args.repeats, 10)} calls each, round-robin):")
+    print("| back end | mean steps | max steps | us/problem | x built-in GN | compile (s) | median cost | median rot. err (deg) |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in out:
+        r["vs_builtin"] = r["per_problem_us"] / out[0]["per_problem_us"]
         print(f"| {r['backend']} | {r['mean_steps']:.1f} | {r['max_steps']} | {r['per_problem_us']:.1f} | "
+              f"{r['vs_builtin']:.2f} | "
               f"{r['compile_s']:.1f} | {r['median_cost']:.4e} | {r['median_rot_deg']:.4g} |")
     return out
 

@@ -60,6 +60,7 @@ from ._costs import (
     geometric_residuals as geometric_residuals,
     pivots as pivots,
 )
+from ._lineax import optimistix_gauss_newton as optimistix_gauss_newton
 from ._refine import refine as refine
 from ._constrained import constrained_17pt as constrained_17pt
 from ._pipeline import estimate_relative_pose as estimate_relative_pose

@@ -1,4 +1,5 @@
-"""A LAPACK-free lineax solver for the optimistix path of :func:`gem_jax.refine`.
+"""The optimistix path of :func:`gem_jax.refine`: a LAPACK-free lineax solver and the
+optimistix Gauss-Newton solver that ``solver="optimistix"`` stands for.
 
 optimistix's Gauss-Newton and Dogleg solve each step with ``lx.AutoLinearSolver``
 (QR for the N×6 Jacobian) and Levenberg-Marquardt with ``lx.QR``: batched LAPACK
@@ -65,3 +66,21 @@ def without_lapack(solver: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeas
     if isinstance(ls, (lx.AutoLinearSolver, lx.QR)):
         return eqx.tree_at(lambda s: s.descent.linear_solver, solver, NormalEquations())
     return solver
+
+
+def optimistix_gauss_newton(dtype=jnp.float64) -> optx.GaussNewton:
+    """optimistix's Gauss-Newton with :class:`NormalEquations` and tolerances for the
+    pose chart of :func:`gem_jax.refine` (``solver="optimistix"`` builds it for the
+    data's dtype): ``rtol=0``, ``atol=1e-7`` (float64) or ``2e-5`` (float32).
+
+    optimistix stops when both the last step (chart coordinates: radians, and
+    lengths in the refinement's conditioned units, so unit-free) and the change of
+    every residual (radians) are below ``atol + rtol |·|`` in RMS. A relative test
+    on the chart's ``y`` (zero at the start) is meaningless, hence ``rtol=0``.
+    Measured on 256 problems (100 points, 1 px, float64): 4.6 steps against 6.3 for
+    ``GaussNewton(1e-9, 1e-12)``, and the pose within 8e-9° and 2e-9 of a run to
+    ``atol=1e-14`` (the built-in Gauss-Newton: 1.7e-8°, 2e-8); in float32, ``2e-5``
+    (the built-in's step tolerance) converges on every problem where ``1e-7`` fails
+    on a third (rounding). README, "Speed"."""
+    atol = 1e-7 if jnp.dtype(dtype) == jnp.float64 else 2e-5
+    return optx.GaussNewton(rtol=0.0, atol=atol, linear_solver=NormalEquations())

@@ -22,7 +22,7 @@ from ._costs import (
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
-from ._lineax import without_lapack
+from ._lineax import optimistix_gauss_newton, without_lapack
 from ._linear import condition, is_central
 from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
@@ -31,24 +31,29 @@ from ._solution import (
 )
 
 Cost = Literal["algebraic", "geometric"]
-Solver = Literal["gauss_newton", "levenberg_marquardt"] | optx.AbstractLeastSquaresSolver
+Solver = (Literal["gauss_newton", "levenberg_marquardt", "optimistix"]
+          | optx.AbstractLeastSquaresSolver)
 
 
 def _is_builtin(solver: Solver) -> bool:
     """True for the built-in solvers (by name), False for an optimistix solver."""
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
         return False
-    if solver in ("gauss_newton", "levenberg_marquardt"):
+    if isinstance(solver, str) and solver in ("gauss_newton", "levenberg_marquardt"):
         return True
+    if isinstance(solver, str) and solver == "optimistix":
+        return False
     raise ValueError(
-        "`solver` must be 'gauss_newton', 'levenberg_marquardt' or an optimistix "
-        f"least-squares solver, got {solver!r}."
+        "`solver` must be 'gauss_newton', 'levenberg_marquardt', 'optimistix' or an "
+        f"optimistix least-squares solver, got {solver!r}."
     )
 
 
 def _solve_optimistix(l1, l2, w, p1, p2, R0, t0, *, cost, solver, max_steps, central):
     """The optimistix path: residuals, autodiff Jacobian, ``ImplicitAdjoint``."""
     dtype = l1.dtype
+    if isinstance(solver, str):  # "optimistix"
+        solver = optimistix_gauss_newton(dtype)
     G0, _ = translation_frame(t0)
     R0, t0, G0 = stop_gradient_tree((R0, t0, G0))
     gauge = jnp.where(central, 1.0, 0.0).astype(dtype)
@@ -219,9 +224,12 @@ def refine(
     ``solver``: ``"gauss_newton"`` (default) or ``"levenberg_marquardt"``, both on the
     closed-form 6×6 normal equations, converged when a step moves ``R`` by less than
     1e-8 rad and ``t`` by less than 1e-8 (1 + ‖t‖), or changes the cost by less than
-    1e-10 of its value (2e-5 and 1e-5 in float32); or any optimistix
-    least-squares solver instance (e.g. ``optx.LevenbergMarquardt(1e-9, 1e-12)``), run
-    by ``optx.least_squares`` on the N residuals. ``result`` is
+    1e-10 of its value (2e-5 and 1e-5 in float32); ``"optimistix"``, optimistix's
+    Gauss-Newton on the N residuals with autodiff Jacobians, the normal-equations step
+    and tolerances set for this chart (:func:`gem_jax.optimistix_gauss_newton`); or any
+    optimistix least-squares solver instance (e.g. ``optx.LevenbergMarquardt(1e-9,
+    1e-12)``), run by ``optx.least_squares`` on the N residuals, its QR steps replaced
+    by the same LAPACK-free normal equations. ``result`` is
     ``nonlinear_max_steps_reached`` when ``max_steps`` steps did not converge.
 
     Where the data do not determine the metric scale of ``t`` (the iterations run off

@@ -187,19 +187,23 @@ def test_levenberg_marquardt_reaches_the_same_minimum():
 
 
 def test_optimistix_solvers_reach_the_same_minimum():
-    """optimistix's Gauss-Newton and Levenberg-Marquardt reach the built-in solver's
-    minimum, and the optimistix path calls no LAPACK routine (jaxlib 0.10's batched
-    LAPACK kernels can deadlock; README): the default QR step is replaced by the
-    normal equations, and a linear solver the user chose is kept."""
+    """optimistix's Gauss-Newton (``solver="optimistix"``: its tolerances for the pose
+    chart) and Levenberg-Marquardt reach the built-in solver's minimum, the first in at
+    most two steps more, and the optimistix path calls no LAPACK routine (jaxlib
+    0.10's batched LAPACK kernels can deadlock; README): the default QR step is
+    replaced by the normal equations, and a linear solver the user chose is kept."""
     import lineax as lx
     import optimistix as optx
     from gem_jax._lineax import NormalEquations, without_lapack
 
     p, con = _near_truth(3)
     gn = gj.refine(p.lines1, p.lines2, con.R, con.t)
-    for solver in (optx.GaussNewton(1e-9, 1e-12), optx.LevenbergMarquardt(1e-6, 1e-9),
+    assert isinstance(gj.optimistix_gauss_newton().descent.linear_solver, NormalEquations)
+    assert gj.optimistix_gauss_newton(jnp.float32).atol > gj.optimistix_gauss_newton().atol
+    for solver in ("optimistix", optx.LevenbergMarquardt(1e-6, 1e-9),
                    optx.Dogleg(1e-9, 1e-12)):
-        assert isinstance(without_lapack(solver).descent.linear_solver, NormalEquations)
+        if not isinstance(solver, str):
+            assert isinstance(without_lapack(solver).descent.linear_solver, NormalEquations)
         lowered = jax.jit(lambda a, b: gj.refine(
             a, b, con.R, con.t, solver=solver, max_steps=100, throw=False)).lower(
             p.lines1, p.lines2)
@@ -211,6 +215,8 @@ def test_optimistix_solvers_reach_the_same_minimum():
         np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
         np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
         np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
+        if isinstance(solver, str):
+            assert int(ox.steps) <= int(gn.steps) + 2, (int(ox.steps), int(gn.steps))
     with pytest.raises(ValueError, match="solver"):
         gj.refine(p.lines1, p.lines2, con.R, con.t, solver="newton")
     mine = optx.GaussNewton(1e-9, 1e-12, linear_solver=lx.SVD())
