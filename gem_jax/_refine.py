@@ -26,6 +26,7 @@ from ._lineax import optimistix_gauss_newton, without_lapack
 from ._linear import condition, is_central
 from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
+from ._small import rounding_floor, spd_solve
 from ._solution import (
     PoseEstimate, nan_if, no_estimate, prepare_lines, stop_gradient_tree,
 )
@@ -132,9 +133,14 @@ def finish(R, t, code, ok, central, steps, cost, observable=None):
 
 def direction_only(R, t, res, l1, l2, w, central, origins=None):
     """Where the data determine the rotation and the direction of ``t`` but not the
-    metric scale: returns ``(t, res, flagged)``, with ``t`` the unit direction (sign
-    by cheirality) and ``res`` successful where ``flagged``, both unchanged elsewhere
-    (conditioned coordinates). Flagged:
+    metric scale: returns ``(t, res, flagged, own)``, with ``t`` the unit direction
+    (sign by cheirality) and ``res`` successful where ``flagged``, both unchanged
+    elsewhere (conditioned coordinates); ``own``: flagged only for the third reason
+    below, where the estimate's own ``t`` (input coordinates) gives the direction:
+    on 199 such problems with points 200-400 m away its direction was 2.2° from the
+    truth (median; 23 more than 5°) against 2.6° (29) for the conditioned ``t``, the
+    motion of the lines' meeting point, which differs from it by ``(R − I) m``.
+    Flagged:
 
     - a runaway scale (``res`` is ``scale_diverged``). Measured on a rig 1 mm wide
       (1,024 problems, 1 px): the runaway's rotation as accurate as the converged
@@ -149,13 +155,26 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
       each of nine configurations, with and without origins; 17 % with points
       200-400 m away, ≤ 1 % at 10 px, 9 % at zero translation). A pose
       that is wrong in more than the sign of ``t`` (many rays behind at both signs)
-      is left as it is.
+      is left as it is;
+    - a converged metric pose whose length of ``t`` the data leave open
+      (:func:`scale_spread`): the cost is flat along ``t̂``, or the standard error of
+      ``‖t‖`` exceeds both ``‖t‖`` and the unit of the conditioned coordinates (about
+      the rig's size, so that a translation near zero, known to be near zero, is not
+      flagged). Measured (128 problems each, 1 px unless said): largest ratio of the
+      standard error to ``max(‖t‖, 1)`` 0.037 (default), 0.13 (17 points), 0.41
+      (10 px), 0.03 (zero translation), 0.004 (cross-camera), 0.034 (float32); the
+      flagged ones (points 200-400 m away, a 1 mm rig, a rig that hardly rotates) had
+      ``‖t‖`` off by a median 41-230 %. Noise-free locally central rays of a rig
+      that only translates gave metric successes with ``‖t‖`` 1e5 times too long;
+      now flat. With noise that case mostly still gives a metric ``t`` that is too
+      short (the noise fixes a spurious scale that the local spread cannot see).
 
     Sign: the one with the smaller weighted count of rays meeting behind their camera
     centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
     behind the points of the lines nearest the lines' meeting point). No gradient
     flows through the flagged branch."""
     runaway = res == RESULTS.scale_diverged
+    cost_origins = origins
     # Without the camera centres, each line's point nearest the conditioned origin
     # (the lines' meeting point, inside the rig) stands in for its camera: the points
     # where a pair's lines come closest would be the scene point itself for a
@@ -168,13 +187,43 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
     count = lambda tt: jnp.sum(jnp.where(behind(R_, tt, *cols, 0.0), w, 0.0))
     n_plus, n_minus = count(t_), count(-t_)
     total = jnp.sum(w)
-    wrong_sign = (res == RESULTS.successful) & ~central & (n_plus > 0.5 * total) & (
-        n_minus < 0.1 * total)
-    flagged = runaway | wrong_sign
+    metric = (res == RESULTS.successful) & ~central
+    wrong_sign = metric & (n_plus > 0.5 * total) & (n_minus < 0.1 * total)
+    q1, q2 = jax.lax.stop_gradient(pivots(l1, l2, cost_origins))
+    spread, flat = scale_spread(R_, t_, (cols[0], cols[1], V.cols(q1), V.cols(q2)), w)
+    weak = metric & (flat | (spread > jnp.maximum(jnp.linalg.norm(t_), 1.0)))
+    flagged = runaway | wrong_sign | weak
     unit = t_ / jnp.linalg.norm(t_)
     unit = jnp.where(n_minus < n_plus, -unit, unit)
     return (jnp.where(flagged, unit, t), RESULTS.where(flagged, RESULTS.successful, res),
-            flagged)
+            flagged, weak & ~runaway & ~wrong_sign)
+
+
+def scale_spread(R, t, cols, w):
+    """How well the data fix the length of ``t`` at the pose ``(R, t)`` (conditioned
+    coordinates), from the Gauss-Newton normal equations ``H`` of the geometric cost
+    (``cols``: :func:`gem_jax._costs.geometric_normal_eq`'s data without the weights)
+    in the chart whose first axis is ``t̂``. Returns ``(spread, flat)``: ``spread`` the
+    standard error of ``‖t‖``, ``σ̂ / √S`` with ``S`` the Schur complement of the
+    other five chart directions in ``H`` and ``σ̂² = cost / (n − 6)`` over the ``n``
+    weighted rows (``inf`` where ``S ≤ 0``); ``flat``, ``S`` at most ``10 ε`` times
+    the curvature across ``t̂`` (the mean of the two other translation axes): the
+    cost does not change with the length of ``t``, as for locally central rays of a
+    rig that only translates. Measured: 1e-17-1.6e-16 of it there (float64,
+    noise-free), ~1e-8 at a rotation of 1e-3 rad; over 8192 default float32
+    problems at least 2.9e-6 (``10 ε`` = 1.2e-6 in float32)."""
+    dtype = t.dtype
+    G, _ = translation_frame(t)
+    cost, H, _ = geometric_normal_eq(cols + (jnp.sqrt(w),), G)(R, t)
+    h = H[1:, 0]
+    Hr = H[1:, 1:]
+    Hr = Hr + jnp.diag(rounding_floor(jnp.diagonal(Hr)))
+    schur = H[0, 0] - h @ spd_solve(Hr, h[:, None])[:, 0]
+    n = jnp.sum(w > 0).astype(dtype)
+    var = cost / jnp.maximum(n - 6.0, 1.0)
+    spread = jnp.where(schur > 0, jnp.sqrt(var / jnp.where(schur > 0, schur, 1.0)), jnp.inf)
+    flat = schur <= 10 * jnp.finfo(dtype).eps * 0.5 * (H[1, 1] + H[2, 2])
+    return spread, flat
 
 
 def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
@@ -286,9 +335,11 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     if keep_direction:
         # The direction of the translation of the lines' meeting point (the
         # conditioned origin) as its length grows without bound; no gradient there.
-        tdir, res, flagged = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
+        tdir, res, flagged, own = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
         R = jnp.where(flagged, jax.lax.stop_gradient(R), R)
-        t = jnp.where(flagged, tdir, t)
+        own = own & jnp.any(t != 0)
+        t_ = jax.lax.stop_gradient(jnp.where(own, t, 1.0))
+        t = jnp.where(flagged, jnp.where(own, t_ / jnp.linalg.norm(t_), tdir), t)
         # Its cost, evaluated where solve evaluated its own (the same pivots).
         r = residuals(cost, R, cond.pose_to_conditioned(R, t)[1], cl1, cl2,
                       *pivots(cl1, cl2, corigins))

@@ -23,8 +23,11 @@ class PoseEstimate(eqx.Module):
       with a unit ``t`` (the direction of the translation of the lines' meeting
       point) and a success code, where the data determine the rotation and the
       direction of ``t`` but not its length: the scale ran off during the iterations,
-      or the metric pose they converged to has most rays meeting behind the cameras
-      (a nearly central rig: a rig small against its scene, high noise).
+      the metric pose they converged to has most rays meeting behind the cameras
+      (a nearly central rig: a rig small against its scene, high noise), or its
+      ``‖t‖`` is not pinned by the data (the cost flat along ``t̂``, as for locally
+      central rays of a rig that only translates, or a standard error of ``‖t‖``
+      above both ``‖t‖`` and the rig's size).
     - ``steps``: iterations of the nonlinear solver (0 for the linear estimate).
     - ``cost``: the final cost (sum of squared residuals of the method's cost).
     """

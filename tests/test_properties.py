@@ -17,7 +17,7 @@ Invariants:
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 import gem_jax as gj
 from gem_jax import sim
@@ -85,6 +85,9 @@ unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.nor
        t_dir=unit_vectors, t_norm=st.sampled_from([0.0, 1e-6, 100.0]) | st.floats(0.0, 5.0),
        off_dir=unit_vectors, off_norm=st.sampled_from([0.0, 1e4]) | st.floats(0.0, 100.0),
        log_s=st.floats(-3.0, 3.0), noisy=st.booleans(), mixed=st.booleans())
+# A rig that only translates, locally central rays, noise-free (the flat scale).
+@example(seed=3, axis=(1.0, 0.0, 0.0), angle=0.0, t_dir=(0.3, -0.5, 0.8), t_norm=1.0,
+         off_dir=(0.0, 1.0, 0.0), off_norm=0.0, log_s=0.0, noisy=False, mixed=False)
 def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, log_s, noisy,
                          mixed):
     unit = lambda v: np.asarray(v) / np.linalg.norm(v)
@@ -102,7 +105,22 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # Locally central rays and (almost) no rotation: every camera's baseline is
         # t + R c − c ≈ t, the same for all, so the metric scale of t is not
         # determined (with t ≈ 0 the true GEM is the spurious (0, I) itself): a known
-        # degeneracy of generalized relative pose, left out here (README).
+        # degeneracy of generalized relative pose. With noise the estimate may keep a
+        # spurious metric scale (README), so only noise-free draws with motion are
+        # checked: the rotation exact, and t exact where it is reported metric, else
+        # its direction, with `scale_observable` False (without rotation the cost is
+        # flat along t; it used to return t up to 1e5 times too long).
+        if noisy or t_norm < 1e-3:
+            return
+        assert _check_codes(ref) == 0
+        assert _angle(ref.R, R_true) < 1e-9
+        tn = float(np.linalg.norm(t_true))
+        if angle == 0.0:
+            assert not bool(ref.scale_observable)
+        if bool(ref.scale_observable):
+            assert np.linalg.norm(np.asarray(ref.t - t_true)) < 1e-9 * (1 + tn)
+        else:  # the direction of the rays' meeting point's motion: t's up to (R − I) m
+            assert np.linalg.norm(np.asarray(ref.t) - np.asarray(t_true) / tn) < 1e-6
         return
     if noisy and angle < 1e-3 and t_norm < 1e-3:
         # No motion at all, with noise: the Sampson residuals of the locally central

@@ -40,15 +40,19 @@ def _rot_err(est, probs):
     return np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
 
 
+# refine without and with origins, 64 problems of N (one compilation, two tests)
+_refine_both = jax.jit(jax.vmap(lambda a, b, o1, o2, R, t: (
+    gj.refine(a, b, R, t, throw=False),
+    gj.refine(a, b, R, t, origins1=o1, origins2=o2, throw=False))))
+
+
 def test_origins_pivot_cross_camera():
     """Cross-camera pairs: pivoting each ray about its camera centre (origins) is
     measurably more accurate than about the point where the two lines come closest;
     on locally central data both pivots are the camera centre and agree."""
     kw = dict(noise_px=2.0, noise="gaussian", fov_deg=120.0)
     cross = _problems(64, seed=3, mode="cross_camera", **kw)
-    f = jax.jit(jax.vmap(lambda a, b, o1, o2, R, t: (
-        gj.refine(a, b, R, t, throw=False),
-        gj.refine(a, b, R, t, origins1=o1, origins2=o2, throw=False))))
+    f = _refine_both
     args = (cross.origins1, cross.origins2, cross.R, cross.t)
     old, new = f(cross.lines1, cross.lines2, *args)
     rms = lambda e: np.sqrt(np.mean(_rot_err(e, cross) ** 2))
@@ -62,6 +66,28 @@ def test_origins_pivot_cross_camera():
     old, new = f(central.lines1, central.lines2, central.origins1, central.origins2,
                  central.R, central.t)
     np.testing.assert_allclose(old.R, new.R, atol=1e-9)
+
+
+def test_refine_reports_a_length_of_t_that_the_data_leave_open():
+    """A rig that only translates, each point seen by the same camera in both frames:
+    every camera's baseline is ``t``, so the cost is flat along ``t̂`` and the length
+    of ``t`` is not determined. ``refine`` from the true pose (noise-free) used to
+    return it as metric (and the pipeline, from its own start, ``‖t‖`` up to 1e5
+    times too long); now the rotation, the unit direction of ``t`` and
+    ``scale_observable`` False. With a small rotation (0.05 rad) the same problems
+    are metric and exact."""
+    keys = jax.random.split(jax.random.key(5), 64)
+    dirs = jax.random.normal(jax.random.key(6), (64, 3))
+    dirs = dirs / jnp.linalg.norm(dirs, axis=1, keepdims=True)
+    for R, flat in ((jnp.eye(3), True), (gj.so3_exp(jnp.array([0.03, -0.04, 0.0])), False)):
+        probs = jax.vmap(lambda k, tv: sim.make_problem(
+            k, num_points=N, fov_deg=120.0, rotation=R, translation=tv))(keys, dirs)
+        for est in _refine_both(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
+                                probs.R, probs.t):
+            assert np.all(np.asarray(est.result._value) == 0)
+            assert _rot_err(est, probs).max() < 1e-9
+            np.testing.assert_array_equal(np.asarray(est.scale_observable), not flat)
+            np.testing.assert_allclose(est.t, probs.t, atol=1e-9)  # ‖t_true‖ = 1
 
 
 def test_rays_from_rig_origins():
