@@ -41,7 +41,7 @@ def constrained_solve(l1, l2, w, ok, central, lin, system, *, max_steps,
     t0 = jnp.where(lin_ok, lin.t, jnp.ones(3, dtype))
     cond = system.cond
     Rc, tc = cond.pose_to_conditioned(R0, t0)
-    R, t, res, steps, c = solve(
+    R, t, res, steps, c, _ = solve(
         system.lines1, system.lines2, w, Rc, tc, cost=objective,
         solver="gauss_newton", max_steps=max_steps, central=central, P=system.P,
     )

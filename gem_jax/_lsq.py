@@ -55,8 +55,9 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
     (scalar) is added to ``H[0, 0]``: for central data it pins ``‖t‖`` (the first axis
     of ``Γ`` is ``t̂``), whose derivative vanishes.
 
-    Returns ``(R, t, cost, steps, converged)``: converged when a kept step met
-    :func:`tolerances` within ``max_steps`` steps.
+    Returns ``(R, t, cost, steps, converged, H)``: converged when a kept step met
+    :func:`tolerances` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
+    ``(R, t)`` (chart axes ``Γ``, no damping or gauge).
     """
     dtype = t0.dtype
     tol, ftol = tolerances(dtype)
@@ -95,7 +96,7 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
 
     s = jax.lax.while_loop(lambda s: (s.k < max_steps) & ~s.done, body, s0)
     converged = s.done & jnp.isfinite(s.cost)
-    return s.R, s.t, s.cost, s.k, converged
+    return s.R, s.t, s.cost, s.k, converged, s.H
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))

@@ -70,7 +70,9 @@ def _solve_optimistix(l1, l2, w, p1, p2, R0, t0, *, cost, solver, max_steps, cen
 
 
 def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origins=None):
-    """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value).
+    """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value,
+    normal): ``normal = (cost, H, Γ)``, the built-in solver's last Gauss-Newton matrix
+    of the geometric cost and its chart axes, else None.
     ``P``: the moment matrix of the lines, when the caller has it (algebraic cost);
     ``origins``: the rays' camera centres (geometric cost, see
     :func:`gem_jax._costs.pivots`); ``cost="normalized"``: the algebraic cost over
@@ -79,7 +81,7 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     if not _is_builtin(solver):
         out = _solve_optimistix(l1, l2, w, p1, p2, R0, t0, cost=cost, solver=solver,
                                 max_steps=max_steps, central=central)
-        return _check_scale(*out)
+        return _check_scale(*out) + (None,)
     dtype = l1.dtype
     sl1, sl2, sw_, sp1, sp2, R0, t0 = stop_gradient_tree((l1, l2, w, p1, p2, R0, t0))
     G0, _ = translation_frame(t0)
@@ -91,13 +93,14 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
         moments = baseline_moments(sp1, sp2, sw_) if cost == "normalized" else None
         P = None if P is None else jax.lax.stop_gradient(P)
         normal_eq = algebraic_normal_eq(moment_form(sl1, sl2, sw_, P), G0, moments)
-    R, t, c, steps, converged = minimize_pose(
+    R, t, c, steps, converged, H = minimize_pose(
         normal_eq, R0, t0, G0, max_steps=max_steps,
         damped=solver == "levenberg_marquardt", gauge=gauge,
     )
     R, t = at_solution(COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge, p1, p2))
     res = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
-    return _check_scale(R, t, res, steps, c)
+    normal = (c, H, G0) if cost == "geometric" else None
+    return _check_scale(R, t, res, steps, c) + (normal,)
 
 
 # In the conditioned coordinates the solvers work in (lines at unit RMS distance from
@@ -131,7 +134,7 @@ def finish(R, t, code, ok, central, steps, cost, observable=None):
     )
 
 
-def direction_only(R, t, res, l1, l2, w, central, origins=None):
+def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
     """Where the data determine the rotation and the direction of ``t`` but not the
     metric scale: returns ``(t, res, flagged, own)``, with ``t`` the unit direction
     (sign by cheirality) and ``res`` successful where ``flagged``, both unchanged
@@ -190,7 +193,8 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
     metric = (res == RESULTS.successful) & ~central
     wrong_sign = metric & (n_plus > 0.5 * total) & (n_minus < 0.1 * total)
     q1, q2 = jax.lax.stop_gradient(pivots(l1, l2, cost_origins))
-    spread, flat = scale_spread(R_, t_, (cols[0], cols[1], V.cols(q1), V.cols(q2)), w)
+    spread, flat = scale_spread(R_, t_, (cols[0], cols[1], V.cols(q1), V.cols(q2)), w,
+                                jax.lax.stop_gradient(normal))
     weak = metric & (flat | (spread > jnp.maximum(jnp.linalg.norm(t_), 1.0)))
     flagged = runaway | wrong_sign | weak
     unit = t_ / jnp.linalg.norm(t_)
@@ -199,7 +203,7 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None):
             flagged, weak & ~runaway & ~wrong_sign)
 
 
-def scale_spread(R, t, cols, w):
+def scale_spread(R, t, cols, w, normal=None):
     """How well the data fix the length of ``t`` at the pose ``(R, t)`` (conditioned
     coordinates), from the Gauss-Newton normal equations ``H`` of the geometric cost
     (``cols``: :func:`gem_jax._costs.geometric_normal_eq`'s data without the weights)
@@ -211,10 +215,17 @@ def scale_spread(R, t, cols, w):
     cost does not change with the length of ``t``, as for locally central rays of a
     rig that only translates. Measured: 1e-17-1.6e-16 of it there (float64,
     noise-free), ~1e-8 at a rotation of 1e-3 rad; over 8192 default float32
-    problems at least 2.9e-6 (``10 ε`` = 1.2e-6 in float32)."""
+    problems at least 2.9e-6 (``10 ε`` = 1.2e-6 in float32). ``normal``: ``(cost,
+    H, Γ0)`` of the solver at ``(R, t)`` in chart axes ``Γ0`` (saves a pass over the
+    data: measured 59 µs of a 322 µs refinement per problem, one device)."""
     dtype = t.dtype
     G, _ = translation_frame(t)
-    cost, H, _ = geometric_normal_eq(cols + (jnp.sqrt(w),), G)(R, t)
+    if normal is None:
+        cost, H, _ = geometric_normal_eq(cols + (jnp.sqrt(w),), G)(R, t)
+    else:  # the solver's own H at (R, t), turned from its chart axes G0 to G
+        cost, H, G0 = normal
+        T = jnp.eye(6, dtype=dtype).at[:3, :3].set(G0.T @ G)
+        H = T.T @ H @ T
     h = H[1:, 0]
     Hr = H[1:, 1:]
     Hr = Hr + jnp.diag(rounding_floor(jnp.diagonal(Hr)))
@@ -326,7 +337,7 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     corigins = None if origins is None else tuple(cond.points(o) for o in origins)
     Rc, tc = cond.pose_to_conditioned(R0, t0)
     cl1, cl2 = cond.lines(l1), cond.lines(l2)
-    R, tc, res, steps, c = solve(
+    R, tc, res, steps, c, normal = solve(
         cl1, cl2, w, Rc, tc, cost=cost, solver=solver,
         max_steps=max_steps, central=central, origins=corigins,
     )
@@ -335,7 +346,8 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     if keep_direction:
         # The direction of the translation of the lines' meeting point (the
         # conditioned origin) as its length grows without bound; no gradient there.
-        tdir, res, flagged, own = direction_only(R, tc, res, cl1, cl2, w, central, corigins)
+        tdir, res, flagged, own = direction_only(R, tc, res, cl1, cl2, w, central, corigins,
+                                                 normal)
         R = jnp.where(flagged, jax.lax.stop_gradient(R), R)
         own = own & jnp.any(t != 0)
         t_ = jax.lax.stop_gradient(jnp.where(own, t, 1.0))
