@@ -10,6 +10,7 @@ come closest stand in for them (:func:`pivots`).
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
 from . import _vec as V
@@ -18,6 +19,7 @@ from ._linear import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
 from ._small import qr_r
+from ._so3 import vee
 
 
 def algebraic_residuals(
@@ -247,7 +249,14 @@ def cost_in_chart(cost):
 
 
 def residual_fn(cost):
-    """``(ξ, args) -> residuals`` for optimistix, in the chart at ``(R0, t0)``."""
+    """``(ξ, args) -> residuals`` for optimistix, in the chart at ``(R0, t0)``.
+
+    The geometric one has a custom JVP with respect to ``ξ``: the closed-form Sampson
+    derivatives of :func:`sampson` chained with the chart's, so that optimistix's
+    ``jax.linearize`` keeps six (N,) columns and each Jacobian-vector product is N
+    multiply-adds, instead of differentiating the Sampson error's arithmetic
+    (derivatives with respect to the data, for the implicit-function adjoint, go
+    through plain autodiff)."""
 
     def fn(xi, args):
         l1, l2, sw, p1, p2, R0, t0, G0, gauge = args
@@ -255,7 +264,37 @@ def residual_fn(cost):
         # For central data the scale of t is a gauge: pin its first-order change.
         return jnp.concatenate([sw * r, gauge * xi[:1]])
 
-    return fn
+    if cost != "geometric":
+        return fn
+
+    closed = jax.custom_jvp(fn)
+
+    def jvp(primals, tangents):
+        xi, args = primals
+        dxi, dargs = tangents
+        l1, l2, sw, p1, p2, R0, t0, G0, gauge = args
+        zero = lambda x: isinstance(x, SymbolicZero)
+        if zero(dxi):
+            r, J = fn(xi, args), None
+        else:
+            (R, t), (dR, dt) = jax.jvp(lambda x: pose_retract(R0, t0, G0, x), (xi,), (dxi,))
+            r, J = sampson(R, t, V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1),
+                           V.cols(p2), True)
+            r = jnp.concatenate([sw * r, gauge * xi[:1]])
+            omega = vee(dR @ R.T)  # R → exp([ω]×) R, the frame of sampson's derivatives
+            dr = sum(j * d for j, d in zip(J, (dt[0], dt[1], dt[2], *omega)))
+            J = jnp.concatenate([sw * dr, gauge * dxi[:1]])
+        if not all(zero(x) for x in jax.tree_util.tree_leaves(
+                dargs, is_leaf=zero)):
+            dargs = jax.tree_util.tree_map(
+                lambda d, a: jnp.zeros_like(a) if zero(d) else d, dargs, args,
+                is_leaf=zero)
+            _, da = jax.jvp(lambda a: fn(xi, a), (args,), (dargs,))
+            J = da if J is None else J + da
+        return r, jnp.zeros_like(r) if J is None else J
+
+    closed.defjvp(jvp, symbolic_zeros=True)
+    return closed
 
 
 COSTS = ("algebraic", "geometric")  # public; "normalized" is the constrained estimate's

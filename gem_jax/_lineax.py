@@ -71,16 +71,20 @@ def without_lapack(solver: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeas
 def optimistix_gauss_newton(dtype=jnp.float64) -> optx.GaussNewton:
     """optimistix's Gauss-Newton with :class:`NormalEquations` and tolerances for the
     pose chart of :func:`gem_jax.refine` (``solver="optimistix"`` builds it for the
-    data's dtype): ``rtol=0``, ``atol=1e-7`` (float64) or ``2e-5`` (float32).
+    data's dtype): ``rtol=0``, ``atol=1e-6`` (float64) or ``2e-5`` (float32).
 
     optimistix stops when both the last step (chart coordinates: radians, and
     lengths in the refinement's conditioned units, so unit-free) and the change of
     every residual (radians) are below ``atol + rtol |·|`` in RMS. A relative test
     on the chart's ``y`` (zero at the start) is meaningless, hence ``rtol=0``.
-    Measured on 256 problems (100 points, 1 px, float64): 4.6 steps against 6.3 for
-    ``GaussNewton(1e-9, 1e-12)``, and the pose within 8e-9° and 2e-9 of a run to
-    ``atol=1e-14`` (the built-in Gauss-Newton: 1.7e-8°, 2e-8); in float32, ``2e-5``
-    (the built-in's step tolerance) converges on every problem where ``1e-7`` fails
-    on a third (rounding). README, "Speed"."""
-    atol = 1e-7 if jnp.dtype(dtype) == jnp.float64 else 2e-5
+    Measured on 256 problems (100 points, 1 px, float64; steps count optimistix's
+    evaluations, the first at the start): 4.1 steps (at most 5, as the built-in
+    Gauss-Newton's 3.1 steps after its first evaluation) against 4.6 (at most 6)
+    for ``atol=1e-7`` and 6.3 for ``GaussNewton(1e-9, 1e-12)``; the pose within
+    9e-8° and 1.5e-8 of a run to ``atol=1e-14`` (the built-in: 1.7e-8°, 2.3e-8).
+    Under ``jax.vmap`` a chunk runs as many steps as its slowest problem, so the
+    largest count is what costs. In float32, ``2e-5`` (the built-in's step
+    tolerance) converges on every problem where ``1e-7`` fails on a third
+    (rounding). README, "Speed"."""
+    atol = 1e-6 if jnp.dtype(dtype) == jnp.float64 else 2e-5
     return optx.GaussNewton(rtol=0.0, atol=atol, linear_solver=NormalEquations())

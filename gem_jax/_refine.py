@@ -4,7 +4,8 @@
 The default solvers (:func:`gem_jax._lsq.minimize_pose`) take the 6×6 normal
 equations of each cost in closed form (:mod:`gem_jax._costs`); any optimistix
 least-squares solver can be passed instead (``solver=optx.LevenbergMarquardt(rtol,
-atol)``), which then works on the N residuals with autodiff Jacobians, more slowly.
+atol)``), which then works on the N residuals (the geometric cost's Jacobian from its
+closed-form JVP, :func:`gem_jax._costs.residual_fn`), a little more slowly.
 """
 
 from typing import Literal
@@ -65,7 +66,10 @@ def _solve_optimistix(l1, l2, w, p1, p2, R0, t0, *, cost, solver, max_steps, cen
         max_steps=max_steps, throw=False,
     )
     R, t = pose_retract(R0, t0, G0, sol.value)
-    r = fn(sol.value, args)
+    # Gauss-Newton-type solvers keep the residuals at the accepted point they return.
+    info = getattr(sol.state, "f_info", None)
+    r = getattr(info, "residual", None)
+    r = fn(sol.value, args) if r is None else r
     return R, t, RESULTS.promote(sol.result), sol.stats["num_steps"], jnp.sum(r * r)
 
 
@@ -285,7 +289,8 @@ def refine(
     closed-form 6×6 normal equations, converged when a step moves ``R`` by less than
     1e-8 rad and ``t`` by less than 1e-8 (1 + ‖t‖), or changes the cost by less than
     1e-10 of its value (2e-5 and 1e-5 in float32); ``"optimistix"``, optimistix's
-    Gauss-Newton on the N residuals with autodiff Jacobians, the normal-equations step
+    Gauss-Newton on the N residuals (Jacobians by ``jax.linearize``, of the closed-form
+    derivatives for the geometric cost), the normal-equations step
     and tolerances set for this chart (:func:`gem_jax.optimistix_gauss_newton`); or any
     optimistix least-squares solver instance (e.g. ``optx.LevenbergMarquardt(1e-9,
     1e-12)``), run by ``optx.least_squares`` on the N residuals, its QR steps replaced

@@ -251,6 +251,24 @@ def test_sampson_closed_form_and_jacobian():
 
     J_ad = jax.jacfwd(r_of)(jnp.zeros(6))
     np.testing.assert_allclose(jnp.stack(J, -1), J_ad, rtol=1e-9, atol=1e-12)
+    # The optimistix path's residuals in the chart at (R, t), away from its centre
+    # (where the derivative of exp is not the identity): the closed-form JVP equals
+    # autodiff of the same function, and so do the derivatives of its gradient with
+    # respect to the data (the implicit-function adjoint needs them).
+    from gem_jax._costs import RESIDUALS
+    from gem_jax._gem import translation_frame
+
+    closed = RESIDUALS["geometric"]
+    args = (l1, l2, jnp.linspace(0.5, 1.0, N), p1, p2, R, t, translation_frame(t)[0],
+            jnp.asarray(1.0))
+    xi = jnp.array([0.1, -0.2, 0.05, 0.3, -0.1, 0.2])
+    for f in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(f(closed)(xi, args), f(closed.fun)(xi, args),
+                                   rtol=1e-10, atol=1e-13)
+    grad_of = lambda fn: lambda a: jax.grad(
+        lambda x: 0.5 * jnp.sum(fn(x, (a,) + args[1:]) ** 2))(xi)
+    np.testing.assert_allclose(jax.jacfwd(grad_of(closed))(l1),
+                               jax.jacfwd(grad_of(closed.fun))(l1), rtol=1e-9, atol=1e-12)
 
 
 def _value_grad_jvp(loss):
