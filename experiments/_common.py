@@ -16,8 +16,9 @@ def use_all_cpu_cores():
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         flags = f"{flags} --xla_force_host_platform_device_count={n}"
+    from gem_jax._compile import XLA_FLAGS  # "" where this jaxlib lacks the option
     if "xla_cpu_use_fusion_emitters" not in flags:
-        flags = f"{flags} --xla_cpu_use_fusion_emitters=false"
+        flags = f"{flags} {XLA_FLAGS}"
     os.environ["XLA_FLAGS"] = flags.strip()
 
 

@@ -37,7 +37,9 @@ STAGES = ("linear", "constrained", "refine", "pipeline")
 
 LATENCY_OPTIONS = {
     "gem_jax": ("gem_jax.COMPILER_OPTIONS", gj.COMPILER_OPTIONS),
-    "xla_default": ("XLA default (fusion emitters on)", {"xla_cpu_use_fusion_emitters": True}),
+    # (jaxlib >= 0.11.1 has no such option: gem_jax's options are then XLA's defaults)
+    "xla_default": ("XLA default (fusion emitters on)", {"xla_cpu_use_fusion_emitters": True})
+    if gj.COMPILER_OPTIONS else ("XLA default (the same: no fusion-emitters option)", {}),
 }
 
 

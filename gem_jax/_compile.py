@@ -10,14 +10,30 @@ called directly; called inside a ``jax.jit`` of yours they compile with *your*
 options (JAX accepts compiler options on the outermost ``jit`` only), so pass them
 on: ``jax.jit(f, compiler_options=gem_jax.COMPILER_OPTIONS)``. Other backends ignore
 the option (it is an XLA:CPU debug option).
+
+jaxlib 0.11.1 removed the option: there an unknown compiler option is an error
+(``No such compile option``) and an unknown flag in ``XLA_FLAGS`` aborts the process,
+so ``COMPILER_OPTIONS`` is empty and :data:`XLA_FLAGS` (for scripts that set the
+environment) is ``""`` from that version on (checked: 0.10.2 and 0.11.0 have it,
+0.11.1, 0.11.2, 0.12.0 and 0.12.1 do not).
 """
 
 import functools
+import re
 
 import equinox as eqx
 import jax
+import jaxlib
 
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+def _has_fusion_emitters_option(version: str) -> bool:
+    """Whether jaxlib ``version`` still has ``xla_cpu_use_fusion_emitters``."""
+    return tuple(int(x) for x in re.findall(r"\d+", version)[:3]) < (0, 11, 1)
+
+
+_OPTION = _has_fusion_emitters_option(jaxlib.__version__)
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _OPTION else {}
+XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false" if _OPTION else ""
 
 
 def filter_jit(fn):

@@ -8,11 +8,14 @@ import os
 # instead of 14.2 s; the pipeline then runs 4x slower (1690 against 426 us per
 # problem), which small test batches do not feel; the suite took 8 min 10 s instead
 # of 14 min 26 s (same machine, same session). Users keep the default level.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                           + " --xla_cpu_use_fusion_emitters=false"
-                           + " --xla_backend_optimization_level=0").strip()
+# (The first flag only where this jaxlib has it: gem_jax._compile. Importing gem_jax
+# does not start a JAX backend, which reads XLA_FLAGS when it starts.)
+from gem_jax._compile import XLA_FLAGS  # noqa: E402
 
-import jax
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
+                                    "--xla_backend_optimization_level=0"]).strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

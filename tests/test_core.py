@@ -224,3 +224,18 @@ def test_small_linear_algebra_matches_numpy():
         np.testing.assert_allclose(Rq.T @ Rq, M.T @ M, atol=1e-12)
     g = jax.grad(lambda M: _small.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_compiler_options_only_where_this_jaxlib_has_them():
+    """``xla_cpu_use_fusion_emitters`` left XLA:CPU in jaxlib 0.11.1; from there an
+    unknown compiler option is an error and an unknown ``XLA_FLAGS`` entry aborts the
+    process, so gem_jax asks for it only before that version (checked by hand on
+    0.10.2, 0.11.0, 0.11.1, 0.11.2, 0.12.0, 0.12.1). The options in use compile."""
+    import jaxlib
+    from gem_jax._compile import XLA_FLAGS, _has_fusion_emitters_option as has
+
+    assert has("0.10.2") and has("0.11.0") and has("0.9.2.dev20260101")
+    assert not has("0.11.1") and not has("0.12.1") and not has("1.0.0")
+    assert bool(gj.COMPILER_OPTIONS) == has(jaxlib.__version__) == bool(XLA_FLAGS)
+    f = jax.jit(lambda x: x + 1, compiler_options=gj.COMPILER_OPTIONS)
+    assert float(f(jnp.ones(()))) == 2.0
