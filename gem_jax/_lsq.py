@@ -70,27 +70,33 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
         reg = lam * D + pen + rounding_floor(D)
         return -spd_solve(H + jnp.diag(reg), g[:, None])[:, 0]
 
-    c0, H0, g0 = normal_eq(R0, t0)
-    lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype) + 0.0 * c0  # varies like c0
-    s0 = _State(jnp.asarray(0), R0, t0, c0, H0, g0, lam0, ~jnp.isfinite(c0))
+    # The start is evaluated by the loop's first pass (k = −1), so that ``normal_eq``
+    # is traced, compiled and launched from one place: from H = I and g = 0 that pass
+    # steps by exactly zero (``exp(0) = I``, ``t + Γ·0 = t``) and takes what it finds.
+    inf = jnp.asarray(jnp.inf, dtype)
+    lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype)
+    s0 = _State(jnp.asarray(-1), R0, t0, inf, jnp.eye(6, dtype=dtype), jnp.zeros(6, dtype),
+                lam0, jnp.asarray(False))
 
     def body(s):
+        first = s.k < 0
         dx = solve(s.H, s.g, s.lam)
         R1, t1 = pose_retract(s.R, s.t, Gamma, dx)
         c1, H1, g1 = normal_eq(R1, t1)
         finite = jnp.isfinite(c1) & jnp.all(jnp.isfinite(dx))
-        keep = finite & (c1 <= s.cost) if damped else jnp.asarray(True)
+        keep = first | (finite & (c1 <= s.cost)) if damped else jnp.asarray(True)
         small = (jnp.linalg.norm(dx[3:]) <= tol) & (
             jnp.linalg.norm(dx[:3]) <= tol * (1 + jnp.linalg.norm(s.t))
         )
         pick = lambda a, b: jnp.where(keep, a, b)
         if damped:
-            lam = jnp.where(keep, jnp.maximum(s.lam * 0.1, 1e-9), s.lam * 10.0)
+            lam = jnp.where(first, s.lam,
+                            jnp.where(keep, jnp.maximum(s.lam * 0.1, 1e-9), s.lam * 10.0))
             stuck = s.lam > 1e8  # no decrease even for a gradient-descent sized step
         else:
             lam, stuck = s.lam, ~finite
         flat = jnp.abs(s.cost - c1) <= ftol * s.cost
-        done = (keep & (small | flat)) | stuck
+        done = jnp.where(first, ~jnp.isfinite(c1), (keep & (small | flat)) | stuck)
         return _State(s.k + 1, pick(R1, s.R), pick(t1, s.t), pick(c1, s.cost),
                       pick(H1, s.H), pick(g1, s.g), lam, done)
 

@@ -190,7 +190,7 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
     cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
     R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
     count = lambda tt: jnp.sum(jnp.where(behind(R_, tt, *cols, 0.0), w, 0.0))
-    n_plus, n_minus = count(t_), count(-t_)
+    n_plus, n_minus = jax.vmap(count)(jnp.stack([t_, -t_]))  # one pass, both signs
     total = jnp.sum(w)
     metric = (res == RESULTS.successful) & ~central
     wrong_sign = metric & (n_plus > 0.5 * total) & (n_minus < 0.1 * total)

@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import gem_jax as gj  # noqa: E402
+from gem_jax import sim  # noqa: E402
 
 TAUS = [0.0, 1e-12, 1e-6, 1e-2, 0.7, 3.0, 50.0, 1e3]
 ANGLES = [0.0, 1e-9, 1e-4, 0.5, 2.0, np.pi - 1e-6, np.pi]
@@ -55,3 +56,45 @@ def poses():
 
 def tol(dtype):
     return 1e-11 if jnp.dtype(dtype) == jnp.float64 else 2e-5
+
+
+# Shared by the estimator test files.
+N = 40  # correspondences per problem, unless a test says otherwise
+
+
+def problems(n, seed=0, **kw):
+    """``n`` problems of :func:`gem_jax.sim.make_problem` (batched leaves)."""
+    keys = jax.random.split(jax.random.key(seed), n)
+    return jax.vmap(lambda k: sim.make_problem(k, **kw))(keys)
+
+
+def errors(est, probs):
+    """Rotation errors (deg) and translation errors (units of t) per problem."""
+    re = jax.vmap(sim.rotation_error_deg)(est.R, probs.R)
+    te = jnp.linalg.norm(est.t - probs.t, axis=1)
+    return np.asarray(re), np.asarray(te)
+
+
+def codes(est):
+    return np.asarray(est.result._value)
+
+
+def direction_error_deg(t, t_true):
+    t, t_true = jnp.atleast_2d(t), jnp.atleast_2d(t_true)
+    return np.asarray(jax.vmap(sim.translation_errors)(t, t_true)[2])
+
+
+# The two pytest-xdist workers take one file at a time, in collection order
+# (``--no-loadscope-reorder`` in pyproject.toml), each holding the next file while it
+# runs one: longest first balances them. Seconds per file in one run (development
+# venv): test_robust 130, test_estimators 130, test_experiments 109, test_refinement 85,
+# test_properties 39, test_core 39, test_paper 12, test_conventions 4. Files not
+# listed run last.
+_FILE_ORDER = ["test_robust.py", "test_estimators.py", "test_experiments.py",
+               "test_refinement.py", "test_properties.py", "test_core.py", "test_paper.py",
+               "test_conventions.py"]
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_FILE_ORDER)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
