@@ -7,10 +7,11 @@ from jaxtyping import Array, Float
 
 from ._compile import filter_jit
 from ._constrained import constrained_solve
-from ._costs import check_cost
+from ._costs import check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
+from ._gem import gem_matrix
 from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -39,9 +40,51 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
                       max_steps=max_steps, origins=origins, cond=system.cond)
     code = RESULTS.where(con_ok, ref.result, con.result)
     bad = no_estimate(code)
-    return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
-                        nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
-                        nan_if(bad, ref.cost))
+    out = PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
+                       nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
+                       nan_if(bad, ref.cost))
+    if origins is None or cost != "geometric":
+        return out
+    return _at_rest_if_cheaper(out, w, ok, system, origins)
+
+
+# Cross-camera pairs (origins more than this apart in the conditioned coordinates,
+# where the lines lie at unit RMS distance from their meeting point) that the
+# at-rest candidate needs: as many as the pose has degrees of freedom.
+_MIN_CROSS_PAIRS = 6
+
+
+def _at_rest_if_cheaper(est, w, ok, system, origins):
+    """``est``, or the pose at rest ``(I, 0)`` where its geometric cost is lower.
+
+    A rig that does not move (``R = I``, ``t = 0``) has the GEM ``(E, R) = (0, I)``,
+    which the linear stage's elimination of ``R`` (``‖e‖ = 1``) cannot express: its
+    estimate is then degrees off and the refinement starts from it (noise-free, 40
+    mixed or cross-camera rays with origins: 2 of 8 problems ended 0.9° and 180° off;
+    README "Reliability"). So the pose at rest is a second candidate, judged by the
+    same cost, pivoted about the same camera centres, where at least six
+    cross-camera pairs (the two origins apart) give that cost something to say: a
+    locally central pair's pivot baseline vanishes at rest, and with it its Sampson
+    error, so on locally central rays alone ``(I, 0)`` costs nothing whatever the
+    motion. Returned as it is (not refined; no gradient flows through it), with the
+    refinement's ``steps`` and ``scale_observable`` True (``‖t‖ = 0`` is a metric
+    length)."""
+    dtype = est.R.dtype
+    cond = system.cond
+    co1, co2 = (cond.points(o) for o in origins)
+    p1, p2 = pivots(system.lines1, system.lines2, (co1, co2))
+    eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)
+    r = geometric_residuals(eye, zero, system.lines1, system.lines2, p1, p2)
+    cost = jnp.sum(w * r * r)
+    apart = jnp.linalg.norm(co1 - co2, axis=-1) > jnp.sqrt(jnp.finfo(dtype).eps)
+    cross = jnp.sum((w > 0) & apart)
+    # ``est.cost`` is NaN where the estimate failed other than by running out of steps.
+    take = ok & (cross >= _MIN_CROSS_PAIRS) & (cost < est.cost)
+    pick = lambda a, b: jnp.where(take, a, b)
+    return PoseEstimate(pick(eye, est.R), pick(zero, est.t),
+                        RESULTS.where(take, RESULTS.successful, est.result),
+                        pick(gem_matrix(eye, zero), est.matrix),
+                        pick(True, est.scale_observable), est.steps, pick(cost, est.cost))
 
 
 def check_method(method):
@@ -77,8 +120,11 @@ def estimate_relative_pose(
     ``throw=True`` it raises, with ``throw=False`` it is returned (per problem under
     ``jax.vmap``). Where the data do not determine the metric scale (see
     :func:`refine`), the refined estimate is the rotation and the unit direction of
-    ``t`` with ``scale_observable`` False. Assumes every correspondence is right: with
-    wrong matches use :func:`estimate_relative_pose_robust`.
+    ``t`` with ``scale_observable`` False. With origins and the geometric cost, the
+    pose at rest ``(I, 0)`` is returned instead of the refined estimate where its cost
+    is lower and at least six pairs are cross-camera (the linear stage cannot express
+    a rig that does not move). Assumes every correspondence is right: with wrong
+    matches use :func:`estimate_relative_pose_robust`.
     """
     check_method(method)
     check_cost(cost)

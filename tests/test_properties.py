@@ -88,6 +88,9 @@ unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.nor
 # A rig that only translates, locally central rays, noise-free (the flat scale).
 @example(seed=3, axis=(1.0, 0.0, 0.0), angle=0.0, t_dir=(0.3, -0.5, 0.8), t_norm=1.0,
          off_dir=(0.0, 1.0, 0.0), off_norm=0.0, log_s=0.0, noisy=False, mixed=False)
+# A rig at rest, mixed rays, noise-free: seed 4 was a silent failure (0.015° off).
+@example(seed=4, axis=(1.0, 0.0, 0.0), angle=0.0, t_dir=(0.3, -0.5, 0.8), t_norm=0.0,
+         off_dir=(0.0, 1.0, 0.0), off_norm=1e4, log_s=0.0, noisy=False, mixed=True)
 def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, log_s, noisy,
                          mixed):
     unit = lambda v: np.asarray(v) / np.linalg.norm(v)
@@ -123,11 +126,17 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
             assert np.linalg.norm(np.asarray(ref.t) - np.asarray(t_true) / tn) < 1e-6
         return
     if angle < 1e-3 and t_norm < 1e-3:
-        # No motion at all: the Sampson residuals of the locally central pairs are
+        # (Almost) no motion: the Sampson residuals of the locally central pairs are
         # homogeneous of degree 0 in their vanishing baselines; with noise Gauss-Newton
-        # may not settle within max_steps, and noise-free with mixed rays a CI run found
-        # a success 0.015° off (seed 4) and a swapped problem `rank_deficient` (seed 26):
-        # an open finding (README, "Reliability"), left out here; codes still hold.
+        # may not settle within max_steps, and the linear stage cannot express the GEM
+        # at rest, (0, I). Exactly at rest, noise-free, the pipeline's candidate pose at
+        # rest (zero cost) must win, in all three copies: before it, a CI run found a
+        # success 0.015° off (seed 4) and a swapped problem `rank_deficient` (seed 26).
+        # Near rest (1e-4 rad, 1e-6 m) it is not exact (README, "Reliability").
+        if mixed and not noisy and angle == 0.0 and t_norm == 0.0:
+            for est in (ref, out["similar"][2], out["swapped"]):
+                assert _check_codes(est) == 0
+                assert _angle(est.R, np.eye(3)) < 1e-12 and np.all(np.asarray(est.t) == 0)
         return
     if noisy and t_norm > 10.0:
         # ‖t‖ = 100 m against a 6 m scene, with noise: a CI run found plain and swapped
