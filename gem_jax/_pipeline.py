@@ -11,7 +11,6 @@ from ._costs import check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
-from ._gem import gem_matrix
 from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -36,55 +35,49 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
         con.result == RESULTS.scale_diverged)
     R0 = jnp.where(con_ok, con_raw[0], jnp.eye(3, dtype=l1.dtype))
     t0 = jnp.where(con_ok, con_raw[1], 0.0)
+    if origins is not None and cost == "geometric":
+        R0, t0, rest = _start_at_rest_if_cheaper(R0, t0, w, system, origins)
+        con_ok = con_ok | rest  # the refinement did not start from the constrained one
     ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
                       max_steps=max_steps, origins=origins, cond=system.cond)
     code = RESULTS.where(con_ok, ref.result, con.result)
     bad = no_estimate(code)
-    out = PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
-                       nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
-                       nan_if(bad, ref.cost))
-    if origins is None or cost != "geometric":
-        return out
-    return _at_rest_if_cheaper(out, w, ok, system, origins)
+    return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
+                        nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
+                        nan_if(bad, ref.cost))
 
 
-# Cross-camera pairs (origins more than this apart in the conditioned coordinates,
-# where the lines lie at unit RMS distance from their meeting point) that the
-# at-rest candidate needs: as many as the pose has degrees of freedom.
+# Cross-camera pairs (origins apart) that the start at rest needs: as many as the pose
+# has degrees of freedom.
 _MIN_CROSS_PAIRS = 6
 
 
-def _at_rest_if_cheaper(est, w, ok, system, origins):
-    """``est``, or the pose at rest ``(I, 0)`` where its geometric cost is lower.
+def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
+    """The refinement's start: ``(R0, t0)`` (the constrained estimate), or the pose at
+    rest ``(I, 0)`` where its geometric cost is lower.
 
-    A rig that does not move (``R = I``, ``t = 0``) has the GEM ``(E, R) = (0, I)``,
+    Near and at rest (``R ≈ I``, ``t ≈ 0``) the GEM is close to ``(E, R) = (0, I)``,
     which the linear stage's elimination of ``R`` (``‖e‖ = 1``) cannot express: its
-    estimate is then degrees off and the refinement starts from it (noise-free, 40
-    mixed or cross-camera rays with origins: 2 of 8 problems ended 0.9° and 180° off;
-    README "Reliability"). So the pose at rest is a second candidate, judged by the
-    same cost, pivoted about the same camera centres, where at least six
-    cross-camera pairs (the two origins apart) give that cost something to say: a
-    locally central pair's pivot baseline vanishes at rest, and with it its Sampson
-    error, so on locally central rays alone ``(I, 0)`` costs nothing whatever the
-    motion. Returned as it is (not refined; no gradient flows through it), with the
-    refinement's ``steps`` and ``scale_observable`` True (``‖t‖ = 0`` is a metric
-    length)."""
-    dtype = est.R.dtype
+    estimate, and the constrained one from it, are then degrees off, and the
+    refinement from them ended up to 180° off with success codes (README,
+    "Reliability"). So the pose at rest is a second start, judged by the same cost
+    (pivoted about the same camera centres) where at least six pairs are
+    cross-camera (their two origins apart): a locally central pair's pivot baseline
+    vanishes at rest, and with it its Sampson error, so on locally central rays
+    alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes. Returns
+    ``(R, t, rest)``."""
+    dtype = t0.dtype
     cond = system.cond
     co1, co2 = (cond.points(o) for o in origins)
     p1, p2 = pivots(system.lines1, system.lines2, (co1, co2))
+    cost = lambda R, t: jnp.sum(w * geometric_residuals(
+        R, cond.pose_to_conditioned(R, t)[1], system.lines1, system.lines2, p1, p2) ** 2)
     eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)
-    r = geometric_residuals(eye, zero, system.lines1, system.lines2, p1, p2)
-    cost = jnp.sum(w * r * r)
     apart = jnp.linalg.norm(co1 - co2, axis=-1) > jnp.sqrt(jnp.finfo(dtype).eps)
     cross = jnp.sum((w > 0) & apart)
-    # ``est.cost`` is NaN where the estimate failed other than by running out of steps.
-    take = ok & (cross >= _MIN_CROSS_PAIRS) & (cost < est.cost)
-    pick = lambda a, b: jnp.where(take, a, b)
-    return PoseEstimate(pick(eye, est.R), pick(zero, est.t),
-                        RESULTS.where(take, RESULTS.successful, est.result),
-                        pick(gem_matrix(eye, zero), est.matrix),
-                        pick(True, est.scale_observable), est.steps, pick(cost, est.cost))
+    # (A NaN cost at the constrained start also picks the pose at rest.)
+    rest = (cross >= _MIN_CROSS_PAIRS) & ~(cost(R0, t0) <= cost(eye, zero))
+    return jnp.where(rest, eye, R0), jnp.where(rest, zero, t0), rest
 
 
 def check_method(method):
@@ -121,9 +114,9 @@ def estimate_relative_pose(
     ``jax.vmap``). Where the data do not determine the metric scale (see
     :func:`refine`), the refined estimate is the rotation and the unit direction of
     ``t`` with ``scale_observable`` False. With origins and the geometric cost, the
-    pose at rest ``(I, 0)`` is returned instead of the refined estimate where its cost
-    is lower and at least six pairs are cross-camera (the linear stage cannot express
-    a rig that does not move). Assumes every correspondence is right: with wrong
+    refinement starts from the pose at rest ``(I, 0)`` instead of the constrained
+    estimate where that costs less and at least six pairs are cross-camera (the
+    linear stage cannot express a rig that does not move). Assumes every correspondence is right: with wrong
     matches use :func:`estimate_relative_pose_robust`.
     """
     check_method(method)

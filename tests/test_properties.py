@@ -129,14 +129,17 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # (Almost) no motion: the Sampson residuals of the locally central pairs are
         # homogeneous of degree 0 in their vanishing baselines; with noise Gauss-Newton
         # may not settle within max_steps, and the linear stage cannot express the GEM
-        # at rest, (0, I). Exactly at rest, noise-free, the pipeline's candidate pose at
-        # rest (zero cost) must win, in all three copies: before it, a CI run found a
-        # success 0.015° off (seed 4) and a swapped problem `rank_deficient` (seed 26).
-        # Near rest (1e-4 rad, 1e-6 m) it is not exact (README, "Reliability").
+        # at rest, (0, I). Exactly at rest, noise-free, the pipeline starts its
+        # refinement from the pose at rest (zero cost) and is exact in all three copies;
+        # before, a CI run found a success 0.015° off (seed 4) and a swapped problem
+        # `rank_deficient` (seed 26). Near rest (1e-4 rad, 1e-6 m) and with noise it
+        # is not checked here (README, "Reliability").
         if mixed and not noisy and angle == 0.0 and t_norm == 0.0:
             for est in (ref, out["similar"][2], out["swapped"]):
                 assert _check_codes(est) == 0
-                assert _angle(est.R, np.eye(3)) < 1e-12 and np.all(np.asarray(est.t) == 0)
+                assert _angle(est.R, np.eye(3)) < 1e-9
+                assert np.linalg.norm(np.asarray(est.t)) < 1e-9 * float(s) * (
+                    1 + float(np.linalg.norm(off)))
         return
     if noisy and t_norm > 10.0:
         # ‖t‖ = 100 m against a 6 m scene, with noise: a CI run found plain and swapped

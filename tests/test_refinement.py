@@ -222,9 +222,9 @@ def test_rig_at_rest_with_origins():
     """``R = I``, ``t = 0``, cross-camera and mixed rays with their origins: the linear
     stage cannot express the GEM at rest, ``(0, I)``, and the refinement started from
     its estimate; noise-free, 2 of 8 such problems ended 0.9° and 180° off, at 1 px
-    successes up to 1.1° off (README, "Reliability"). The pose at rest is now a
-    candidate judged by the same cost: exact noise-free, and at 1 px as accurate as a
-    moving rig's estimate. A rig that moves by 1 cm keeps its refined estimate."""
+    successes up to 1.1° off (README, "Reliability"). The pose at rest is now a second
+    start, judged by the same cost: exact noise-free, and at 1 px as accurate as a
+    moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact."""
     f = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
                                             origins2=p.origins2, throw=False)
     rest = dict(rotation=jnp.eye(3), translation=jnp.zeros(3))
@@ -233,8 +233,8 @@ def test_rig_at_rest_with_origins():
             p = sim.make_problem(jax.random.key(seed), num_points=N, mode=mode, **rest)
             est = f(p)
             assert est.result == gj.RESULTS.successful and est.scale_observable
-            np.testing.assert_array_equal(est.R, np.eye(3))
-            np.testing.assert_array_equal(est.t, np.zeros(3))
+            np.testing.assert_allclose(est.R, np.eye(3), atol=1e-12)
+            np.testing.assert_allclose(est.t, np.zeros(3), atol=1e-12)
             p = sim.make_problem(jax.random.key(seed), num_points=N, mode=mode,
                                  noise_px=1.0, **rest)
             est = f(p)
