@@ -75,8 +75,9 @@ def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
     eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)
     apart = jnp.linalg.norm(co1 - co2, axis=-1) > jnp.sqrt(jnp.finfo(dtype).eps)
     cross = jnp.sum((w > 0) & apart)
+    at_rest = cost(eye, zero)
     # (A NaN cost at the constrained start also picks the pose at rest.)
-    rest = (cross >= _MIN_CROSS_PAIRS) & ~(cost(R0, t0) <= cost(eye, zero))
+    rest = (cross >= _MIN_CROSS_PAIRS) & jnp.isfinite(at_rest) & ~(cost(R0, t0) <= at_rest)
     return jnp.where(rest, eye, R0), jnp.where(rest, zero, t0), rest
 
 
@@ -116,8 +117,9 @@ def estimate_relative_pose(
     ``t`` with ``scale_observable`` False. With origins and the geometric cost, the
     refinement starts from the pose at rest ``(I, 0)`` instead of the constrained
     estimate where that costs less and at least six pairs are cross-camera (the
-    linear stage cannot express a rig that does not move). Assumes every correspondence is right: with wrong
-    matches use :func:`estimate_relative_pose_robust`.
+    linear stage cannot express a rig that does not move). Assumes every
+    correspondence is right: with wrong matches use
+    :func:`estimate_relative_pose_robust`.
     """
     check_method(method)
     check_cost(cost)
