@@ -43,7 +43,8 @@ def constrained_solve(l1, l2, w, ok, central, lin, system, *, max_steps,
     Rc, tc = cond.pose_to_conditioned(R0, t0)
     R, t, res, steps, c, _ = solve(
         system.lines1, system.lines2, w, Rc, tc, cost=objective,
-        solver="gauss_newton", max_steps=max_steps, central=central, P=system.P,
+        solver="gauss_newton", max_steps=max_steps, central=central,
+        P=system.P if system.F is None else system.F,
     )
     R, t = cond.pose_from_conditioned(R, t)
     code = RESULTS.where(lin_ok, res, lin.result)

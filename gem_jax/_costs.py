@@ -18,7 +18,7 @@ from ._errors import check_array
 from ._linear import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
-from ._small import qr_r
+from ._small import factored, qr_r
 from ._so3 import vee
 
 
@@ -196,7 +196,7 @@ def algebraic_normal_eq(M, Gamma, moments=None):
         x_of = lambda xi: vec(*pose_retract(R, t, Gamma, xi))
         xi0 = jnp.zeros(6, t.dtype)
         x, J = x_of(xi0), jax.jacfwd(x_of)(xi0)
-        if _factored(M.dtype):
+        if factored(M.dtype):
             y, FJ = M @ x, M @ J
             return y @ y, FJ.T @ FJ, FJ.T @ y
         PJ = M @ J
@@ -205,22 +205,19 @@ def algebraic_normal_eq(M, Gamma, moments=None):
     return normal_eq
 
 
-def _factored(dtype):
-    return jnp.finfo(dtype).eps > 1e-10
-
-
 def moment_form(l1, l2, w, P=None):
     """What :func:`algebraic_normal_eq` takes: the moment matrix ``P = Σ w a aᵀ`` over
-    the rows ``a`` of :func:`gem_jax._linear.design_matrix` (given, or formed) in
-    float64, and in float32 the upper triangular ``F`` with ``FᵀF = P`` from a QR
-    factorization of the weighted rows (:func:`gem_jax._small.qr_r`; measured 11 µs
-    per problem more than forming ``P`` on this CPU, which float64 does not need)."""
-    if _factored(l1.dtype):
+    the rows ``a`` of :func:`gem_jax._linear.design_matrix` in float64, and in float32
+    an ``F`` with ``FᵀF = P`` from a QR factorization of the weighted rows
+    (:func:`gem_jax._small.qr_r`; measured 11 µs per problem more than forming ``P``
+    on this CPU, which float64 does not need); ``P``: that form, when the caller has
+    it (the linear stage's :class:`gem_jax._linear.LinearSystem`)."""
+    if P is not None:
+        return P
+    if factored(l1.dtype):
         return qr_r(design_matrix(l1, l2) * jnp.sqrt(w)[:, None])
-    if P is None:
-        A = design_matrix(l1, l2)
-        P = (A * w[:, None]).T @ A
-    return P
+    A = design_matrix(l1, l2)
+    return (A * w[:, None]).T @ A
 
 
 def residuals(cost, R, t, l1, l2, p1, p2):

@@ -8,7 +8,7 @@ from jaxtyping import Array, Float
 
 from ._compile import filter_jit
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._small import det3, eigh, smallest_eigh, solve3, spd_solve
+from ._small import det3, eigh, factored, qr_r, smallest_eigh, solve3, spd_solve
 from . import _vec as V
 from ._so3 import frame_from_direction, safe_normalize, skew
 from ._solution import PoseEstimate, nan_if, no_estimate, prepare_lines
@@ -237,6 +237,9 @@ class LinearSystem(eqx.Module):
     lines1: Float[Array, "n 6"]
     lines2: Float[Array, "n 6"]
     P: Float[Array, "18 18"]
+    # float32: F with FᵀF = P (a QR factor, columns permuted back to (vec E, vec R)),
+    # what the algebraic stages use there (gem_jax._costs.moment_form); else None.
+    F: Float[Array, "18 18"] | None = None
 
 
 def pose_vector(R, t):
@@ -297,7 +300,24 @@ def linear_core(l1, l2, w, ok, code, central):
     M = M / jnp.linalg.norm(M)
 
     tol = 10 * eps**0.75
-    null_dim_bad = jnp.where(central, sw[1], sw[2])
+    null_dim = lambda lam, scale, tol: lam <= tol * jnp.maximum(scale, eps)
+    # three null directions (two for central data)
+    null_nc = null_dim(sw[2], s_scale, tol)
+    if factored(dtype):
+        # float32: the spectrum of S formed from P carries rounding and the ridge's
+        # bias of ~1e3 ε trace S, as much as the third eigenvalue of valid weak
+        # problems (measured: rows repeated so that the system has three null
+        # directions gave λ3 up to 4e-4 of trace S, valid problems down to 3.5e-5, in
+        # both precisions). The non-central rank test then uses the reduced system
+        # in factored form, S' = F_EEᵀ F_EE from a QR factorization of the rows
+        # [A_R A_E] without ridge: its Ritz values ‖F_EE x‖² are exact to ~ε² trace S
+        # (measured ≤ 8e-11 on those problems). Without the ridge, null directions
+        # of A_R (locally central rows) are eliminated with the rest: one direction,
+        # so by interlacing λ3(S') ≥ λ2(S) of the true S (README, "Reliability").
+        F_RE = qr_r(jnp.concatenate([A[:, 9:], A[:, :9]], 1) * jnp.sqrt(w)[:, None])
+        F_EE = F_RE[9:, 9:]
+        fw, _, f_scale = smallest_eigh(F_EE.T @ F_EE, 4, factor=F_EE)
+        null_nc = null_dim(fw[2], f_scale, 10 * eps**1.25)
     # The Schur complement of a PSD matrix is PSD: a clearly negative eigenvalue
     # means the elimination of R was ill-posed (e.g. one line repeated: rank 6);
     # measured ≥ −7e-17 (float64) and −4e-8 (float32) of the trace on valid problems.
@@ -306,7 +326,7 @@ def linear_core(l1, l2, w, ok, code, central):
     # is rounding noise and the tests above, relative to its trace, can pass: on valid
     # problems trace S / trace P was measured ≥ 0.014 (11 configurations, both dtypes),
     # with all frame-1 rows identical ~1e-13.
-    rank_def = (null_dim_bad <= tol * jnp.maximum(s_scale, eps)) | (
+    rank_def = jnp.where(central, null_dim(sw[1], s_scale, tol), null_nc) | (
         s_scale <= tol * jnp.trace(P)) | (
         sw[0] < -1e3 * eps * s_scale) | (
         ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
@@ -322,4 +342,5 @@ def linear_core(l1, l2, w, ok, code, central):
         nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, M), ~central,
         jnp.asarray(0), nan_if(bad, cost),
     )
-    return out, LinearSystem(cond, c1l, c2l, P)
+    F = jnp.concatenate([F_RE[:, 9:], F_RE[:, :9]], 1) if factored(dtype) else None
+    return out, LinearSystem(cond, c1l, c2l, P, F)

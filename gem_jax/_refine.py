@@ -77,7 +77,8 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value,
     normal): ``normal = (cost, H, Γ)``, the built-in solver's last Gauss-Newton matrix
     of the geometric cost and its chart axes, else None.
-    ``P``: the moment matrix of the lines, when the caller has it (algebraic cost);
+    ``P``: the :func:`gem_jax._costs.moment_form` of the lines, when the caller has
+    it (algebraic cost);
     ``origins``: the rays' camera centres (geometric cost, see
     :func:`gem_jax._costs.pivots`); ``cost="normalized"``: the algebraic cost over
     the mean squared pivot baseline (built-in solvers only)."""

@@ -67,6 +67,12 @@ def rounding_floor(D):
     return 10 * eps * D + eps * eps * jnp.max(D)
 
 
+def factored(dtype):
+    """Whether the algebraic stages work on QR factors instead of formed moment
+    matrices: float32 and narrower (see :func:`qr_r`)."""
+    return jnp.finfo(dtype).eps > 1e-10
+
+
 def qr_r(M):
     """The triangular factor ``R`` (n, n) of a QR factorization of ``M`` (m, n)
     (``RᵀR = MᵀM``; zero rows are appended when m < n), by n Householder
@@ -187,7 +193,7 @@ def _start(n, k):
     return np.linalg.qr(X)[0]
 
 
-def smallest_eigh(A, k, iters=3):
+def smallest_eigh(A, k, iters=3, factor=None):
     """The ``k`` smallest eigenvalues (ascending) and their eigenvectors (columns) of a
     small symmetric positive semi-definite ``A`` (n, n), and ``trace(A)`` (a scale
     between ``λ_max`` and ``n λ_max``).
@@ -199,15 +205,46 @@ def smallest_eigh(A, k, iters=3):
     value is never below its eigenvalue, so a rank test ``λ_i ≤ tol`` on them never
     reports a large eigenvalue as null. ``δ = 100 n ε trace(A)`` keeps the
     elimination positive definite; one n×n inverse and ``iters`` n×n×k products, no
-    iteration to convergence (cf. :func:`eigh`'s 7 Jacobi sweeps)."""
+    iteration to convergence (cf. :func:`eigh`'s 7 Jacobi sweeps).
+
+    ``factor``: an upper triangular ``F`` with ``FᵀF = A`` (a QR factor). Then the
+    iteration solves with ``F`` (two triangular solves, its diagonal moved away
+    from zero by ``ε^¾ √trace A``: a shift of ``ε^1.5 trace A`` instead of ``δ``)
+    and Rayleigh-Ritz uses ``(F X)ᵀ(F X)``, whose small eigenvalues carry an error of
+    ``~ε² trace A`` instead of the ``~ε trace A`` of ``A`` formed: what float32 needs
+    to tell a weak direction (``λ ~ 1e-6 trace A``) from a null one."""
     n, dtype = A.shape[0], A.dtype
     A = 0.5 * (A + A.T)
     scale = jnp.trace(A)
     eye = jnp.eye(n, dtype=dtype)
     shift = 100 * n * jnp.finfo(dtype).eps * scale + jnp.finfo(dtype).tiny
-    Ainv = spd_solve(A + shift * eye, eye)
+    if factor is None:
+        Ainv = spd_solve(A + shift * eye, eye)
+        step = lambda X: Ainv @ X
+    else:
+        d = jnp.diagonal(factor)
+        tau = jnp.finfo(dtype).eps ** 0.75 * jnp.sqrt(scale) + jnp.finfo(dtype).tiny
+        Fs = factor + jnp.diag(jnp.where(d >= 0, tau, -tau))
+        step = lambda X: _solve_upper(Fs, _solve_upper(Fs, X, transpose=True))
     X = jnp.asarray(_start(n, k), dtype)
     for _ in range(iters):
-        X = _orthonormalize(Ainv @ X)
-    w, U = eigh(X.T @ A @ X)
+        X = _orthonormalize(step(X))
+    FX = X if factor is None else factor @ X
+    w, U = eigh(X.T @ A @ X if factor is None else FX.T @ FX)
     return w, X @ U, scale
+
+
+def _solve_upper(U, B, transpose=False):
+    """``U⁻¹ B`` (or ``U⁻ᵀ B``) for an upper triangular ``U`` (n, n), ``B`` (n, k):
+    substitution, unrolled."""
+    n = U.shape[0]
+    L = U.T if transpose else U  # transpose: forward substitution on the lower Uᵀ
+    order = range(n) if transpose else range(n - 1, -1, -1)
+    rows = {}
+    for i in order:
+        done = sorted(rows)
+        acc = B[i]
+        if done:
+            acc = acc - L[i, jnp.asarray(done)] @ jnp.stack([rows[j] for j in done])
+        rows[i] = acc / L[i, i]
+    return jnp.stack([rows[i] for i in range(n)])
