@@ -238,13 +238,17 @@ def _solve_upper(U, B, transpose=False):
     """``U⁻¹ B`` (or ``U⁻ᵀ B``) for an upper triangular ``U`` (n, n), ``B`` (n, k):
     substitution, unrolled."""
     n = U.shape[0]
-    L = U.T if transpose else U  # transpose: forward substitution on the lower Uᵀ
-    order = range(n) if transpose else range(n - 1, -1, -1)
-    rows = {}
-    for i in order:
-        done = sorted(rows)
-        acc = B[i]
-        if done:
-            acc = acc - L[i, jnp.asarray(done)] @ jnp.stack([rows[j] for j in done])
-        rows[i] = acc / L[i, i]
-    return jnp.stack([rows[i] for i in range(n)])
+    rows = [None] * n
+    if transpose:  # forward substitution on the lower Uᵀ
+        for i in range(n):
+            acc = B[i]
+            for j in range(i):
+                acc = acc - U[j, i] * rows[j]
+            rows[i] = acc / U[i, i]
+    else:
+        for i in range(n - 1, -1, -1):
+            acc = B[i]
+            for j in range(i + 1, n):
+                acc = acc - U[i, j] * rows[j]
+            rows[i] = acc / U[i, i]
+    return jnp.stack(rows)
