@@ -310,8 +310,9 @@ def linear_core(l1, l2, w, ok, code, central):
         # directions gave λ3 up to 4e-4 of trace S, valid problems down to 3.5e-5, in
         # both precisions). The non-central rank test then uses the reduced system
         # in factored form, S' = F_EEᵀ F_EE from a QR factorization of the rows
-        # [A_R A_E] without ridge: its Ritz values ‖F_EE x‖² are exact to ~ε² trace S
-        # (measured ≤ 8e-11 on those problems). Without the ridge, null directions
+        # [A_R A_E] without ridge: its Ritz values ‖F_EE x‖² are exact to the shift
+        # of the iteration, ε^1.5 trace S (measured: ≤ 4.2e-11 on those problems,
+        # valid ones ≥ 2.3e-6; tolerance 10 ε^1.25). Without the ridge, null directions
         # of A_R (locally central rows) are eliminated with the rest: one direction,
         # so by interlacing λ3(S') ≥ λ2(S) of the true S (README, "Reliability").
         F_RE = qr_r(jnp.concatenate([A[:, 9:], A[:, :9]], 1) * jnp.sqrt(w)[:, None])

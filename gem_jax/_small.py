@@ -229,8 +229,11 @@ def smallest_eigh(A, k, iters=3, factor=None):
     X = jnp.asarray(_start(n, k), dtype)
     for _ in range(iters):
         X = _orthonormalize(step(X))
-    FX = X if factor is None else factor @ X
-    w, U = eigh(X.T @ A @ X if factor is None else FX.T @ FX)
+    if factor is None:
+        w, U = eigh(X.T @ A @ X)
+    else:
+        FX = factor @ X
+        w, U = eigh(FX.T @ FX)
     return w, X @ U, scale
 
 
