@@ -39,6 +39,10 @@ from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
 ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
+# The exploiting draws pick a camera pair in proportion to the cube of its chance of
+# a good sample (README, "Robust estimation": fewer samples than in proportion to the
+# chance, and unlike always the best pair, not stuck on a wrong pose's favourite).
+FOCUS = 3
 PARALLAX = 4.0  # the cheirality test's smallest crossing angle, in thresholds
 
 
@@ -239,19 +243,29 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     best pose by MSAC score, its inlier count, the samples drawn and whether any
     camera pair had five correspondences.
 
-    Per chunk, the ``2 chunk`` hypotheses are first scored on ``preview`` random
-    correspondences; the ``finalists`` best are scored on all, and a new best pose
-    gets one round of local optimization (Gauss-Newton on its inliers) at once, so
-    that the inlier set that decides when to stop is that of a polished pose.
+    Per chunk, the hypotheses (``scales`` per real five-point root, at most
+    ``ROOT_BUDGET`` roots per sample over the chunk) are first scored on ``preview``
+    random correspondences; the ``finalists`` best are scored on all, and a new best
+    pose gets two rounds of local optimization at once (Gauss-Newton on the
+    correspondences within three thresholds of it, then on the inliers of the result),
+    so that the inlier set that decides when to stop is that of a polished pose: a
+    pose from a noisy minimal sample a few tenths of a degree off leaves true inliers
+    outside the threshold, and each inlier lost from a pair of ~12 divides that pair's
+    chance by ~2.5.
 
     Sampling: until a pose has inliers, the anchor of a sample is uniform among the
     correspondences whose camera pair has five; then a share ``1 − explore`` of the
-    draws picks the anchor with probability proportional to the chance that a sample
-    of its pair is good for the best pose's inliers (:func:`_good_chance`; the pairs'
-    inlier ratios differ, and the chance goes with its fifth power). Stopping: when
-    the probability that every sample drawn so far was bad, ``Π_pairs (1 − P_g)^m_g``
-    over the samples ``m_g`` drawn from each pair, falls below ``1 − confidence``
-    (exact for any sampling history, given the best pose's inliers)."""
+    draws picks the anchor's camera pair with probability proportional to the cube of
+    the chance ``P_g`` that a sample of it is good for the best pose's inliers
+    (:func:`_good_chance`; the pairs' inlier ratios differ, and the chance goes with
+    its fifth power), the rest uniformly (in case that inlier set is wrong).
+    Stopping: when the probability that every sample drawn so far was bad,
+    ``Π_pairs (1 − P_g)^m_g`` over the samples ``m_g`` drawn from each pair, falls
+    below ``1 − confidence`` (exact for any sampling history, given the best pose's
+    inliers). Its log, ``Σ m_g log(1 − P_g)``, is linear in the samples per pair, so
+    for a right pose drawing from its best pair reaches the bound in the fewest
+    samples; drawing only from there got stuck on a wrong pose's favourite pair at 70 %
+    outliers, the cube is the compromise (measured, README)."""
     dtype = l1.dtype
     n = l1.shape[0]
     valid = w > 0
@@ -268,8 +282,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     n_valid_f = n_valid.astype(dtype)
 
     def body(s):
-        total = jnp.sum(s.chance)
-        bias = jnp.where(total > 0, s.chance / jnp.where(total > 0, total, 1.0), uniform)
+        weight = s.chance ** FOCUS
+        total = jnp.sum(weight)
+        bias = jnp.where(total > 0, weight / jnp.where(total > 0, total, 1.0), uniform)
         cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
 
         def sample(u):
@@ -308,8 +323,8 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         i = top[jnp.argmin(sc)]
         better = jnp.min(sc) < s.score
         def improve(_):
-            return _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=1,
-                                       steps=2)
+            return _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=2,
+                                       steps=3, widen=(3.0,))
 
         # A new best pose is polished at once; a branch, so that the chunks without one
         # (most of them) skip it (under jax.vmap both sides run, as selects).
@@ -335,14 +350,18 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
 
 
-def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps):
-    """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers;
-    a round is kept only if it lowers the MSAC score. Returns the pose, its score and
-    its inlier mask (:func:`_scores`)."""
+def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
+    """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers
+    (in round ``r < len(widen)``, of the correspondences within ``widen[r]``
+    thresholds); a round is kept only if it lowers the MSAC score. Returns the pose,
+    its score and its inlier mask (:func:`_scores`)."""
     score, inl = _scores(R, t, cols, w, c2, parallax)
-    for _ in range(rounds):
+    for r in range(rounds):
+        fit = inl
+        if r < len(widen):
+            fit = (w > 0) & (_errors2(R, t, cols, parallax) < widen[r] ** 2 * c2)
         G, _ = translation_frame(t)
-        ne = geometric_normal_eq(cols + (jnp.sqrt(w * inl),), G)
+        ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
         R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
                                    gauge=jnp.zeros((), t.dtype))
         s1, inl1 = _scores(R1, t1, cols, w, c2, parallax)
@@ -394,11 +413,12 @@ def estimate_relative_pose_robust(
     half the samples of ``scales=1``). Chunks of ``chunk`` samples are drawn and
     their hypotheses scored in parallel, first on 24 random correspondences, the four
     best then by the MSAC score ``Σ w min(r², threshold²)`` on all; a new best pose gets
-    one round of Gauss-Newton on its inliers at once. Once a pose has inliers, four
-    in five samples are drawn from the camera pairs in proportion to their chance of
-    a good sample for its inlier set (``C(k, 5) / C(n, 5)`` for ``k`` of a pair's
-    ``n``, times the chance that one of the ``scales`` correspondences of other pairs
-    is an inlier; it varies several-fold between pairs), the rest uniformly. Sampling
+    two rounds of Gauss-Newton at once (first on the correspondences within three
+    thresholds, then on its inliers). Once a pose has inliers, four in five samples are
+    drawn from the camera pairs in proportion to the cube of their chance of a good
+    sample for its inlier set (``C(k, 5) / C(n, 5)`` for ``k`` of a pair's ``n``,
+    times the chance that one of the ``scales`` correspondences of other pairs is an
+    inlier; it varies several-fold between pairs), the rest uniformly. Sampling
     stops when the probability that all samples drawn so far were bad for that inlier
     set, ``Π (1 − P_pair)^samples_pair``, is below ``1 − confidence`` (at least
     ``min_samples``, at most ``max_samples``, 65536 by default: what 70 % outliers
