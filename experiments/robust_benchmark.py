@@ -54,11 +54,22 @@ def parse_args(argv=None):
     ap.add_argument("--threshold-px", type=float, default=2.0)
     ap.add_argument("--mode", default="locally_central",
                     choices=["locally_central", "cross_camera", "mixed"])
+    ap.add_argument("--straight", type=float, default=None, metavar="METRES",
+                    help="straight motion: no rotation (R = I), a translation of this "
+                         "length in a random direction (default: random motion)")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
                                                   "robust_benchmark.json"))
     return ap.parse_args(argv)
+
+
+def _motion(key, args, dtype):
+    """``make_problem``'s pose arguments: none (random motion), or ``--straight``."""
+    if args.straight is None:
+        return {}
+    d = jax.random.normal(jax.random.fold_in(key, 7), (3,), dtype)
+    return dict(rotation=jnp.eye(3, dtype=dtype), translation=args.straight * d / jnp.linalg.norm(d))
 
 
 def _pixels(f):
@@ -88,14 +99,21 @@ def colmap_robust(pb, thr_px):
                                  cams_from_rig, cameras, opts)
 
 
-def _row(name, frac, rerr, terr, f1, times, n_total):
-    rerr, terr = np.asarray(rerr), np.asarray(terr)
+def _direction_deg(t, t_true):
+    """Angle between two translations, degrees (for a unit ``t`` of unknown scale)."""
+    c = np.dot(t, t_true) / max(np.linalg.norm(t) * np.linalg.norm(t_true), 1e-300)
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _row(name, frac, rerr, terr, f1, times, n_total, tdir=()):
+    rerr, terr, tdir = np.asarray(rerr), np.asarray(terr), np.asarray(tdir)
     ok = rerr < 1.0
     return dict(method=name, outliers=frac, problems=n_total, solved=int(len(rerr)),
                 success=float(np.sum(ok) / n_total),
                 rot_median_deg=float(np.median(rerr)) if len(rerr) else float("nan"),
                 rot_p90_deg=float(np.percentile(rerr, 90)) if len(rerr) else float("nan"),
                 t_median=float(np.median(terr)) if len(terr) else float("nan"),
+                t_dir_median_deg=float(np.median(tdir)) if len(tdir) else float("nan"),
                 f1_median=float(np.median(f1)) if len(f1) else float("nan"),
                 f1_mean=float(np.mean(f1)) if len(f1) else float("nan"),
                 ms_per_problem=float(np.mean(times) * 1e3))
@@ -117,12 +135,13 @@ def main(argv=None):
         have_colmap = False
     rows = []
     print(f"devices: {jax.devices()}, dtype {args.dtype}, mode {args.mode}, "
-          f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px")
+          f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px"
+          + ("" if args.straight is None else f", straight motion of {args.straight} m"))
     for li, frac in enumerate(args.fractions):
         keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
         probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
             k, num_points=args.points, noise_px=args.noise_px, fov_deg=120.0,
-            outlier_fraction=frac, mode=args.mode, dtype=dtype)))(keys)
+            outlier_fraction=frac, mode=args.mode, dtype=dtype, **_motion(k, args, dtype))))(keys)
         skeys = jax.random.split(jax.random.key(args.seed + 1), args.trials)
         a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
         t0 = time.perf_counter()
@@ -133,27 +152,31 @@ def main(argv=None):
         dt = (time.perf_counter() - t0) / args.trials
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         te = np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))
+        td = np.asarray([_direction_deg(a, b) for a, b in zip(np.asarray(est.t), np.asarray(probs.t))])
         gt = np.asarray(probs.inliers)
         inl = np.asarray(est.inliers)
         solved = np.asarray(est.result._value) == 0
         f1 = [inlier_f1(inl[i], gt[i]) for i in range(args.trials)]
         rows.append(_row("gem_jax", frac, re[solved], te[solved], np.asarray(f1), [dt],
-                         args.trials))
+                         args.trials, td[solved]))
         rows[-1]["first_call_s"] = first  # includes the compilation on the first level
         rows[-1]["codes_not_successful"] = int(np.sum(~solved))
         rows[-1]["success_any_code"] = float(np.mean(re < 1.0))
         rows[-1]["mean_samples"] = float(np.mean(est.samples))
+        # Metric scale not fixed by the inliers: t is then a unit direction.
+        rows[-1]["scale_observable"] = float(np.mean(np.asarray(est.scale_observable)[solved]))
         # The peers on the first problems of the same set; gem_jax's figures there too.
         probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
         sub = slice(0, args.peer_trials)
         if args.peer_trials > 0:
             rows.append(_row(f"gem_jax (first {args.peer_trials})", frac, re[sub][solved[sub]],
-                             te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials))
+                             te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials,
+                             td[sub][solved[sub]]))
         for name, fn, n_peer, have in (("PoseLib", poselib_robust, args.peer_trials, have_poselib),
                                        ("pycolmap", colmap_robust, args.colmap_trials, have_colmap)):
             if not have or n_peer <= 0:
                 continue
-            rr, tt, ff, times = [], [], [], []
+            rr, tt, tdp, ff, times = [], [], [], [], []
             for i, pb in enumerate(probs_np[:n_peer]):
                 out = fn(pb, args.threshold_px)
                 if out is None:
@@ -161,24 +184,27 @@ def main(argv=None):
                 R, t, pinl, sec = out
                 rr.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
                 tt.append(float(np.linalg.norm(t - np.asarray(probs.t[i]))))
+                tdp.append(_direction_deg(t, np.asarray(probs.t[i])))
                 ff.append(inlier_f1(pinl, gt[i]))
                 times.append(sec)
-            rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer))
+            rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer, tdp))
         for r in rows[-4:]:
             if r["outliers"] == frac:
                 print(f"  {frac:4.2f} {r['method']:>22s}: success {r['success']:.3f}, median rot "
                       f"{r['rot_median_deg']:.4f} deg (p90 {r['rot_p90_deg']:.4f}), median t "
-                      f"{r['t_median']:.4f} m, F1 {r['f1_median']:.3f} (mean {r['f1_mean']:.3f}), "
+                      f"{r['t_median']:.4f} m (direction {r['t_dir_median_deg']:.3f} deg), F1 {r['f1_median']:.3f} (mean {r['f1_mean']:.3f}), "
                       f"{r['ms_per_problem']:.3f} ms/problem"
                       + (f", {r['codes_not_successful']} result codes not successful (success "
                          f"counting their poses: {r['success_any_code']:.3f}), mean samples "
-                         f"{r['mean_samples']:.0f}" if "mean_samples" in r else ""), flush=True)
+                         f"{r['mean_samples']:.0f}, scale observable "
+                         f"{r['scale_observable']:.3f}" if "mean_samples" in r else ""), flush=True)
     print("\n| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
-          "| inlier F1 median / mean | ms per problem |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| t direction median (deg) | inlier F1 median / mean | ms per problem |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['outliers']:.0%} | {r['method']} | {r['success']:.3f} | "
               f"{r['rot_median_deg']:.4f} | {r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
+              f"{r['t_dir_median_deg']:.3f} | "
               f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |")
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     import importlib.metadata as md

@@ -32,7 +32,7 @@ from ._fivept import essentials as five_point_essentials
 from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
-from ._refine import check_input, refine_core, scale_ran_off
+from ._refine import check_input, refine_core, scale_ran_off, scale_spread
 from ._small import cofactor3, det3
 from ._so3 import skew
 from ._solution import nan_if, no_estimate
@@ -100,7 +100,7 @@ def _depths_positive(R, B, d1, d2):
     return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
 
 
-def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other):
+def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
     """``K`` poses from one five-point essential matrix ``E`` of a camera pair
     (centres ``ca`` in frame 1, ``cb`` in frame 2; its five bearings ``d1``, ``d2``
     (5, 3)) and ``K`` correspondences ``(l1j, l2j)`` (K, 6) of other pairs, each of
@@ -108,7 +108,11 @@ def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other):
     scale is then unobservable). ``E`` gives two rotations and a baseline direction up
     to sign; of the four, the one that puts most of the five points in front of both
     cameras is kept, and a scale correspondence that puts the baseline the other way
-    round gives no hypothesis (NaN)."""
+    round gives no hypothesis (NaN). A baseline length below ``floor`` is raised to
+    it: where the scale is open (locally central rays of a rig that only translates)
+    the scale correspondence gives a length of noise over noise, measured down to
+    1e-13 of the truth, where rounding in ``cb − R ca`` then sets the direction of
+    ``t``."""
 
     def translation(R, b, l1j, l2j):
         t0 = cb - R @ ca  # t = t0 + s b, the pair's baseline R ca + t − cb = s b
@@ -116,7 +120,7 @@ def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other):
         h = l2j[:3] @ (R @ l1j[3:]) + l2j[3:] @ (R @ l1j[:3])
         den = g @ b
         s = -(g @ t0 + h) / jnp.where(den == 0, 1.0, den)
-        s = jnp.where(has_other, jnp.where(s > 0, s, jnp.nan), 1.0)
+        s = jnp.where(has_other, jnp.where(s > 0, jnp.maximum(s, floor), jnp.nan), 1.0)
         return t0 + s * b
 
     Rs, b = _poses_from_essential(E)
@@ -237,7 +241,7 @@ def _good_chance(inl, gid, size, eligible, n_valid, central, scales):
     return jnp.where(eligible, p * scale_ok, 0.0)
 
 
-def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
+def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confidence,
             max_samples, min_samples, chunk, scales, preview=24, finalists=4, explore=0.2):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
@@ -304,9 +308,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
         pick = jnp.nonzero(real.reshape(-1), size=budget, fill_value=0)[0]
         smp = pick // ROOTS
         m = mem[smp]
-        Rs, ts = jax.vmap(_hypotheses)(
+        Rs, ts = jax.vmap(_hypotheses, (0,) * 8 + (None,))(
             Es.reshape(-1, 3, 3)[pick], sl1[m, :3], sl2[m, :3],
-            so1[m[:, 0]], so2[m[:, 0]], sl1[j[smp]], sl2[j[smp]], has_other[smp])
+            so1[m[:, 0]], so2[m[:, 0]], sl1[j[smp]], sl2[j[smp]], has_other[smp], floor)
         ok = jnp.arange(budget) < jnp.sum(real)
         Rs = jnp.where(ok[:, None, None, None], Rs, jnp.nan).reshape(-1, 3, 3)
         ts = jnp.where(ok[:, None, None], ts, jnp.nan).reshape(-1, 3)
@@ -350,11 +354,12 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, *, confidence,
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
 
 
-def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
+def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=(), gauge=0.0):
     """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers
     (in round ``r < len(widen)``, of the correspondences within ``widen[r]``
-    thresholds); a round is kept only if it lowers the MSAC score. Returns the pose,
-    its score and its inlier mask (:func:`_scores`)."""
+    thresholds; ``gauge``: :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``);
+    a round is kept only if it lowers the MSAC score. Returns the pose, its score and
+    its inlier mask (:func:`_scores`)."""
     score, inl = _scores(R, t, cols, w, c2, parallax)
     for r in range(rounds):
         fit = inl
@@ -363,12 +368,47 @@ def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
         G, _ = translation_frame(t)
         ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
         R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
-                                   gauge=jnp.zeros((), t.dtype))
+                                   gauge=jnp.asarray(gauge, t.dtype))
         s1, inl1 = _scores(R1, t1, cols, w, c2, parallax)
         better = jnp.isfinite(s1) & (s1 < score)
         R, t, score = jnp.where(better, R1, R), jnp.where(better, t1, t), jnp.where(better, s1, score)
         inl = jnp.where(better, inl1, inl)
     return R, t, score, inl
+
+
+def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, central):
+    """Whether the inliers (weights ``w``) leave the metric scale open at the LO-RANSAC
+    pose ``(R, t)`` (MSAC ``score``), as for locally central rays of a rig that only
+    translates: every camera's baseline is then ``t``, the Sampson errors depend on
+    ``t̂`` alone, and the scale correspondences of the samples fix ``‖t‖`` by their
+    noise. Measured on 64 such problems (25 % outliers, ``‖t‖`` 0.1 m): the LO-RANSAC
+    ``‖t‖`` 1e-13 to 1e9 of the truth, and the refinement, blind to the sign of ``t``,
+    stepping through zero to ``−t``, after which the cheirality test rejects the true
+    inliers (F1 0.05-0.5 on 8 of 64 noise-free problems).
+
+    Judged at the pose with ``t`` scaled to unit length in the conditioned
+    coordinates ``cond`` (about the rig's size): open where the cost is flat along
+    ``t̂`` there or the standard error of ``‖t‖`` exceeds 1
+    (:func:`gem_jax._refine.scale_spread`), and that pose, after local optimization
+    with ``‖t‖`` held, scores no worse than ``(R, t)`` by more than ``2 c²`` (the
+    spurious scale fits the noise: measured up to 1.2 c² lower at 1 px, 75 inliers,
+    with the rotation no better). Returns that pose where open (refined with the
+    scale held; the caller returns a unit ``t`` with ``scale_observable`` False),
+    else ``(R, t)``, and the flag."""
+    Rc, tc = cond.pose_to_conditioned(R, t)
+    n = jnp.linalg.norm(tc)
+    tu = jnp.where(n > 0, tc / jnp.where(n > 0, n, 1.0), jnp.zeros_like(tc).at[2].set(1.0))
+    cl1, cl2 = cond.lines(l1), cond.lines(l2)
+    corigins = None if origins is None else tuple(cond.points(o) for o in origins)
+    q1, q2 = pivots(cl1, cl2, corigins)
+    ccols = (V.cols(cl1[:, :3]), V.cols(cl2[:, :3]), V.cols(q1), V.cols(q2))
+    spread, flat = scale_spread(Rc, tu, ccols, w)
+    R1, t1 = cond.pose_from_conditioned(Rc, tu)
+    R1, t1, s1, _ = _local_optimization(R1, t1, cols, sw, c2, parallax, rounds=2, steps=3,
+                                        gauge=1.0)
+    open_ = ~central & (flat | (spread > 1.0)) & (s1 <= score + 2.0 * c2)
+    open_ = jax.lax.stop_gradient(open_)
+    return jnp.where(open_, R1, R), jnp.where(open_, t1, t), open_
 
 
 def estimate_relative_pose_robust(
@@ -487,15 +527,22 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # The cheirality test needs the camera centres; below this crossing angle (in
     # thresholds) the sign of a triangulated depth is left to the noise.
     parallax = None if origins is None else PARALLAX * jnp.sqrt(c2)
+    # A millionth of the lines' RMS distance from their meeting point (about the rig's
+    # size): the shortest baseline of a hypothesis.
+    floor = 1e-6 / condition(sl1, sl2, sw).k
     R, t, count, samples, sampleable = _ransac(
-        sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, confidence=confidence,
+        sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, floor, confidence=confidence,
         max_samples=max_samples, min_samples=min_samples, chunk=chunk, scales=scales)
     R, t, lo_score, inl = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3,
                                               steps=10)
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
-    ref = refine_core(l1, l2, w * inl, ok, code, central, R, t, cost="geometric",
-                      solver="gauss_newton", max_steps=max_steps, origins=origins,
-                      keep_direction=False)
+    cond = condition(l1, l2, w * inl)
+    R, t, open_scale = _open_scale(R, t, lo_score, jax.lax.stop_gradient(cond), sl1, sl2,
+                                   sw * inl, jax.lax.stop_gradient(origins), scols, sw, c2,
+                                   parallax, central)
+    ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
+                      cost="geometric", solver="gauss_newton", max_steps=max_steps,
+                      origins=origins, cond=cond, keep_direction=False)
     # A refinement that does not converge (out of steps, or its scale running off
     # along a flat valley) leaves the LO-RANSAC pose standing: the better of it and the
     # last iterate by the MSAC score, with a success code and ``refined`` False. Where
@@ -505,8 +552,9 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
         ref.result == RESULTS.scale_diverged)
     use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0] <= lo_score)
     Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
-    runaway = stalled & scale_ran_off(condition(l1, l2, w * inl).pose_to_conditioned(Rf, tf)[1])
-    tf = jnp.where(runaway, tf / jnp.linalg.norm(jnp.where(runaway, tf, 1.0)), tf)
+    runaway = stalled & scale_ran_off(cond.pose_to_conditioned(Rf, tf)[1])
+    unit = runaway | open_scale
+    tf = jnp.where(unit, tf / jnp.linalg.norm(jnp.where(unit, tf, 1.0)), tf)
     e2f = _errors2(jax.lax.stop_gradient(Rf), jax.lax.stop_gradient(tf), scols, parallax)
     cost = jnp.where(stalled, jnp.sum(sw * jnp.where(inl, e2f, 0.0)), ref.cost)
     code = RESULTS.where(ok & stalled, RESULTS.successful, ref.result)
@@ -517,6 +565,6 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     inl = inl & ~none
     out = RobustPoseEstimate(
         nan_if(none, Rf), nan_if(none, tf), code, nan_if(none, gem_matrix(Rf, tf)),
-        ref.scale_observable & ~runaway, ref.steps, nan_if(none, cost), inl, jnp.sum(inl),
+        ref.scale_observable & ~unit, ref.steps, nan_if(none, cost), inl, jnp.sum(inl),
         samples, ~stalled & ~none)
     return maybe_throw(out, code, throw)

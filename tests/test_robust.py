@@ -136,6 +136,42 @@ def test_robust_noise_free_half_outliers_exact():
     assert np.all(est.scale_observable)
 
 
+def _straight(seed, **kw):
+    """Problems of a rig that only translates (R = I), 0.1 m in a random direction."""
+    def one(k):
+        d = jax.random.normal(jax.random.fold_in(k, 1), (3,))
+        return sim.make_problem(k, num_points=N, rotation=jnp.eye(3), fov_deg=120.0,
+                                translation=0.1 * d / jnp.linalg.norm(d), **kw)
+    return jax.vmap(one)(jax.random.split(jax.random.key(seed), B))
+
+
+def test_robust_straight_motion_leaves_the_scale_open():
+    """Locally central rays of a rig that only translates: every camera's baseline is
+    ``t``, so its length is not observable. Noise-free, 25 % outliers: the exact
+    rotation and inlier set, the exact direction of ``t`` as a unit vector with
+    `scale_observable` False. Before, the samples' scales (noise over noise, down to
+    1e-13 m) sent ``t`` to rounding level and through zero to ``−t``, and the
+    cheirality test then rejected most true inliers (F1 0.05-0.5 on 8 of 64). At 1 px
+    the direction and the inliers hold too."""
+    probs = _straight(11, outlier_fraction=0.25)
+    est = _run(probs, 1e-7)
+    assert np.all(np.asarray(est.result._value) == 0)
+    assert _rot_err(est, probs).max() < 1e-8
+    assert not np.any(est.scale_observable)
+    np.testing.assert_allclose(est.t, probs.t / 0.1, atol=1e-8)
+    np.testing.assert_array_equal(est.inliers, probs.inliers)
+    probs = _straight(12, outlier_fraction=0.25, noise_px=1.0)
+    est = _run(probs, 2.0 / 800)
+    assert np.all(np.asarray(est.result._value) == 0)
+    assert _rot_err(est, probs).max() < 0.5
+    cos = np.sum(np.asarray(est.t) * np.asarray(probs.t), 1) / np.linalg.norm(
+        np.asarray(est.t), axis=1) / 0.1
+    assert cos.min() > np.cos(np.radians(10.0)), cos
+    gt, inl = np.asarray(probs.inliers), np.asarray(est.inliers)
+    f1 = 2 * (inl & gt).sum(1) / (inl.sum(1) + gt.sum(1))
+    assert f1.min() > 0.95, f1
+
+
 def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
     """1 px noise and 25 % outliers; padded rows (weight 0, zero lines) are ignored;
     a problem of outliers only fails with a code and NaN, the others are unaffected."""
