@@ -84,12 +84,19 @@ def _poses_from_essential(E):
     cof, bxE = cofactor3(E), skew(b) @ E
     Rs = jnp.stack([cof - bxE, cof + bxE])
 
-    def polish(R):
-        for _ in range(3):
-            R = 0.5 * (R + cofactor3(R) / det3(R))
-        return R
+    return jax.vmap(lambda R: _polar(R, 3))(Rs), b
 
-    return jax.vmap(polish)(Rs), b
+
+def _polar(M, steps, scaled=False):
+    """The rotation factor of the polar decomposition of ``M`` (det > 0) by ``steps``
+    Newton steps ``M ← (M + M⁻ᵀ) / 2`` (``M⁻ᵀ = cof(M) / det M``), each after scaling
+    ``M`` to unit determinant where ``scaled`` (Higham's scaling, for a start far from
+    orthogonal)."""
+    for _ in range(steps):
+        if scaled:
+            M = M / jnp.cbrt(det3(M))
+        M = 0.5 * (M + cofactor3(M) / det3(M))
+    return M
 
 
 def _depths_positive(R, B, d1, d2):
@@ -411,6 +418,41 @@ def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, c
     return jnp.where(open_, R1, R), jnp.where(open_, t1, t), open_
 
 
+def _at_rest(R, d1, d2, w, sw, c2, e2_moving):
+    """Where the inliers' rays show no parallax: most of the correspondences of weight
+    ``w`` are within the threshold ``√c2`` of ``d2 ≈ R d1``, and over those the
+    rotation alone explains the rays nearly as well as the moving pose, whose squared
+    errors are ``e2_moving``: a sum of squared errors at most 3 times its. At rest the
+    ratio is 2 in expectation (the crossing angle carries the noise of both bearings
+    in two components, halved below, the Sampson error in one), measured 2.0-3.0 on
+    six problems at 1 px; a parallax at the noise level adds to the first only
+    (measured 3.0-4.3 at 1 cm and 4-8 m). Then the rig is at rest within the noise,
+    ``t = 0``, and the bearings are fit by the rotation alone, two rounds of:
+    the correspondences (weights ``sw``) within the threshold, then ``R`` the rotation
+    factor of ``Σ sw d2 d1ᵀ`` over them. The error is the crossing angle over ``√2``
+    (two components of error, where the Sampson error has one). Locally central rays
+    of a rig at rest fit every epipolar geometry with ``R`` whatever ``t``, wrong
+    matches too (25 % outliers, noise-free: 8.6 of 25 accepted at a ``t`` of rounding
+    level). Returns ``(rest, R, inliers, squared errors)``."""
+    def err2(R):
+        x = jnp.cross(d1 @ R.T, d2)
+        return 0.5 * jnp.sum(x * x, -1)
+
+    e2 = err2(R)
+    near = w * (e2 < c2)
+    rest = (jnp.sum(near) > 0.5 * jnp.sum(w)) & (jnp.sum(near * e2) <= 3.0 * jnp.sum(
+        near * jnp.minimum(e2_moving, c2)) + 1e-6 * c2 * jnp.sum(near))
+    for _ in range(2):
+        fit = jnp.where(err2(R) < c2, sw, 0.0)
+        M = jnp.einsum("n,ni,nj->ij", fit, d2, d1)
+        # Far from singular, else R as it was (and no NaN in either's gradient).
+        good = det3(M) > 1e-9 * (jnp.abs(jnp.trace(M)) / 3) ** 3
+        R1 = _polar(jnp.where(good, M, R), 8, scaled=True)
+        R = jnp.where(good & jnp.all(jnp.isfinite(R1)), R1, R)
+    e2 = err2(R)
+    return rest, R, e2 < c2, e2
+
+
 def estimate_relative_pose_robust(
     lines1: Float[Array, "n 6"],
     lines2: Float[Array, "n 6"],
@@ -472,7 +514,13 @@ def estimate_relative_pose_robust(
     from its twisted pair, 180° off). Where the final refinement does not converge (out
     of steps, or its scale running off: a nearly central rig), the LO-RANSAC pose is
     returned with a success code and ``refined`` False; where the scale of that pose has
-    run off too, ``t`` is its unit direction and ``scale_observable`` False. Needs a camera pair with at least five correspondences; the metric
+    run off too, ``t`` is its unit direction and ``scale_observable`` False. Where the
+    inliers leave the scale open at the LO-RANSAC pose (locally central rays of a rig
+    that only translates: every camera's baseline is then ``t``), the refinement holds
+    ``‖t‖`` and ``t`` is returned as a unit direction with ``scale_observable`` False;
+    where moreover the rays show no parallax beyond the noise (a rig at rest), ``t = 0``
+    and ``R`` is fit to the bearings alone, the error being the crossing angle over
+    ``√2`` (every epipolar geometry with ``R`` fits such rays, wrong matches too). Needs a camera pair with at least five correspondences; the metric
     scale needs a second pair (non-central data). Under ``gem_jax.batched`` use
     ``batch_size=1``: the samples of one problem are already vectorized, a vmapped
     loop runs as long as its slowest problem (measured 29 ms against 49 ms per
@@ -540,6 +588,11 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     R, t, open_scale = _open_scale(R, t, lo_score, jax.lax.stop_gradient(cond), sl1, sl2,
                                    sw * inl, jax.lax.stop_gradient(origins), scols, sw, c2,
                                    parallax, central)
+    # At rest: the rotation fit to the bearings alone (differentiable, with the inlier
+    # set held), t = 0, the crossing angle as the error.
+    rest, R_rest, rinl, e2r = _at_rest(R, l1[:, :3], l2[:, :3], sw * inl, sw, c2,
+                                       _errors2(R, t, scols, parallax))
+    rest = open_scale & jax.lax.stop_gradient(rest)
     ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
                       cost="geometric", solver="gauss_newton", max_steps=max_steps,
                       origins=origins, cond=cond, keep_direction=False)
@@ -558,6 +611,11 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     e2f = _errors2(jax.lax.stop_gradient(Rf), jax.lax.stop_gradient(tf), scols, parallax)
     cost = jnp.where(stalled, jnp.sum(sw * jnp.where(inl, e2f, 0.0)), ref.cost)
     code = RESULTS.where(ok & stalled, RESULTS.successful, ref.result)
+    Rf, tf = jnp.where(rest, R_rest, Rf), jnp.where(rest, 0.0, tf)
+    e2f = jnp.where(rest, jax.lax.stop_gradient(e2r), e2f)
+    cost = jnp.where(rest, jnp.sum(sw * jnp.where(rinl, e2r, 0.0)), cost)
+    code = RESULTS.where(ok & rest, RESULTS.successful, code)
+    stalled = stalled & ~rest
     code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, code)
     inl = ok & (sw > 0) & (e2f < c2)
     # No pose explains the data, or refinement failed: NaN, never a plausible pose.
@@ -565,6 +623,6 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     inl = inl & ~none
     out = RobustPoseEstimate(
         nan_if(none, Rf), nan_if(none, tf), code, nan_if(none, gem_matrix(Rf, tf)),
-        ref.scale_observable & ~unit, ref.steps, nan_if(none, cost), inl, jnp.sum(inl),
+        (ref.scale_observable & ~unit) | rest, ref.steps, nan_if(none, cost), inl, jnp.sum(inl),
         samples, ~stalled & ~none)
     return maybe_throw(out, code, throw)

@@ -136,12 +136,13 @@ def test_robust_noise_free_half_outliers_exact():
     assert np.all(est.scale_observable)
 
 
-def _straight(seed, **kw):
-    """Problems of a rig that only translates (R = I), 0.1 m in a random direction."""
+def _straight(seed, length=0.1, **kw):
+    """Problems of a rig that only translates (R = I), ``length`` m in a random
+    direction."""
     def one(k):
         d = jax.random.normal(jax.random.fold_in(k, 1), (3,))
         return sim.make_problem(k, num_points=N, rotation=jnp.eye(3), fov_deg=120.0,
-                                translation=0.1 * d / jnp.linalg.norm(d), **kw)
+                                translation=length * d / jnp.linalg.norm(d), **kw)
     return jax.vmap(one)(jax.random.split(jax.random.key(seed), B))
 
 
@@ -152,7 +153,9 @@ def test_robust_straight_motion_leaves_the_scale_open():
     `scale_observable` False. Before, the samples' scales (noise over noise, down to
     1e-13 m) sent ``t`` to rounding level and through zero to ``−t``, and the
     cheirality test then rejected most true inliers (F1 0.05-0.5 on 8 of 64). At 1 px
-    the direction and the inliers hold too."""
+    the direction and the inliers hold too. At rest (``t = 0``) every epipolar
+    geometry with ``R`` fits, wrong matches too: the rotation alone is fit, ``t = 0``
+    (before: wrong matches accepted, F1 0.945 over 128 noise-free problems)."""
     probs = _straight(11, outlier_fraction=0.25)
     est = _run(probs, 1e-7)
     assert np.all(np.asarray(est.result._value) == 0)
@@ -170,6 +173,13 @@ def test_robust_straight_motion_leaves_the_scale_open():
     gt, inl = np.asarray(probs.inliers), np.asarray(est.inliers)
     f1 = 2 * (inl & gt).sum(1) / (inl.sum(1) + gt.sum(1))
     assert f1.min() > 0.95, f1
+    probs = _straight(13, length=0.0, outlier_fraction=0.25)
+    est = _run(probs, 1e-7)
+    assert np.all(np.asarray(est.result._value) == 0)
+    assert _rot_err(est, probs).max() < 1e-8
+    np.testing.assert_array_equal(est.t, 0.0)
+    np.testing.assert_array_equal(est.inliers, probs.inliers)
+    assert np.all(est.scale_observable)
 
 
 def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
