@@ -520,8 +520,10 @@ def estimate_relative_pose_robust(
     ``‖t‖`` and ``t`` is returned as a unit direction with ``scale_observable`` False;
     where moreover the rays show no parallax beyond the noise (a rig at rest), ``t = 0``
     and ``R`` is fit to the bearings alone, the error being the crossing angle over
-    ``√2`` (every epipolar geometry with ``R`` fits such rays, wrong matches too). Needs a camera pair with at least five correspondences; the metric
-    scale needs a second pair (non-central data). Under ``gem_jax.batched`` use
+    ``√2`` (every epipolar geometry with ``R`` fits such rays, wrong matches too;
+    ``cost`` is then the sum of its squares over the inliers). Needs a camera pair with
+    at least five correspondences; the metric scale needs a second pair (non-central
+    data). Under ``gem_jax.batched`` use
     ``batch_size=1``: the samples of one problem are already vectorized, a vmapped
     loop runs as long as its slowest problem (measured 29 ms against 49 ms per
     problem at ``batch_size=4``, 50 % outliers), and chunks of one are mapped
