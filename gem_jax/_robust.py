@@ -410,11 +410,17 @@ def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, c
     q1, q2 = pivots(cl1, cl2, corigins)
     ccols = (V.cols(cl1[:, :3]), V.cols(cl2[:, :3]), V.cols(q1), V.cols(q2))
     spread, flat = scale_spread(Rc, tu, ccols, w)
+    candidate = ~central & (flat | (spread > 1.0))
     R1, t1 = cond.pose_from_conditioned(Rc, tu)
-    R1, t1, s1, _ = _local_optimization(R1, t1, cols, sw, c2, parallax, rounds=2, steps=3,
-                                        gauge=1.0)
-    open_ = ~central & (flat | (spread > 1.0)) & (s1 <= score + 2.0 * c2)
-    open_ = jax.lax.stop_gradient(open_)
+
+    def held(_):
+        return _local_optimization(R1, t1, cols, sw, c2, parallax, rounds=2, steps=3,
+                                   gauge=1.0)[:3]
+
+    # A branch: most problems are no candidates, and outside jax.vmap they skip the LO
+    # (measured with it for every problem: 165 µs per problem, twice the refinement).
+    R1, t1, s1 = jax.lax.cond(candidate, held, lambda _: (R1, t1, jnp.inf * score), None)
+    open_ = jax.lax.stop_gradient(candidate & (s1 <= score + 2.0 * c2))
     return jnp.where(open_, R1, R), jnp.where(open_, t1, t), open_
 
 
@@ -592,8 +598,12 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
                                    parallax, central)
     # At rest: the rotation fit to the bearings alone (differentiable, with the inlier
     # set held), t = 0, the crossing angle as the error.
-    rest, R_rest, rinl, e2r = _at_rest(R, l1[:, :3], l2[:, :3], sw * inl, sw, c2,
-                                       _errors2(R, t, scols, parallax))
+    # A branch, as in _open_scale: only where the scale is open.
+    rest, R_rest, rinl, e2r = jax.lax.cond(
+        open_scale,
+        lambda _: _at_rest(R, l1[:, :3], l2[:, :3], sw * inl, sw, c2,
+                           _errors2(R, t, scols, parallax)),
+        lambda _: (jnp.asarray(False), R, jnp.zeros_like(inl), jnp.zeros_like(sw)), None)
     rest = open_scale & jax.lax.stop_gradient(rest)
     ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
                       cost="geometric", solver="gauss_newton", max_steps=max_steps,
