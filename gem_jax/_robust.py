@@ -419,7 +419,8 @@ def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, c
 
     # A branch: most problems are no candidates, and outside jax.vmap they skip the LO
     # (measured with it for every problem: 165 µs per problem, twice the refinement).
-    R1, t1, s1 = jax.lax.cond(candidate, held, lambda _: (R1, t1, jnp.inf * score), None)
+    R1, t1, s1 = jax.lax.cond(candidate, held,
+                              lambda _: (R1, t1, jnp.full_like(score, jnp.inf)), None)
     open_ = jax.lax.stop_gradient(candidate & (s1 <= score + 2.0 * c2))
     return jnp.where(open_, R1, R), jnp.where(open_, t1, t), open_
 
