@@ -17,6 +17,8 @@ of its correspondences, one of another pair); COLMAP's takes six correspondences
 any pairs (Stewénius' generalized six-point solver).
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -33,7 +35,7 @@ from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
 from ._refine import check_input, refine_core, scale_ran_off, scale_spread
-from ._small import cofactor3, det3
+from ._small import cofactor3, det3, solve3
 from ._so3 import skew
 from ._solution import nan_if, no_estimate
 
@@ -87,16 +89,35 @@ def _poses_from_essential(E):
     return jax.vmap(lambda R: _polar(R, 3))(Rs), b
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
 def _polar(M, steps, scaled=False):
     """The rotation factor of the polar decomposition of ``M`` (det > 0) by ``steps``
     Newton steps ``M ← (M + M⁻ᵀ) / 2`` (``M⁻ᵀ = cof(M) / det M``), each after scaling
     ``M`` to unit determinant where ``scaled`` (Higham's scaling, for a start far from
-    orthogonal)."""
+    orthogonal). Its derivative is that of the exact factor (:func:`_polar_jvp`), not
+    of the unrolled steps, whose linearization made the gradient of the robust
+    estimator compile 3.7 times longer (README, "Robust estimation")."""
     for _ in range(steps):
         if scaled:
             M = M / jnp.cbrt(det3(M))
         M = 0.5 * (M + cofactor3(M) / det3(M))
     return M
+
+
+@_polar.defjvp
+def _polar_jvp(steps, scaled, primals, tangents):
+    """``M = R S`` with ``S`` symmetric positive definite: ``Rᵀ dM = Ω S + dS`` with
+    ``Ω = Rᵀ dR = [ω]×``, whose skew part ``Ω S + S Ω = [(tr S I − S) ω]×`` gives
+    ``ω = (tr S I − S)⁻¹ vee(Rᵀ dM − dMᵀ R)``."""
+    (M,), (dM,) = primals, tangents
+    R = _polar(M, steps, scaled)
+    S = R.T @ M
+    S = 0.5 * (S + S.T)
+    A = R.T @ dM
+    A = A - A.T
+    a = jnp.stack([A[2, 1], A[0, 2], A[1, 0]])
+    omega = solve3(jnp.trace(S) * jnp.eye(3, dtype=M.dtype) - S, a)
+    return R, R @ skew(omega)
 
 
 def _depths_positive(R, B, d1, d2):
