@@ -125,6 +125,37 @@ def test_five_point_solver():
     assert np.asarray(res).max() < 1e-9  # every returned root satisfies the five constraints
 
 
+
+def test_polar_factor_and_its_derivative():
+    """The at-rest rotation fit's polar factor (scaled Newton iteration): orthonormal,
+    ``Rᵀ M`` symmetric positive definite, and its closed-form derivative (the exact
+    factor's, not the unrolled steps') against central finite differences, forward
+    and reverse, from near-orthogonal to far from it."""
+    from gem_jax._robust import _polar
+
+    f = lambda M: _polar(M, 8, True)
+
+    @jax.jit
+    @jax.vmap
+    def check(M, dM, ct, h=1e-6):
+        R, jvp = jax.jvp(f, (M,), (dM,))
+        vjp = jax.vjp(f, M)[1](ct)[0]
+        fd = (f(M + h * dM) - f(M - h * dM)) / (2 * h)
+        S = R.T @ M
+        return (jnp.abs(R.T @ R - jnp.eye(3)).max(), jnp.abs(S - S.T).max(),
+                jnp.linalg.eigvalsh(S).min(), jnp.abs(jvp - fd).max(),
+                jnp.sum(vjp * dM) - jnp.sum(ct * fd), jnp.abs(fd).max())
+
+    k1, k2, k3, k4 = jax.random.split(jax.random.key(3), 4)
+    scale = jnp.array([0.01, 0.3, 1.0, 3.0])[:, None, None]  # distance from orthogonal
+    M = 2.0 * (jax.vmap(sim.random_rotation)(jax.random.split(k1, 4))
+               + scale * jax.random.normal(k2, (4, 3, 3)))
+    M = M * jnp.sign(jnp.linalg.det(M))[:, None, None]  # det > 0
+    orth, sym, smin, d_fwd, d_rev, size = map(np.asarray, check(
+        M, jax.random.normal(k3, (4, 3, 3)), jax.random.normal(k4, (4, 3, 3))))
+    assert orth.max() < 1e-14 and sym.max() < 1e-12 * np.abs(np.asarray(M)).max() and smin.min() > 0
+    assert np.all(d_fwd < 1e-7 * size) and np.all(np.abs(d_rev) < 1e-7 * size)
+
 def test_robust_noise_free_half_outliers_exact():
     """Noise-free data with 50 % outliers: the exact pose and the exact inlier set."""
     probs = _problems(B, seed=7, outlier_fraction=0.5, num_cameras=2, fov_deg=120.0)
