@@ -67,12 +67,12 @@ def test_central_rig_reports_unobservable_scale():
 
 def test_exactly_17_points():
     probs = problems(2, num_points=17)
-    est = linear_batch(probs.lines1, probs.lines2)
+    est = linear_batch(probs.lines1, probs.lines2, jnp.ones((2, 17)))
     re, te = errors(est, probs)
     assert np.all(codes(est) == 0) and re.max() < 1e-8 and te.max() < 1e-8
 
 
-linear_batch = jax.jit(jax.vmap(lambda a, b: gj.linear_17pt(a, b, throw=False)))
+linear_batch = jax.jit(jax.vmap(lambda a, b, w: gj.linear_17pt(a, b, w, throw=False)))
 
 
 def test_rank_test_in_float32_as_in_float64():
@@ -80,20 +80,24 @@ def test_rank_test_in_float32_as_in_float64():
     Four valid but weak problems of the fuzz (third eigenvalue of the reduced system
     3.5-5.3e-5 of its trace) came back ``rank_deficient`` in float32 only; and of
     17-point problems with only 15 distinct rows (three null directions), 23 of 1024
-    passed it in float32 (5 of them shown here), some as successes 24° off later.
+    passed it in float32 (4 of them shown here, padded to the weak problems' 100 rows
+    with weight 0: one compilation per dtype), some as successes 24° off later.
     Before, float32 read the spectrum of the reduced system formed from ``P``, whose
     rounding and ridge bias are ~1e3 ε of its trace; now the QR factor's."""
     keys = jax.random.split(jax.random.key(15), 8192)[np.array([706, 5336, 5577, 8170])]
     weak = jax.vmap(lambda k: sim.make_problem(k, num_points=100, noise_px=1.0,
                                                fov_deg=120.0))(keys)
-    keys = jax.random.split(jax.random.key(1), 1024)[np.array([36, 47, 68, 126, 133])]
+    keys = jax.random.split(jax.random.key(1), 1024)[np.array([36, 47, 68, 126])]
     dup = jax.vmap(lambda k: sim.make_problem(k, num_points=17, mode="mixed"))(keys)
-    rows = np.r_[np.arange(15), np.arange(2)]  # 15 distinct rows of 17
+    rows = np.r_[np.arange(15), np.arange(2), np.zeros(83, int)]  # 15 distinct rows of 17
+    w_dup = np.broadcast_to(np.r_[np.ones(17), np.zeros(83)], (4, 100))
     for dtype in (jnp.float32, jnp.float64):
-        est = linear_batch(weak.lines1.astype(dtype), weak.lines2.astype(dtype))
+        est = linear_batch(weak.lines1.astype(dtype), weak.lines2.astype(dtype),
+                           jnp.ones((4, 100), dtype))
         assert np.all(codes(est) == 0)
         assert errors(est, weak)[0].max() < 1.0
-        est = linear_batch(dup.lines1[:, rows].astype(dtype), dup.lines2[:, rows].astype(dtype))
+        est = linear_batch(dup.lines1[:, rows].astype(dtype), dup.lines2[:, rows].astype(dtype),
+                           jnp.asarray(w_dup, dtype))
         assert np.all(codes(est) == gj.RESULTS.rank_deficient._value)
         assert np.all(np.isnan(np.asarray(est.R)))
 
