@@ -57,6 +57,9 @@ def parse_args(argv=None):
     ap.add_argument("--straight", type=float, default=None, metavar="METRES",
                     help="straight motion: no rotation (R = I), a translation of this "
                          "length in a random direction (default: random motion)")
+    ap.add_argument("--rotation-rad", type=float, default=0.0, metavar="RADIANS",
+                    help="with --straight: a rotation of this angle about a random axis "
+                         "instead of none (nearly straight motion, between the regimes)")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
@@ -65,11 +68,14 @@ def parse_args(argv=None):
 
 
 def _motion(key, args, dtype):
-    """``make_problem``'s pose arguments: none (random motion), or ``--straight``."""
+    """``make_problem``'s pose arguments: none (random motion), or ``--straight`` (with
+    ``--rotation-rad`` about a random axis)."""
     if args.straight is None:
         return {}
     d = jax.random.normal(jax.random.fold_in(key, 7), (3,), dtype)
-    return dict(rotation=jnp.eye(3, dtype=dtype), translation=args.straight * d / jnp.linalg.norm(d))
+    a = jax.random.normal(jax.random.fold_in(key, 8), (3,), dtype)
+    R = gj.so3_exp(args.rotation_rad * a / jnp.linalg.norm(a))
+    return dict(rotation=R, translation=args.straight * d / jnp.linalg.norm(d))
 
 
 def _pixels(f):
@@ -136,7 +142,8 @@ def main(argv=None):
     rows = []
     print(f"devices: {jax.devices()}, dtype {args.dtype}, mode {args.mode}, "
           f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px"
-          + ("" if args.straight is None else f", straight motion of {args.straight} m"))
+          + ("" if args.straight is None else f", straight motion of {args.straight} m")
+          + (f", rotation {args.rotation_rad} rad" if args.rotation_rad else ""))
     for li, frac in enumerate(args.fractions):
         keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
         probs = jax.jit(jax.vmap(lambda k: sim.make_problem(

@@ -42,9 +42,16 @@ class _State(eqx.Module):
     g: jax.Array
     lam: jax.Array
     done: jax.Array
+    dx: jax.Array  # the last Gauss-Newton step (before extrapolation)
 
 
-def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
+# A step shorter than this many standard errors of the estimate ends the iterations
+# (see minimize_pose's ``rows``).
+STAT_TOL = 1e-3
+
+
+def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, rows=None,
+                  extrapolate=False):
     """Minimize a sum of squares over poses in the chart ``t = t_k + Γ ξ_t``,
     ``R = R_k exp(ξ_R)`` (:func:`gem_jax.pose_retract`), re-centred at every iterate.
 
@@ -55,8 +62,25 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
     (scalar) is added to ``H[0, 0]``: for central data it pins ``‖t‖`` (the first axis
     of ``Γ`` is ``t̂``), whose derivative vanishes.
 
+    ``rows``: the number of weighted residuals; where given, a kept step also ends
+    the iterations when it moves the estimate by less than ``STAT_TOL`` standard
+    errors, ``dxᵀ H dx ≤ STAT_TOL² σ̂²`` with ``σ̂² = cost / (rows − 6)``: near
+    degenerate motion (a rig at or near rest, whose locally central pairs' Sampson
+    errors turn with the direction of a vanishing baseline) Gauss-Newton converges
+    only linearly (measured: steps shrinking by 0.64 per iteration at rest), and
+    reaching the absolute tolerance took more than 30 steps on 23-51 % of such
+    problems, with the last iterate long within a thousandth of a standard error
+    (README, "Reliability").
+
+    ``extrapolate`` (Gauss-Newton only): where two successive steps point the same way
+    (cosine > 0.99) and shrink by a ratio ``ρ`` in (0.3, 0.95), linear convergence
+    along one direction, the step is stretched to the limit of that geometric series,
+    ``dx / (1 − ρ)``. Measured on locally central rays of a rig at rest: cosine 1.0000
+    and ``ρ`` 0.79-0.87 from the 13th step on. Quadratic convergence (``ρ`` ≪ 0.3)
+    never triggers it.
+
     Returns ``(R, t, cost, steps, converged, H)``: converged when a kept step met
-    :func:`tolerances` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
+    :func:`tolerances` (or the test above) within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
     ``(R, t)`` (chart axes ``Γ``, no damping or gauge).
     """
     dtype = t0.dtype
@@ -76,18 +100,28 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
     inf = jnp.asarray(jnp.inf, dtype)
     lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype)
     s0 = _State(jnp.asarray(-1), R0, t0, inf, jnp.eye(6, dtype=dtype), jnp.zeros(6, dtype),
-                lam0, jnp.asarray(False))
+                lam0, jnp.asarray(False), jnp.zeros(6, dtype))
 
     def body(s):
         first = s.k < 0
         dx = solve(s.H, s.g, s.lam)
-        R1, t1 = pose_retract(s.R, s.t, Gamma, dx)
+        step = dx
+        if extrapolate and not damped:
+            n, n0 = jnp.linalg.norm(dx), jnp.linalg.norm(s.dx)
+            rho = n / jnp.where(n0 > 0, n0, jnp.inf)
+            cos = (dx @ s.dx) / jnp.where(n * n0 > 0, n * n0, jnp.inf)
+            line = (cos > 0.99) & (rho > 0.3) & (rho < 0.95)
+            step = jnp.where(line, dx / (1 - jnp.where(line, rho, 0.0)), dx)
+        R1, t1 = pose_retract(s.R, s.t, Gamma, step)
         c1, H1, g1 = normal_eq(R1, t1)
-        finite = jnp.isfinite(c1) & jnp.all(jnp.isfinite(dx))
+        finite = jnp.isfinite(c1) & jnp.all(jnp.isfinite(step))
         keep = first | (finite & (c1 <= s.cost)) if damped else jnp.asarray(True)
         small = (jnp.linalg.norm(dx[3:]) <= tol) & (
             jnp.linalg.norm(dx[:3]) <= tol * (1 + jnp.linalg.norm(s.t))
         )
+        if rows is not None:
+            var = s.cost / jnp.maximum(rows - 6, 1).astype(dtype)
+            small = small | (dx @ s.H @ dx <= STAT_TOL**2 * var)
         pick = lambda a, b: jnp.where(keep, a, b)
         if damped:
             lam = jnp.where(first, s.lam,
@@ -98,7 +132,7 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge):
         flat = jnp.abs(s.cost - c1) <= ftol * s.cost
         done = jnp.where(first, ~jnp.isfinite(c1), (keep & (small | flat)) | stuck)
         return _State(s.k + 1, pick(R1, s.R), pick(t1, s.t), pick(c1, s.cost),
-                      pick(H1, s.H), pick(g1, s.g), lam, done)
+                      pick(H1, s.H), pick(g1, s.g), lam, done, pick(dx, s.dx))
 
     s = jax.lax.while_loop(lambda s: (s.k < max_steps) & ~s.done, body, s0)
     converged = s.done & jnp.isfinite(s.cost)

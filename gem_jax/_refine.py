@@ -101,6 +101,11 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     R, t, c, steps, converged, H = minimize_pose(
         normal_eq, R0, t0, G0, max_steps=max_steps,
         damped=solver == "levenberg_marquardt", gauge=gauge,
+        # The geometric cost only: in the constrained stage's flat valleys (a nearly
+        # central rig) the extrapolation also sped the scale's runaway (5 against 2
+        # scale_diverged of 8 in tests/test_estimators.py).
+        rows=jnp.sum(sw_ > 0) if cost == "geometric" else None,
+        extrapolate=cost == "geometric",
     )
     R, t = at_solution(COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge, p1, p2))
     res = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
