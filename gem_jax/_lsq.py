@@ -45,13 +45,7 @@ class _State(eqx.Module):
     dx: jax.Array  # the last Gauss-Newton step (before extrapolation)
 
 
-# A step shorter than this many standard errors of the estimate ends the iterations
-# (see minimize_pose's ``rows``).
-STAT_TOL = 1e-3
-
-
-def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, rows=None,
-                  extrapolate=False):
+def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapolate=False):
     """Minimize a sum of squares over poses in the chart ``t = t_k + Γ ξ_t``,
     ``R = R_k exp(ξ_R)`` (:func:`gem_jax.pose_retract`), re-centred at every iterate.
 
@@ -62,25 +56,18 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, rows=No
     (scalar) is added to ``H[0, 0]``: for central data it pins ``‖t‖`` (the first axis
     of ``Γ`` is ``t̂``), whose derivative vanishes.
 
-    ``rows``: the number of weighted residuals; where given, a kept step also ends
-    the iterations when it moves the estimate by less than ``STAT_TOL`` standard
-    errors, ``dxᵀ H dx ≤ STAT_TOL² σ̂²`` with ``σ̂² = cost / (rows − 6)``: near
-    degenerate motion (a rig at or near rest, whose locally central pairs' Sampson
-    errors turn with the direction of a vanishing baseline) Gauss-Newton converges
-    only linearly (measured: steps shrinking by 0.64 per iteration at rest), and
-    reaching the absolute tolerance took more than 30 steps on 23-51 % of such
-    problems, with the last iterate long within a thousandth of a standard error
-    (README, "Reliability").
-
     ``extrapolate`` (Gauss-Newton only): where two successive steps point the same way
     (cosine > 0.99) and shrink by a ratio ``ρ`` in (0.3, 0.95), linear convergence
     along one direction, the step is stretched to the limit of that geometric series,
-    ``dx / (1 − ρ)``. Measured on locally central rays of a rig at rest: cosine 1.0000
-    and ``ρ`` 0.79-0.87 from the 13th step on. Quadratic convergence (``ρ`` ≪ 0.3)
-    never triggers it.
+    ``dx / (1 − ρ)``. Near degenerate motion (a rig at or near rest, whose locally
+    central pairs' Sampson errors turn with the direction of a vanishing baseline:
+    large second-order terms that ``JᵀJ`` lacks) Gauss-Newton converges only linearly:
+    measured on locally central rays of a rig at rest, cosine 1.0000 and ``ρ``
+    0.79-0.87 from the 13th step on, and 23-54 % of such problems out of 30 steps
+    (README, "Reliability"). Quadratic convergence (``ρ`` ≪ 0.3) never triggers it.
 
     Returns ``(R, t, cost, steps, converged, H)``: converged when a kept step met
-    :func:`tolerances` (or the test above) within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
+    :func:`tolerances` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
     ``(R, t)`` (chart axes ``Γ``, no damping or gauge).
     """
     dtype = t0.dtype
@@ -119,9 +106,6 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, rows=No
         small = (jnp.linalg.norm(dx[3:]) <= tol) & (
             jnp.linalg.norm(dx[:3]) <= tol * (1 + jnp.linalg.norm(s.t))
         )
-        if rows is not None:
-            var = s.cost / jnp.maximum(rows - 6, 1).astype(dtype)
-            small = small | (dx @ s.H @ dx <= STAT_TOL**2 * var)
         pick = lambda a, b: jnp.where(keep, a, b)
         if damped:
             lam = jnp.where(first, s.lam,

@@ -104,7 +104,6 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
         # The geometric cost only: in the constrained stage's flat valleys (a nearly
         # central rig) the extrapolation also sped the scale's runaway (5 against 2
         # scale_diverged of 8 in tests/test_estimators.py).
-        rows=jnp.sum(sw_ > 0) if cost == "geometric" else None,
         extrapolate=cost == "geometric",
     )
     R, t = at_solution(COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge, p1, p2))

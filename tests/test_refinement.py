@@ -224,7 +224,8 @@ def test_rig_at_rest_with_origins():
     its estimate; noise-free, 2 of 8 such problems ended 0.9° and 180° off, at 1 px
     successes up to 1.1° off (README, "Reliability"). The pose at rest is now a second
     start, judged by the same cost: exact noise-free, and at 1 px as accurate as a
-    moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact."""
+    moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact; and the
+    refinement at rest converges within its steps where it converges linearly."""
     f = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
                                             origins2=p.origins2, throw=False)
     rest = dict(rotation=jnp.eye(3), translation=jnp.zeros(3))
@@ -246,3 +247,12 @@ def test_rig_at_rest_with_origins():
     est = f(p)
     assert est.result == gj.RESULTS.successful
     np.testing.assert_allclose(est.t, p.t, atol=1e-12)
+    # Mixed rays at rest, 1 px: Gauss-Newton converges only linearly there (the locally
+    # central pairs' baselines vanish); these two ran out of its 30 steps before the
+    # extrapolation of parallel, shrinking steps (README, "Reliability", near rest).
+    for seed in (23, 38):
+        p = sim.make_problem(jax.random.key(seed), num_points=N, mode="mixed", noise_px=1.0,
+                             **rest)
+        est = f(p)
+        assert est.result == gj.RESULTS.successful and int(est.steps) < 30
+        assert float(sim.rotation_error_deg(est.R, p.R)) < 0.1
