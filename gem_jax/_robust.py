@@ -36,7 +36,7 @@ from ._linear import condition, is_central
 from ._lsq import minimize_pose
 from ._refine import check_input, refine_core, scale_ran_off, scale_spread
 from ._small import cofactor3, det3, solve3
-from ._so3 import skew
+from ._so3 import skew, vee
 from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
@@ -113,10 +113,7 @@ def _polar_jvp(steps, scaled, primals, tangents):
     R = _polar(M, steps, scaled)
     S = R.T @ M
     S = 0.5 * (S + S.T)
-    A = R.T @ dM
-    A = A - A.T
-    a = jnp.stack([A[2, 1], A[0, 2], A[1, 0]])
-    omega = solve3(jnp.trace(S) * jnp.eye(3, dtype=M.dtype) - S, a)
+    omega = solve3(jnp.trace(S) * jnp.eye(3, dtype=M.dtype) - S, 2.0 * vee(R.T @ dM))
     return R, R @ skew(omega)
 
 
