@@ -2,6 +2,7 @@
 
 from typing import Literal
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -9,8 +10,10 @@ from ._compile import filter_jit
 from ._constrained import constrained_solve
 from ._costs import check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
+from ._gem import gem_matrix
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
+from ._rest import REST_RATIO, crossing_errors2, fit_rotation
 from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -40,6 +43,8 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
         con_ok = con_ok | rest  # the refinement did not start from the constrained one
     ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
                       max_steps=max_steps, origins=origins, cond=system.cond)
+    if cost == "geometric":
+        ref = _at_rest_if_stalled(ref, w, central, system, origins)
     code = RESULTS.where(con_ok, ref.result, con.result)
     bad = no_estimate(code)
     return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
@@ -67,11 +72,8 @@ def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
     alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes. Returns
     ``(R, t, rest)``."""
     dtype = t0.dtype
-    cond = system.cond
-    co1, co2 = (cond.points(o) for o in origins)
-    p1, p2 = pivots(system.lines1, system.lines2, (co1, co2))
-    cost = lambda R, t: jnp.sum(w * geometric_residuals(
-        R, cond.pose_to_conditioned(R, t)[1], system.lines1, system.lines2, p1, p2) ** 2)
+    co1, co2 = (system.cond.points(o) for o in origins)
+    cost = lambda R, t: jnp.sum(w * _squared_errors(system, (co1, co2))(R, t))
     eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)
     apart = jnp.linalg.norm(co1 - co2, axis=-1) > jnp.sqrt(jnp.finfo(dtype).eps)
     cross = jnp.sum((w > 0) & apart)
@@ -79,6 +81,51 @@ def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
     # (A NaN cost at the constrained start also picks the pose at rest.)
     rest = (cross >= _MIN_CROSS_PAIRS) & jnp.isfinite(at_rest) & ~(cost(R0, t0) <= at_rest)
     return jnp.where(rest, eye, R0), jnp.where(rest, zero, t0), rest
+
+
+def _squared_errors(system, corigins):
+    """The squared geometric errors (N,) of the prepared lines as a function of the
+    pose ``(R, t)`` (input frames), evaluated in the conditioned coordinates where the
+    refinement evaluates them: pivoted about the conditioned camera centres
+    ``corigins`` where given."""
+    cond = system.cond
+    p1, p2 = pivots(system.lines1, system.lines2, corigins)
+    return lambda R, t: geometric_residuals(
+        R, cond.pose_to_conditioned(R, t)[1], system.lines1, system.lines2, p1, p2) ** 2
+
+
+def _at_rest_if_stalled(ref, w, central, system, origins):
+    """The refined estimate ``ref``, or where it ran out of steps and the rays show no
+    parallax beyond the noise, the rig at rest: ``t = 0``, ``R`` fit to the bearings
+    alone (:func:`gem_jax._rest.fit_rotation`), with a success code.
+
+    Locally central rays of a rig at rest have no baseline, their Sampson errors turn
+    with the direction of a vanishing one, and Gauss-Newton may not settle: measured
+    (100 points, 120° field of view, 1 px, origins, 256 problems) 35 % of them ran out
+    of 30 steps, with last iterates 0.015° off (median), where the rotation fit to the
+    bearings is 0.011° off. The test: the rotation-only cost (crossing angles,
+    :func:`gem_jax._rest.crossing_errors2`) at most ``REST_RATIO`` times the Sampson
+    cost of the last iterate (measured 2.0-3.7 at rest; a parallax above the noise adds
+    to the first only, e.g. 112-292 (p10-max) at 0.1 m and 0.01 rad). The cost is then
+    the sum of the crossing errors' squares; ``t = 0`` is metric for a rig
+    (``scale_observable``), not for central data (no translation seen)."""
+    dtype = ref.t.dtype
+    stalled = ref.result == RESULTS.nonlinear_max_steps_reached
+    R = jnp.where(stalled, ref.R, jnp.eye(3, dtype=dtype))
+    t = jnp.where(stalled, ref.t, 0.0)
+    corigins = None if origins is None else tuple(system.cond.points(o) for o in origins)
+    e2_moving = _squared_errors(system, corigins)(R, t)
+    d1, d2 = system.lines1[:, :3], system.lines2[:, :3]
+    R_rest = fit_rotation(R, d1, d2, w)
+    e2 = crossing_errors2(R_rest, d1, d2)
+    rest = stalled & (jnp.sum(w * e2) <= REST_RATIO * jnp.sum(w * e2_moving)
+                      + jnp.finfo(dtype).eps * jnp.sum(w))
+    rest = jax.lax.stop_gradient(rest)
+    R, t = jnp.where(rest, R_rest, ref.R), jnp.where(rest, 0.0, ref.t)
+    return PoseEstimate(R, t, RESULTS.where(rest, RESULTS.successful, ref.result),
+                        jnp.where(rest, gem_matrix(R, t), ref.matrix), ref.scale_observable | (rest & ~central),
+                        ref.steps,
+                        jnp.where(rest, jnp.sum(w * e2), ref.cost))
 
 
 def check_method(method):

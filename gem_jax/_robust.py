@@ -17,8 +17,6 @@ of its correspondences, one of another pair); COLMAP's takes six correspondences
 any pairs (Stewénius' generalized six-point solver).
 """
 
-import functools
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -35,8 +33,9 @@ from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
 from ._refine import check_input, refine_core, scale_ran_off, scale_spread
-from ._small import cofactor3, det3, solve3
-from ._so3 import skew, vee
+from ._rest import REST_RATIO, crossing_errors2, fit_rotation, polar
+from ._small import cofactor3
+from ._so3 import skew
 from ._solution import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
@@ -86,35 +85,7 @@ def _poses_from_essential(E):
     cof, bxE = cofactor3(E), skew(b) @ E
     Rs = jnp.stack([cof - bxE, cof + bxE])
 
-    return jax.vmap(lambda R: _polar(R, 3))(Rs), b
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
-def _polar(M, steps, scaled=False):
-    """The rotation factor of the polar decomposition of ``M`` (det > 0) by ``steps``
-    Newton steps ``M ← (M + M⁻ᵀ) / 2`` (``M⁻ᵀ = cof(M) / det M``), each after scaling
-    ``M`` to unit determinant where ``scaled`` (Higham's scaling, for a start far from
-    orthogonal). Its derivative is that of the exact factor (:func:`_polar_jvp`), not
-    of the unrolled steps, whose linearization made the gradient of the robust
-    estimator compile 3.7 times longer (README, "Robust estimation")."""
-    for _ in range(steps):
-        if scaled:
-            M = M / jnp.cbrt(det3(M))
-        M = 0.5 * (M + cofactor3(M) / det3(M))
-    return M
-
-
-@_polar.defjvp
-def _polar_jvp(steps, scaled, primals, tangents):
-    """``M = R S`` with ``S`` symmetric positive definite: ``Rᵀ dM = Ω S + dS`` with
-    ``Ω = Rᵀ dR = [ω]×``, whose skew part ``Ω S + S Ω = [(tr S I − S) ω]×`` gives
-    ``ω = (tr S I − S)⁻¹ vee(Rᵀ dM − dMᵀ R)``."""
-    (M,), (dM,) = primals, tangents
-    R = _polar(M, steps, scaled)
-    S = R.T @ M
-    S = 0.5 * (S + S.T)
-    omega = solve3(jnp.trace(S) * jnp.eye(3, dtype=M.dtype) - S, 2.0 * vee(R.T @ dM))
-    return R, R @ skew(omega)
+    return jax.vmap(lambda R: polar(R, 3))(Rs), b
 
 
 def _depths_positive(R, B, d1, d2):
@@ -459,22 +430,13 @@ def _at_rest(R, d1, d2, w, sw, c2, e2_moving):
     of a rig at rest fit every epipolar geometry with ``R`` whatever ``t``, wrong
     matches too (25 % outliers, noise-free: 8.6 of 25 accepted at a ``t`` of rounding
     level). Returns ``(rest, R, inliers, squared errors)``."""
-    def err2(R):
-        x = jnp.cross(d1 @ R.T, d2)
-        return 0.5 * jnp.sum(x * x, -1)
-
-    e2 = err2(R)
+    e2 = crossing_errors2(R, d1, d2)
     near = w * (e2 < c2)
-    rest = (jnp.sum(near) > 0.5 * jnp.sum(w)) & (jnp.sum(near * e2) <= 3.0 * jnp.sum(
+    rest = (jnp.sum(near) > 0.5 * jnp.sum(w)) & (jnp.sum(near * e2) <= REST_RATIO * jnp.sum(
         near * jnp.minimum(e2_moving, c2)) + 1e-6 * c2 * jnp.sum(near))
     for _ in range(2):
-        fit = jnp.where(err2(R) < c2, sw, 0.0)
-        M = jnp.einsum("n,ni,nj->ij", fit, d2, d1)
-        # Far from singular, else R as it was (and no NaN in either's gradient).
-        good = det3(M) > 1e-9 * (jnp.abs(jnp.trace(M)) / 3) ** 3
-        R1 = _polar(jnp.where(good, M, R), 8, scaled=True)
-        R = jnp.where(good & jnp.all(jnp.isfinite(R1)), R1, R)
-    e2 = err2(R)
+        R = fit_rotation(R, d1, d2, jnp.where(crossing_errors2(R, d1, d2) < c2, sw, 0.0))
+    e2 = crossing_errors2(R, d1, d2)
     return rest, R, e2 < c2, e2
 
 

@@ -225,7 +225,8 @@ def test_rig_at_rest_with_origins():
     successes up to 1.1° off (README, "Reliability"). The pose at rest is now a second
     start, judged by the same cost: exact noise-free, and at 1 px as accurate as a
     moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact; and the
-    refinement at rest converges within its steps where it converges linearly."""
+    refinement at rest converges within its steps where it converges linearly; and
+    locally central rays at rest, where it may not converge, give the rig at rest."""
     f = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
                                             origins2=p.origins2, throw=False)
     rest = dict(rotation=jnp.eye(3), translation=jnp.zeros(3))
@@ -256,3 +257,26 @@ def test_rig_at_rest_with_origins():
         est = f(p)
         assert est.result == gj.RESULTS.successful and int(est.steps) < 30
         assert float(sim.rotation_error_deg(est.R, p.R)) < 0.1
+    # Locally central rays at rest, 1 px: no baseline at all, and Gauss-Newton may not
+    # settle (it ran out of 30 steps on 35 % of 256 such problems: README,
+    # "Reliability", a rig at rest in the pipeline). Where it runs out of steps (here
+    # after one, so that it does whatever the rounding) the rig is at rest within the
+    # noise: t = 0 and the rotation fit to the bearings alone; a moving rig's run out
+    # of steps stays so.
+    g = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
+                                            origins2=p.origins2, max_steps=1, throw=False)
+    for seed in (0, 1, 4):
+        p = sim.make_problem(jax.random.key(seed), num_points=N, mode="locally_central",
+                             noise_px=1.0, **rest)
+        est = g(p)
+        assert est.result == gj.RESULTS.successful and est.scale_observable
+        assert np.all(np.asarray(est.t) == 0)
+        assert float(sim.rotation_error_deg(est.R, p.R)) < 0.05
+        d1, d2 = np.asarray(p.lines1[:, :3]), np.asarray(p.lines2[:, :3])
+        x = np.cross(d1 @ np.asarray(est.R).T, d2)
+        np.testing.assert_allclose(float(est.cost), 0.5 * np.sum(x * x), rtol=1e-10)
+        p = sim.make_problem(jax.random.key(seed), num_points=N, mode="locally_central",
+                             noise_px=1.0)
+        est = g(p)
+        assert est.result == gj.RESULTS.nonlinear_max_steps_reached
+        assert float(jnp.linalg.norm(est.t - p.t)) < 0.2 * float(jnp.linalg.norm(p.t))

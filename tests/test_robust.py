@@ -131,7 +131,7 @@ def test_polar_factor_and_its_derivative():
     ``Rᵀ M`` symmetric positive definite, and its closed-form derivative (the exact
     factor's, not the unrolled steps') against central finite differences, forward
     and reverse, from near-orthogonal to far from it."""
-    from gem_jax._robust import _polar
+    from gem_jax._rest import polar as _polar
 
     f = lambda M: _polar(M, 8, True)
 
