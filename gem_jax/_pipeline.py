@@ -14,6 +14,7 @@ from ._gem import gem_matrix
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
 from ._rest import REST_RATIO, crossing_errors2, fit_rotation
+from ._so3 import rotation_angle
 from ._solution import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -94,37 +95,54 @@ def _squared_errors(system, corigins):
         R, cond.pose_to_conditioned(R, t)[1], system.lines1, system.lines2, p1, p2) ** 2
 
 
+# The last iterate of a refinement out of steps counts as at rest when it moves the
+# lines' meeting point by at most this share of their RMS distance from it (about the
+# rig's size) and turns by at most this many radians from the rotation fit to the
+# bearings: at rest they were ~2e-4 and ~3e-4 (1 px); a moving rig's or wrong
+# matches' iterates are far from both.
+_REST_ITERATE = 1e-2
+
+
 def _at_rest_if_stalled(ref, w, central, system, origins):
-    """The refined estimate ``ref``, or where it ran out of steps and the rays show no
-    parallax beyond the noise, the rig at rest: ``t = 0``, ``R`` fit to the bearings
-    alone (:func:`gem_jax._rest.fit_rotation`), with a success code.
+    """The refined estimate ``ref``, or where it ran out of steps at rest, the rig at
+    rest: ``R`` fit to the bearings alone (:func:`gem_jax._rest.fit_rotation`) about
+    the lines' meeting point (``t = c − R c`` for the conditioning centre ``c``, which
+    is the meeting point: the same pose whatever the origin; ``t ≈ 0`` for a rig near
+    it), with a success code.
 
     Locally central rays of a rig at rest have no baseline, their Sampson errors turn
     with the direction of a vanishing one, and Gauss-Newton may not settle: measured
     (100 points, 120° field of view, 1 px, origins, 256 problems) 35 % of them ran out
     of 30 steps, with last iterates 0.015° off (median), where the rotation fit to the
-    bearings is 0.011° off. The test: the rotation-only cost (crossing angles,
-    :func:`gem_jax._rest.crossing_errors2`) at most ``REST_RATIO`` times the Sampson
-    cost of the last iterate (measured 2.0-3.7 at rest; a parallax above the noise adds
-    to the first only, e.g. 112-292 (p10-max) at 0.1 m and 0.01 rad). The cost is then
-    the sum of the crossing errors' squares; ``t = 0`` is metric for a rig
+    bearings is 0.011° off. At rest means: the last iterate itself nearly at rest
+    (``_REST_ITERATE``), and the rays without parallax beyond the noise, the
+    rotation-only cost (crossing angles, :func:`gem_jax._rest.crossing_errors2`) at
+    most ``REST_RATIO`` times the Sampson cost of the last iterate (measured 2.0-3.7 at
+    rest; a parallax above the noise adds to the first only, e.g. 112-292 (p10-max) at
+    0.1 m and 0.01 rad). Without the first, rows of wrong matches, whose iterates wander
+    as far in both costs, passed the second (README, "Reliability"). The cost is then
+    the sum of the crossing errors' squares; the rest is metric for a rig
     (``scale_observable``), not for central data (no translation seen)."""
     dtype = ref.t.dtype
+    cond = system.cond
     stalled = ref.result == RESULTS.nonlinear_max_steps_reached
     R = jnp.where(stalled, ref.R, jnp.eye(3, dtype=dtype))
     t = jnp.where(stalled, ref.t, 0.0)
-    corigins = None if origins is None else tuple(system.cond.points(o) for o in origins)
+    corigins = None if origins is None else tuple(cond.points(o) for o in origins)
     e2_moving = _squared_errors(system, corigins)(R, t)
     d1, d2 = system.lines1[:, :3], system.lines2[:, :3]
     R_rest = fit_rotation(R, d1, d2, w)
     e2 = crossing_errors2(R_rest, d1, d2)
-    rest = stalled & (jnp.sum(w * e2) <= REST_RATIO * jnp.sum(w * e2_moving)
-                      + jnp.finfo(dtype).eps * jnp.sum(w))
+    Rs, tcs = jax.lax.stop_gradient((R.T @ R_rest, cond.pose_to_conditioned(R, t)[1]))
+    near = (jnp.linalg.norm(tcs) <= _REST_ITERATE) & (rotation_angle(Rs) <= _REST_ITERATE)
+    rest = stalled & near & (jnp.sum(w * e2) <= REST_RATIO * jnp.sum(w * e2_moving)
+                             + jnp.finfo(dtype).eps * jnp.sum(w))
     rest = jax.lax.stop_gradient(rest)
-    R, t = jnp.where(rest, R_rest, ref.R), jnp.where(rest, 0.0, ref.t)
+    R_rest, t_rest = cond.pose_from_conditioned(R_rest, jnp.zeros(3, dtype))
+    R, t = jnp.where(rest, R_rest, ref.R), jnp.where(rest, t_rest, ref.t)
     return PoseEstimate(R, t, RESULTS.where(rest, RESULTS.successful, ref.result),
-                        jnp.where(rest, gem_matrix(R, t), ref.matrix), ref.scale_observable | (rest & ~central),
-                        ref.steps,
+                        jnp.where(rest, gem_matrix(R, t), ref.matrix),
+                        ref.scale_observable | (rest & ~central), ref.steps,
                         jnp.where(rest, jnp.sum(w * e2), ref.cost))
 
 
@@ -164,7 +182,13 @@ def estimate_relative_pose(
     ``t`` with ``scale_observable`` False. With origins and the geometric cost, the
     refinement starts from the pose at rest ``(I, 0)`` instead of the constrained
     estimate where that costs less and at least six pairs are cross-camera (the
-    linear stage cannot express a rig that does not move). Assumes every
+    linear stage cannot express a rig that does not move). Where the refinement (geometric
+    cost) runs out of steps on rays without parallax beyond the noise (locally central
+    rays of a rig at rest, whose Sampson errors then measure nothing), the rig is at
+    rest: ``R`` fit to the bearings alone about the lines' meeting point (``t ≈ 0``),
+    with a success code, ``cost``
+    the sum of the squared crossing errors (:func:`gem_jax._rest.crossing_errors2`;
+    README, "Reliability"). Assumes every
     correspondence is right: with wrong matches use
     :func:`estimate_relative_pose_robust`.
     """

@@ -261,8 +261,8 @@ def test_rig_at_rest_with_origins():
     # settle (it ran out of 30 steps on 35 % of 256 such problems: README,
     # "Reliability", a rig at rest in the pipeline). Where it runs out of steps (here
     # after one, so that it does whatever the rounding) the rig is at rest within the
-    # noise: t = 0 and the rotation fit to the bearings alone; a moving rig's run out
-    # of steps stays so.
+    # noise: the rotation fit to the bearings alone, about the lines' meeting point
+    # (t ≈ 0); a moving rig's run out of steps stays so.
     g = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
                                             origins2=p.origins2, max_steps=1, throw=False)
     for seed in (0, 1, 4):
@@ -270,8 +270,8 @@ def test_rig_at_rest_with_origins():
                              noise_px=1.0, **rest)
         est = g(p)
         assert est.result == gj.RESULTS.successful and est.scale_observable
-        assert np.all(np.asarray(est.t) == 0)
         assert float(sim.rotation_error_deg(est.R, p.R)) < 0.05
+        assert float(jnp.linalg.norm(est.t)) < 1e-3
         d1, d2 = np.asarray(p.lines1[:, :3]), np.asarray(p.lines2[:, :3])
         x = np.cross(d1 @ np.asarray(est.R).T, d2)
         np.testing.assert_allclose(float(est.cost), 0.5 * np.sum(x * x), rtol=1e-10)
