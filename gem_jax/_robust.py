@@ -422,8 +422,10 @@ def _at_rest(R, d1, d2, w, sw, c2, e2_moving):
     ratio is 2 in expectation (the crossing angle carries the noise of both bearings
     in two components, halved below, the Sampson error in one), measured 2.0-3.0 on
     six problems at 1 px; a parallax at the noise level adds to the first only
-    (measured 3.0-4.3 at 1 cm and 4-8 m). Then the rig is at rest within the noise,
-    ``t = 0``, and the bearings are fit by the rotation alone, two rounds of:
+    (measured 3.0-4.3 at 1 cm and 4-8 m; 1.98-3.72 on 256 problems at rest, README
+    "Reliability"). Then the rig is at rest within the noise (the caller turns it about
+    the inliers' meeting point, ``t ≈ 0``), and the bearings are fit by the rotation
+    alone, two rounds of:
     the correspondences (weights ``sw``) within the threshold, then ``R`` the rotation
     factor of ``Σ sw d2 d1ᵀ`` over them. The error is the crossing angle over ``√2``
     (two components of error, where the Sampson error has one). Locally central rays
@@ -505,9 +507,11 @@ def estimate_relative_pose_robust(
     inliers leave the scale open at the LO-RANSAC pose (locally central rays of a rig
     that only translates: every camera's baseline is then ``t``), the refinement holds
     ``‖t‖`` and ``t`` is returned as a unit direction with ``scale_observable`` False;
-    where moreover the rays show no parallax beyond the noise (a rig at rest), ``t = 0``
-    and ``R`` is fit to the bearings alone, the error being the crossing angle over
-    ``√2`` (every epipolar geometry with ``R`` fits such rays, wrong matches too;
+    where moreover the rays show no parallax beyond the noise (a rig at rest), ``R`` is
+    fit to the bearings alone and turns the rig about the inliers' meeting point ``c``
+    (``t = c − R c ≈ 0``: the same pose whatever the origin), the error being the
+    crossing angle over ``√2`` (every epipolar geometry with ``R`` fits such rays, wrong
+    matches too;
     ``cost`` is then the sum of its squares over the inliers). Needs a camera pair with
     at least five correspondences; the metric scale needs a second pair (non-central
     data). Under ``gem_jax.batched`` use
@@ -578,7 +582,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
                                    sw * inl, jax.lax.stop_gradient(origins), scols, sw, c2,
                                    parallax, central)
     # At rest: the rotation fit to the bearings alone (differentiable, with the inlier
-    # set held), t = 0, the crossing angle as the error.
+    # set held), t ≈ 0 (below), the crossing angle as the error.
     # A branch, as in _open_scale: only where the scale is open.
     rest, R_rest, rinl, e2r = jax.lax.cond(
         open_scale,
@@ -604,7 +608,11 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     e2f = _errors2(jax.lax.stop_gradient(Rf), jax.lax.stop_gradient(tf), scols, parallax)
     cost = jnp.where(stalled, jnp.sum(sw * jnp.where(inl, e2f, 0.0)), ref.cost)
     code = RESULTS.where(ok & stalled, RESULTS.successful, ref.result)
-    Rf, tf = jnp.where(rest, R_rest, Rf), jnp.where(rest, 0.0, tf)
+    # The rotation about the inliers' meeting point (t = c − R c): the same pose
+    # whatever the origin (t = 0 turned the rig about the input's origin, 1 m off for a
+    # rig 10 km from it at 1e-4 rad of noise).
+    t_rest = cond.pose_from_conditioned(R_rest, jnp.zeros(3, dtype))[1]
+    Rf, tf = jnp.where(rest, R_rest, Rf), jnp.where(rest, t_rest, tf)
     e2f = jnp.where(rest, jax.lax.stop_gradient(e2r), e2f)
     cost = jnp.where(rest, jnp.sum(sw * jnp.where(rinl, e2r, 0.0)), cost)
     code = RESULTS.where(ok & rest, RESULTS.successful, code)

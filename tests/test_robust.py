@@ -208,9 +208,27 @@ def test_robust_straight_motion_leaves_the_scale_open():
     est = _run(probs, 1e-7)
     assert np.all(np.asarray(est.result._value) == 0)
     assert _rot_err(est, probs).max() < 1e-8
-    np.testing.assert_array_equal(est.t, 0.0)
+    np.testing.assert_allclose(est.t, 0.0, atol=1e-8)
     np.testing.assert_array_equal(est.inliers, probs.inliers)
     assert np.all(est.scale_observable)
+    # At rest, 1 px, and the same problems 10 km from the origin: the pose changes as
+    # geometry says, t' = t + o − R o (t = 0 turned the rig about the far origin: ~1 m
+    # off at the rotation's 1e-4 rad of noise).
+    probs = _straight(14, length=0.0, outlier_fraction=0.25, noise_px=1.0)
+    o = jnp.array([6000.0, -3000.0, 7400.0])
+    shift = lambda l: l.at[..., 3:].add(jnp.cross(jnp.broadcast_to(o, l[..., :3].shape),
+                                                  l[..., :3]))
+    far = probs.__class__(**{**probs.__dict__, "lines1": shift(probs.lines1),
+                             "lines2": shift(probs.lines2), "origins1": probs.origins1 + o,
+                             "origins2": probs.origins2 + o})
+    est, est_far = _run(probs, 2.0 / 800), _run(far, 2.0 / 800)
+    rest = np.asarray(est.scale_observable & est_far.scale_observable)
+    assert rest.sum() >= B // 2, rest
+    np.testing.assert_allclose(np.asarray(est_far.R)[rest], np.asarray(est.R)[rest], atol=1e-9)
+    expected = est.t + o - jnp.einsum("bij,j->bi", est.R, o)
+    np.testing.assert_allclose(np.asarray(est_far.t)[rest], np.asarray(expected)[rest],
+                               atol=1e-5)
+    assert _rot_err(est, probs).max() < 0.1
 
 
 def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
