@@ -560,36 +560,45 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     key = jax.random.key(0) if key is None else key
     central = is_central(l1, l2)
     p1, p2 = pivots(l1, l2, origins)
-    p1, p2 = jax.lax.stop_gradient((p1, p2))
-    cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
-    sl1, sl2, sw = jax.lax.stop_gradient((l1, l2, w))
-    scols = jax.tree_util.tree_map(jax.lax.stop_gradient, cols)
+    sl1, sl2, sw, sp1, sp2 = jax.lax.stop_gradient((l1, l2, w, p1, p2))
+    # The search works in conditioned coordinates (the lines' meeting point at the
+    # origin, their RMS distance from it 1): its constraints then do not cancel digits
+    # where the input is far from its origin (float32, a rig 10 km away in km: success
+    # 0.81 and 2,800 samples against 1.000 and 43 near the origin, README
+    # "Reliability"). Scores are angles, the same in any such frame.
+    wf = condition(sl1, sl2, sw)
+    wl1, wl2, wp1, wp2 = wf.lines(sl1), wf.lines(sl2), wf.points(sp1), wf.points(sp2)
+    wcols = (V.cols(wl1[:, :3]), V.cols(wl2[:, :3]), V.cols(wp1), V.cols(wp2))
+    worigins = None if origins is None else tuple(
+        wf.points(o) for o in jax.lax.stop_gradient(origins))
 
     # The cheirality test needs the camera centres; below this crossing angle (in
     # thresholds) the sign of a triangulated depth is left to the noise.
     parallax = None if origins is None else PARALLAX * jnp.sqrt(c2)
     # A millionth of the lines' RMS distance from their meeting point (about the rig's
     # size): the shortest baseline of a hypothesis.
-    floor = 1e-6 / condition(sl1, sl2, sw).k
-    R, t, count, samples, sampleable = _ransac(
-        sl1, sl2, p1, p2, sw, scols, c2, parallax, key, central, floor, confidence=confidence,
-        max_samples=max_samples, min_samples=min_samples, chunk=chunk, scales=scales)
-    R, t, lo_score, inl = _local_optimization(R, t, scols, sw, c2, parallax, rounds=3,
-                                              steps=10)
+    floor = jnp.asarray(1e-6, dtype)
+    Rw, tw, count, samples, sampleable = _ransac(
+        wl1, wl2, wp1, wp2, sw, wcols, c2, parallax, key, central, floor,
+        confidence=confidence, max_samples=max_samples, min_samples=min_samples,
+        chunk=chunk, scales=scales)
+    Rw, tw, lo_score, inl = _local_optimization(Rw, tw, wcols, sw, c2, parallax, rounds=3,
+                                                steps=10)
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
     cond = condition(l1, l2, w * inl)
-    R, t, open_scale = _open_scale(R, t, lo_score, jax.lax.stop_gradient(cond), sl1, sl2,
-                                   sw * inl, jax.lax.stop_gradient(origins), scols, sw, c2,
-                                   parallax, central)
+    Rw, tw, open_scale = _open_scale(Rw, tw, lo_score, condition(wl1, wl2, sw * inl), wl1,
+                                     wl2, sw * inl, worigins, wcols, sw, c2, parallax,
+                                     central)
     # At rest: the rotation fit to the bearings alone (differentiable, with the inlier
     # set held), t ≈ 0 (below), the crossing angle as the error.
     # A branch, as in _open_scale: only where the scale is open.
     rest, R_rest, rinl, e2r = jax.lax.cond(
         open_scale,
-        lambda _: _at_rest(R, l1[:, :3], l2[:, :3], sw * inl, sw, c2,
-                           _errors2(R, t, scols, parallax)),
-        lambda _: (jnp.asarray(False), R, jnp.zeros_like(inl), jnp.zeros_like(sw)), None)
+        lambda _: _at_rest(Rw, l1[:, :3], l2[:, :3], sw * inl, sw, c2,
+                           _errors2(Rw, tw, wcols, parallax)),
+        lambda _: (jnp.asarray(False), Rw, jnp.zeros_like(inl), jnp.zeros_like(sw)), None)
     rest = open_scale & jax.lax.stop_gradient(rest)
+    R, t = wf.pose_from_conditioned(Rw, tw)
     ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
                       cost="geometric", solver="gauss_newton", max_steps=max_steps,
                       origins=origins, cond=cond, keep_direction=False)
@@ -600,12 +609,13 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # direction is returned as a unit ``t`` with ``scale_observable`` False.
     stalled = (ref.result == RESULTS.nonlinear_max_steps_reached) | (
         ref.result == RESULTS.scale_diverged)
-    use_lo = stalled & ~(_scores(ref.R, ref.t, scols, sw, c2, parallax)[0] <= lo_score)
+    use_lo = stalled & ~(_scores(*wf.pose_to_conditioned(*jax.lax.stop_gradient((ref.R, ref.t))),
+                                 wcols, sw, c2, parallax)[0] <= lo_score)
     Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
     runaway = stalled & scale_ran_off(cond.pose_to_conditioned(Rf, tf)[1])
     unit = runaway | open_scale
     tf = jnp.where(unit, tf / jnp.linalg.norm(jnp.where(unit, tf, 1.0)), tf)
-    e2f = _errors2(jax.lax.stop_gradient(Rf), jax.lax.stop_gradient(tf), scols, parallax)
+    e2f = _errors2(*wf.pose_to_conditioned(*jax.lax.stop_gradient((Rf, tf))), wcols, parallax)
     cost = jnp.where(stalled, jnp.sum(sw * jnp.where(inl, e2f, 0.0)), ref.cost)
     code = RESULTS.where(ok & stalled, RESULTS.successful, ref.result)
     # The rotation about the inliers' meeting point (t = c − R c): the same pose
