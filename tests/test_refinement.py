@@ -280,3 +280,22 @@ def test_rig_at_rest_with_origins():
         est = g(p)
         assert est.result == gj.RESULTS.nonlinear_max_steps_reached
         assert float(jnp.linalg.norm(est.t - p.t)) < 0.2 * float(jnp.linalg.norm(p.t))
+    # The pose at rest is differentiable (the polar factor's closed-form derivative, the
+    # meeting point's): reverse mode against a central difference along a direction.
+    p = sim.make_problem(jax.random.key(0), num_points=N, mode="locally_central",
+                         noise_px=1.0, **rest)
+
+    def loss(l1, l2):
+        est = gj.estimate_relative_pose(l1, l2, origins1=p.origins1, origins2=p.origins2,
+                                        max_steps=1, throw=False)
+        return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + est.t @ jnp.arange(1.0, 4.0)
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    _, (g1, g2) = vg(p.lines1, p.lines2)
+    k1, k2 = jax.random.split(jax.random.key(9))
+    d1, d2 = (1e-3 * jax.random.normal(k, p.lines1.shape) for k in (k1, k2))
+    h = 1e-4
+    fd = (vg(p.lines1 + h * d1, p.lines2 + h * d2)[0]
+          - vg(p.lines1 - h * d1, p.lines2 - h * d2)[0]) / (2 * h)
+    np.testing.assert_allclose(float(jnp.sum(g1 * d1) + jnp.sum(g2 * d2)), float(fd),
+                               rtol=1e-6)
