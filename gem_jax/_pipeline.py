@@ -98,8 +98,9 @@ def _squared_errors(system, corigins):
 # The last iterate of a refinement out of steps counts as at rest when it moves the
 # lines' meeting point by at most this share of their RMS distance from it (about the
 # rig's size) and turns by at most this many radians from the rotation fit to the
-# bearings: at rest they were ~2e-4 and ~3e-4 (1 px); a moving rig's or wrong
-# matches' iterates are far from both.
+# bearings. Measured on the 89 of 256 problems at rest (1 px) that ran out of 30 steps:
+# median 1.9e-4 and 2.5e-4, largest 1.1e-2 and 7.2e-4; moving rigs' iterates after two
+# steps: median 5.7 and 0.13; wrong matches' iterates wander (README, "Reliability").
 _REST_ITERATE = 1e-2
 
 
