@@ -13,7 +13,7 @@ from ._errors import RESULTS, maybe_throw
 from ._gem import gem_matrix
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
-from ._rest import REST_RATIO, crossing_errors2, fit_rotation
+from ._rest import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation
 from ._so3 import rotation_angle
 from ._solution import PoseEstimate, nan_if, no_estimate
 
@@ -39,13 +39,16 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
         con.result == RESULTS.scale_diverged)
     R0 = jnp.where(con_ok, con_raw[0], jnp.eye(3, dtype=l1.dtype))
     t0 = jnp.where(con_ok, con_raw[1], 0.0)
+    if cost == "geometric":  # the refinement's errors, for the two tests of rest
+        corigins = None if origins is None else tuple(system.cond.points(o) for o in origins)
+        errors2 = _squared_errors(system, corigins)
     if origins is not None and cost == "geometric":
-        R0, t0, rest = _start_at_rest_if_cheaper(R0, t0, w, system, origins)
+        R0, t0, rest = _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins)
         con_ok = con_ok | rest  # the refinement did not start from the constrained one
     ref = refine_core(l1, l2, w, ok, code, central, R0, t0, cost=cost, solver=solver,
                       max_steps=max_steps, origins=origins, cond=system.cond)
     if cost == "geometric":
-        ref = _at_rest_if_stalled(ref, w, central, system, origins)
+        ref = _at_rest_if_stalled(ref, w, central, system, errors2)
     code = RESULTS.where(con_ok, ref.result, con.result)
     bad = no_estimate(code)
     return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
@@ -58,7 +61,7 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
 _MIN_CROSS_PAIRS = 6
 
 
-def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
+def _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins):
     """The refinement's start: ``(R0, t0)`` (the constrained estimate), or the pose at
     rest ``(I, 0)`` where its geometric cost is lower.
 
@@ -70,11 +73,12 @@ def _start_at_rest_if_cheaper(R0, t0, w, system, origins):
     (pivoted about the same camera centres) where at least six pairs are
     cross-camera (their two origins apart): a locally central pair's pivot baseline
     vanishes at rest, and with it its Sampson error, so on locally central rays
-    alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes. Returns
-    ``(R, t, rest)``."""
+    alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes
+    (``errors2``: :func:`_squared_errors`, about the conditioned camera centres
+    ``corigins``). Returns ``(R, t, rest)``."""
     dtype = t0.dtype
-    co1, co2 = (system.cond.points(o) for o in origins)
-    cost = lambda R, t: jnp.sum(w * _squared_errors(system, (co1, co2))(R, t))
+    co1, co2 = corigins
+    cost = lambda R, t: jnp.sum(w * errors2(R, t))
     eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)
     apart = jnp.linalg.norm(co1 - co2, axis=-1) > jnp.sqrt(jnp.finfo(dtype).eps)
     cross = jnp.sum((w > 0) & apart)
@@ -104,7 +108,7 @@ def _squared_errors(system, corigins):
 _REST_ITERATE = 1e-2
 
 
-def _at_rest_if_stalled(ref, w, central, system, origins):
+def _at_rest_if_stalled(ref, w, central, system, errors2):
     """The refined estimate ``ref``, or where it ran out of steps at rest, the rig at
     rest: ``R`` fit to the bearings alone (:func:`gem_jax._rest.fit_rotation`) about
     the lines' meeting point (``t = c − R c`` for the conditioning centre ``c``, which
@@ -123,14 +127,14 @@ def _at_rest_if_stalled(ref, w, central, system, origins):
     0.1 m and 0.01 rad). Without the first, rows of wrong matches, whose iterates wander
     as far in both costs, passed the second (README, "Reliability"). The cost is then
     the sum of the crossing errors' squares; the rest is metric for a rig
-    (``scale_observable``), not for central data (no translation seen)."""
+    (``scale_observable``), not for central data (no translation seen). ``errors2``:
+    :func:`_squared_errors` of the refinement's pivots."""
     dtype = ref.t.dtype
     cond = system.cond
     stalled = ref.result == RESULTS.nonlinear_max_steps_reached
     R = jnp.where(stalled, ref.R, jnp.eye(3, dtype=dtype))
     t = jnp.where(stalled, ref.t, 0.0)
-    corigins = None if origins is None else tuple(cond.points(o) for o in origins)
-    e2_moving = _squared_errors(system, corigins)(R, t)
+    e2_moving = errors2(R, t)
     d1, d2 = system.lines1[:, :3], system.lines2[:, :3]
     R_rest = fit_rotation(R, d1, d2, w)
     e2 = crossing_errors2(R_rest, d1, d2)
@@ -139,7 +143,7 @@ def _at_rest_if_stalled(ref, w, central, system, origins):
     rest = stalled & near & (jnp.sum(w * e2) <= REST_RATIO * jnp.sum(w * e2_moving)
                              + jnp.finfo(dtype).eps * jnp.sum(w))
     rest = jax.lax.stop_gradient(rest)
-    R_rest, t_rest = cond.pose_from_conditioned(R_rest, jnp.zeros(3, dtype))
+    R_rest, t_rest = about_meeting_point(cond, R_rest)
     R, t = jnp.where(rest, R_rest, ref.R), jnp.where(rest, t_rest, ref.t)
     return PoseEstimate(R, t, RESULTS.where(rest, RESULTS.successful, ref.result),
                         jnp.where(rest, gem_matrix(R, t), ref.matrix),

@@ -66,3 +66,11 @@ def fit_rotation(R, d1, d2, w):
     good = det3(M) > 1e-9 * (jnp.abs(jnp.trace(M)) / 3) ** 3
     R1 = polar(jnp.where(good, M, R), 8, scaled=True)
     return jnp.where(good & jnp.all(jnp.isfinite(R1)), R1, R)
+
+
+def about_meeting_point(cond, R):
+    """The pose of a rig at rest that turns by ``R`` about the lines' meeting point, the
+    centre ``c`` of the conditioning ``cond`` (:class:`gem_jax._linear.Conditioning`):
+    ``(R, c − R c)``, the same pose whatever the origin of the input (``t = 0`` would
+    turn it about that origin)."""
+    return cond.pose_from_conditioned(R, jnp.zeros(3, R.dtype))

@@ -33,7 +33,7 @@ from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
 from ._refine import check_input, refine_core, scale_ran_off, scale_spread
-from ._rest import REST_RATIO, crossing_errors2, fit_rotation, polar
+from ._rest import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation, polar
 from ._small import cofactor3
 from ._so3 import skew
 from ._solution import nan_if, no_estimate
@@ -609,8 +609,8 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # direction is returned as a unit ``t`` with ``scale_observable`` False.
     stalled = (ref.result == RESULTS.nonlinear_max_steps_reached) | (
         ref.result == RESULTS.scale_diverged)
-    use_lo = stalled & ~(_scores(*wf.pose_to_conditioned(*jax.lax.stop_gradient((ref.R, ref.t))),
-                                 wcols, sw, c2, parallax)[0] <= lo_score)
+    ref_w = wf.pose_to_conditioned(*jax.lax.stop_gradient((ref.R, ref.t)))
+    use_lo = stalled & ~(_scores(*ref_w, wcols, sw, c2, parallax)[0] <= lo_score)
     Rf, tf = jnp.where(use_lo, R, ref.R), jnp.where(use_lo, t, ref.t)
     runaway = stalled & scale_ran_off(cond.pose_to_conditioned(Rf, tf)[1])
     unit = runaway | open_scale
@@ -621,7 +621,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # The rotation about the inliers' meeting point (t = c − R c): the same pose
     # whatever the origin (t = 0 turned the rig about the input's origin, 1 m off for a
     # rig 10 km from it at 1e-4 rad of noise).
-    t_rest = cond.pose_from_conditioned(R_rest, jnp.zeros(3, dtype))[1]
+    t_rest = about_meeting_point(cond, R_rest)[1]
     Rf, tf = jnp.where(rest, R_rest, Rf), jnp.where(rest, t_rest, tf)
     e2f = jnp.where(rest, jax.lax.stop_gradient(e2r), e2f)
     cost = jnp.where(rest, jnp.sum(sw * jnp.where(rinl, e2r, 0.0)), cost)
