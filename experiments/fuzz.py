@@ -78,6 +78,14 @@ CONFIGS = [
     ("row_huge_1e300", 2048, 100, dict(noise_px=1.0), ("huge",)),
     ("half_rows_mismatched", 2048, 100, dict(noise_px=1.0), ("duplicate_half",)),
     ("rows_all_identical", 2048, 100, dict(noise_px=1.0), ("identical",)),
+    # A rig 100 m from a 6 m scene, 30 points: nearly central there, with local minima
+    # (the twisted pair); at the end of the list, so that the others keep their seeds.
+    ("far_translation_30pts_mixed_1px", 4096, 30,
+     dict(noise_px=1.0, noise="gaussian", fov_deg=120.0, mode="mixed", max_rotation=1.0,
+          translation=jnp.array([60.0, -48.0, 64.0])), ()),
+    ("far_translation_30pts_1px", 4096, 30,
+     dict(noise_px=1.0, noise="gaussian", fov_deg=120.0, max_rotation=1.0,
+          translation=jnp.array([60.0, -48.0, 64.0])), ()),
 ]
 
 

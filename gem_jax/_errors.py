@@ -35,6 +35,11 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       Returned by :func:`constrained_17pt`; :func:`refine` and
       :func:`estimate_relative_pose` return the rotation and the direction of ``t``
       instead (success, ``scale_observable`` False).
+    - ``rays_behind``: the refinement (geometric cost, origins given) converged to a
+      metric pose where most rays, crossing at a clear angle, meet behind their
+      cameras: a wrong local minimum of the cost (README, "Reliability"). Returned by
+      :func:`refine` and :func:`estimate_relative_pose`; try
+      :func:`estimate_relative_pose_robust` or another start.
     - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did
       not converge within ``max_steps``), ...
 
@@ -56,6 +61,11 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
         "The translation ran off to more than 1e6 times the size of the data: the "
         "correspondences do not determine the metric scale of t (high noise on a rig "
         "small against its scene?)."
+    )
+    rays_behind = (
+        "The refinement converged to a pose where most rays that cross at a clear angle "
+        "meet behind their cameras: a wrong local minimum (try "
+        "estimate_relative_pose_robust, or another start)."
     )
 
 

@@ -143,10 +143,22 @@ def finish(R, t, code, ok, central, steps, cost, observable=None):
     )
 
 
-def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
+# A converged metric pose is contradicted where more than half of the weight meets
+# behind a camera at a crossing angle of more than this many RMS errors of the fit.
+# Measured at the pipeline's poses (origins given): right poses (< 2° off) at most
+# 0.005 of the weight in the fuzz's noisy configurations (1,024 problems each, at 10
+# RMS errors), and with ‖t‖ = 100 m against a 6 m scene (4,096 problems each) 0.03
+# with mixed rays, 0.13 with locally central ones (0.40 at 10 RMS errors); the wrong
+# local minima of that family (success codes 18-180° off) 0.9-1.0 on about half of
+# them, whichever margin of 10-30 (README, "Reliability").
+CONTRADICTED_PARALLAX = 20.0
+
+
+def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cost=None):
     """Where the data determine the rotation and the direction of ``t`` but not the
-    metric scale: returns ``(t, res, flagged, own)``, with ``t`` the unit direction
-    (sign by cheirality) and ``res`` successful where ``flagged``, both unchanged
+    metric scale: returns ``(R, t, res, flagged, own)``, with ``t`` the unit direction
+    (sign by cheirality), ``R`` the rotation or its twisted pair (below) and ``res``
+    successful where ``flagged``, all unchanged
     elsewhere (conditioned coordinates); ``own``: flagged only for the third reason
     below, where the estimate's own ``t`` (input coordinates) gives the direction:
     on 199 such problems with points 200-400 m away its direction was 2.2° from the
@@ -184,7 +196,16 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
     Sign: the one with the smaller weighted count of rays meeting behind their camera
     centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
     behind the points of the lines nearest the lines' meeting point). No gradient
-    flows through the flagged branch."""
+    flows through the flagged branch.
+
+    With ``origins`` and ``cost`` (the geometric cost at ``(R, t)``, the sum of the
+    weighted squared errors in radians), also returns ``res`` ``rays_behind`` for a
+    metric pose that is not flagged but that the rays contradict: more than half of
+    the weight meets behind a camera at a crossing angle (sine) above
+    ``CONTRADICTED_PARALLAX`` RMS errors ``σ̂ = (cost / (Σw − 6))^½``, where the sign
+    of a depth is not noise. Such poses are wrong local minima (measured 40-180° off
+    with ‖t‖ = 100 m against a 6 m scene), and at the sign of ``t`` too: those that
+    the reversal of ``t`` explains are flagged above."""
     runaway = res == RESULTS.scale_diverged
     # Without the camera centres, each line's point nearest the conditioned origin
     # (the lines' meeting point, inside the rig) stands in for its camera: the points
@@ -194,9 +215,20 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
     p1, p2 = jax.lax.stop_gradient(pivots(l1, l2, centres))
     cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
     R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
-    count = lambda tt: jnp.sum(jnp.where(behind(R_, tt, *cols, 0.0), w, 0.0))
-    n_plus, n_minus = jax.vmap(count)(jnp.stack([t_, -t_]))  # one pass, both signs
     total = jnp.sum(w)
+    check = origins is not None and cost is not None
+    sigma = (jnp.sqrt(jax.lax.stop_gradient(cost) / jnp.maximum(total - 6.0, 1.0))
+             if check else 0.0)
+    count = lambda RR, tt, m: jnp.sum(jnp.where(behind(RR, tt, *cols, m), w, 0.0))
+    # The twisted pair: (H R, ±t) with H the half turn about t̂ fits a (nearly) central
+    # rig's epipolar constraints as well as (R, ±t) (the E-block changes sign only);
+    # the depths' signs tell them apart. One pass: (R, ±t) and (H R, ±t) without a
+    # margin, and (R, t) with the parallax margin.
+    unit = t_ / jnp.linalg.norm(t_)
+    H = 2.0 * jnp.outer(unit, unit) - jnp.eye(3, dtype=unit.dtype)
+    margins = jnp.stack([0.0, 0.0, 0.0, 0.0, CONTRADICTED_PARALLAX * sigma]).astype(t_.dtype)
+    n_plus, n_minus, n_H, n_Hm, n_far = jax.vmap(count)(
+        jnp.stack([R_, R_, H @ R_, H @ R_, R_]), jnp.stack([t_, -t_, t_, -t_, t_]), margins)
     metric = (res == RESULTS.successful) & ~central
     wrong_sign = metric & (n_plus > 0.5 * total) & (n_minus < 0.1 * total)
     # The cost's pivots: the centres where given (as above), else where the lines meet.
@@ -206,10 +238,18 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None):
                                 jax.lax.stop_gradient(normal))
     weak = metric & (flat | (spread > jnp.maximum(jnp.linalg.norm(t_), 1.0)))
     flagged = runaway | wrong_sign | weak
-    unit = t_ / jnp.linalg.norm(t_)
-    unit = jnp.where(n_minus < n_plus, -unit, unit)
-    return (jnp.where(flagged, unit, t), RESULTS.where(flagged, RESULTS.successful, res),
-            flagged, weak & ~runaway & ~wrong_sign)
+    # A direction-only rotation that puts most rays behind at both signs while its
+    # twist puts few there is the twist of the pose.
+    twist = flagged & (jnp.minimum(n_plus, n_minus) > 0.5 * total) & (
+        jnp.minimum(n_H, n_Hm) < 0.1 * total)
+    R_out = jnp.where(twist, H @ R_, R)
+    unit = jnp.where(jnp.where(twist, n_Hm < n_H, n_minus < n_plus), -unit, unit)
+    res = RESULTS.where(flagged, RESULTS.successful, res)
+    if check:
+        contradicted = metric & ~flagged & (n_far > 0.5 * total)
+        res = RESULTS.where(contradicted, RESULTS.rays_behind, res)
+    return (R_out, jnp.where(flagged, unit, t), res, flagged,
+            weak & ~runaway & ~wrong_sign & ~twist)
 
 
 def scale_spread(R, t, cols, w, normal=None):
@@ -307,7 +347,12 @@ def refine(
     while ``−t`` has fewer: a nearly central rig), the result is the rotation and the
     unit direction of ``t`` with the sign that puts fewer rays behind, a success code
     and ``scale_observable`` False; ``cost`` is then the cost of that pose, and no
-    gradient flows through it.
+    gradient flows through it. Where that rotation puts most rays behind at both signs
+    while its twisted pair ``H R`` (``H`` the half turn about ``t̂``, the same
+    E-block up to sign) puts few there, ``H R`` is returned. With the geometric cost
+    and origins, a converged metric pose where most rays, crossing at more than 20
+    RMS errors, meet behind a camera is ``rays_behind`` (NaN): a wrong local minimum,
+    e.g. the twisted pair of a rig far from its scene (:func:`direction_only`).
 
     Differentiable: ``jax.grad``/``jax.jacfwd`` of the result with respect to the lines,
     weights and origins use the implicit function theorem at the solution (exact
@@ -356,8 +401,9 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     if keep_direction:
         # The direction of the translation of the lines' meeting point (the
         # conditioned origin) as its length grows without bound; no gradient there.
-        tdir, res, flagged, own = direction_only(R, tc, res, cl1, cl2, w, central, corigins,
-                                                 normal)
+        R, tdir, res, flagged, own = direction_only(
+            R, tc, res, cl1, cl2, w, central, corigins, normal,
+            c if cost == "geometric" else None)
         R = jnp.where(flagged, jax.lax.stop_gradient(R), R)
         own = own & jnp.any(t != 0)
         t_ = jax.lax.stop_gradient(jnp.where(own, t, 1.0))

@@ -143,8 +143,9 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         return
     if noisy and t_norm > 10.0:
         # ‖t‖ = 100 m against a 6 m scene, with noise: a CI run found plain and swapped
-        # estimates 3.1° apart and the similar copy's t 9 m off (seed 76, 1 rad; also
-        # on the previous session's code): an open finding (README), left out here.
+        # estimates 3.1° apart and the similar copy's t 9 m off (seed 76, 1 rad). Its
+        # twisted-pair minima are now `rays_behind` or turned back, but the copies can
+        # still reach different minima: an open finding (README), left out here.
         return
     assert _check_codes(ref) == 0 and _check_codes(out["swapped"]) == 0
     tn = float(np.linalg.norm(t_true))

@@ -90,6 +90,42 @@ def test_refine_reports_a_length_of_t_that_the_data_leave_open():
             np.testing.assert_allclose(est.t, probs.t, atol=1e-9)  # ‖t_true‖ = 1
 
 
+def test_refine_from_the_twisted_pair_fails_or_turns_back():
+    """A rig 100 m from a 6 m scene (1 px, mixed rays, rotation 1 rad) is nearly
+    central there, and the twisted pair of its pose, ``(H R, ±t)`` with ``H`` the half
+    turn about ``t̂``, is a local minimum of the geometric cost. Refined from it, every
+    result used to be a success 177-180° off (metric or direction only). Now a metric
+    minimum that most rays with parallax contradict is ``rays_behind`` (NaN), and a
+    direction-only one is turned back by the depths' signs (a few degrees off, as
+    direction-only rotations are in this family); from the true pose, none is
+    flagged."""
+
+    def family(k):
+        k1, k2, k3 = jax.random.split(k, 3)
+        axis, tdir = (v / jnp.linalg.norm(v) for v in jax.random.normal(k1, (2, 3)))
+        return sim.make_problem(k3, num_points=N, noise_px=1.0, noise="gaussian",
+                                fov_deg=120.0, mode="mixed", rotation=gj.so3_exp(axis),
+                                translation=100.0 * tdir)
+
+    probs = jax.vmap(family)(jax.random.split(jax.random.key(1), 32))
+    probs = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a]), probs)  # 64, two signs
+    u = probs.t / jnp.linalg.norm(probs.t, axis=1, keepdims=True)
+    H = 2.0 * u[:, :, None] * u[:, None, :] - jnp.eye(3)
+    sign = jnp.repeat(jnp.array([1.0, -1.0]), 32)[:, None]
+    x = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
+    est = _refine_both(*x, H @ probs.R, sign * probs.t)[1]
+    code = np.asarray(est.result._value)
+    behind = code == gj.RESULTS.rays_behind._value
+    ok = code == 0
+    assert np.all(behind | ok) and behind.sum() >= 8 and ok.sum() >= 8, code
+    assert np.all(np.isnan(np.asarray(est.R)[behind]))
+    assert not np.any(np.asarray(est.scale_observable)[ok])
+    assert _rot_err(est, probs)[ok].max() < 10.0
+    truth = _refine_both(*x, probs.R, probs.t)[1]
+    assert np.all(np.asarray(truth.result._value) == 0)
+    assert _rot_err(truth, probs).max() < 10.0
+
+
 def test_rays_from_rig_origins():
     rig = sim.make_rig(jax.random.key(0))
     cam = jnp.array([0, 1, 2, 3, 1])
