@@ -35,7 +35,7 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       Returned by :func:`constrained_17pt`; :func:`refine` and
       :func:`estimate_relative_pose` return the rotation and the direction of ``t``
       instead (success, ``scale_observable`` False).
-    - ``rays_behind``: the refinement (geometric cost, origins given) converged to a
+    - ``rays_behind``: the refinement (geometric cost) converged to a
       metric pose where most rays, crossing at a clear angle, meet behind their
       cameras: a wrong local minimum of the cost (README, "Reliability"). Returned by
       :func:`refine` and :func:`estimate_relative_pose`; try

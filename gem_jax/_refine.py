@@ -150,7 +150,8 @@ def finish(R, t, code, ok, central, steps, cost, observable=None):
 # RMS errors), and with ‖t‖ = 100 m against a 6 m scene (4,096 problems each) 0.03
 # with mixed rays, 0.13 with locally central ones (0.40 at 10 RMS errors); the wrong
 # local minima of that family (success codes 18-180° off) 0.9-1.0 on about half of
-# them, whichever margin of 10-30 (README, "Reliability").
+# them, whichever margin of 10-30. Without origins (the cameras' stand-ins) no right
+# pose of 1,024 each of ten configurations was flagged (README, "Reliability").
 CONTRADICTED_PARALLAX = 20.0
 
 
@@ -198,14 +199,16 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
     behind the points of the lines nearest the lines' meeting point). No gradient
     flows through the flagged branch.
 
-    With ``origins`` and ``cost`` (the geometric cost at ``(R, t)``, the sum of the
-    weighted squared errors in radians), also returns ``res`` ``rays_behind`` for a
+    With ``cost`` (the geometric cost at ``(R, t)``, the sum of the weighted squared
+    errors in radians), also returns ``res`` ``rays_behind`` for a
     metric pose that is not flagged but that the rays contradict: more than half of
     the weight meets behind a camera at a crossing angle (sine) above
     ``CONTRADICTED_PARALLAX`` RMS errors ``σ̂ = (cost / (Σw − 6))^½``, where the sign
-    of a depth is not noise. Such poses are wrong local minima (measured 40-180° off
-    with ‖t‖ = 100 m against a 6 m scene), and at the sign of ``t`` too: those that
-    the reversal of ``t`` explains are flagged above."""
+    of a depth is not noise (the cameras' stand-ins as above where ``origins`` is
+    None). Such poses are wrong local minima (measured 18-180° off with ‖t‖ = 100 m
+    against a 6 m scene, and without origins 74-180° off for a rig at rest), and at
+    the sign of ``t`` too: those that the reversal of ``t`` explains are flagged
+    above."""
     runaway = res == RESULTS.scale_diverged
     # Without the camera centres, each line's point nearest the conditioned origin
     # (the lines' meeting point, inside the rig) stands in for its camera: the points
@@ -216,7 +219,7 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
     cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
     R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
     total = jnp.sum(w)
-    check = origins is not None and cost is not None
+    check = cost is not None
     sigma = (jnp.sqrt(jax.lax.stop_gradient(cost) / jnp.maximum(total - 6.0, 1.0))
              if check else 0.0)
     count = lambda RR, tt, m: jnp.sum(jnp.where(behind(RR, tt, *cols, m), w, 0.0))
@@ -349,8 +352,8 @@ def refine(
     and ``scale_observable`` False; ``cost`` is then the cost of that pose, and no
     gradient flows through it. Where that rotation puts most rays behind at both signs
     while its twisted pair ``H R`` (``H`` the half turn about ``t̂``, the same
-    E-block up to sign) puts few there, ``H R`` is returned. With the geometric cost
-    and origins, a converged metric pose where most rays, crossing at more than 20
+    E-block up to sign) puts few there, ``H R`` is returned. With the geometric cost,
+    a converged metric pose where most rays, crossing at more than 20
     RMS errors, meet behind a camera is ``rays_behind`` (NaN): a wrong local minimum,
     e.g. the twisted pair of a rig far from its scene (:func:`direction_only`).
 
