@@ -113,17 +113,18 @@ def test_refine_from_the_twisted_pair_fails_or_turns_back():
     H = 2.0 * u[:, :, None] * u[:, None, :] - jnp.eye(3)
     sign = jnp.repeat(jnp.array([1.0, -1.0]), 32)[:, None]
     x = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
-    est = _refine_both(*x, H @ probs.R, sign * probs.t)[1]
-    code = np.asarray(est.result._value)
-    behind = code == gj.RESULTS.rays_behind._value
-    ok = code == 0
-    assert np.all(behind | ok) and behind.sum() >= 8 and ok.sum() >= 8, code
-    assert np.all(np.isnan(np.asarray(est.R)[behind]))
-    assert not np.any(np.asarray(est.scale_observable)[ok])
-    assert _rot_err(est, probs)[ok].max() < 10.0
-    truth = _refine_both(*x, probs.R, probs.t)[1]
-    assert np.all(np.asarray(truth.result._value) == 0)
-    assert _rot_err(truth, probs).max() < 10.0
+    # Without and with origins (without them the cameras' stand-ins sign the depths).
+    for est in _refine_both(*x, H @ probs.R, sign * probs.t):
+        code = np.asarray(est.result._value)
+        behind = code == gj.RESULTS.rays_behind._value
+        ok = code == 0
+        assert np.all(behind | ok) and behind.sum() >= 8 and ok.sum() >= 8, code
+        assert np.all(np.isnan(np.asarray(est.R)[behind]))
+        assert not np.any(np.asarray(est.scale_observable)[ok])
+        assert _rot_err(est, probs)[ok].max() < 10.0
+    for truth in _refine_both(*x, probs.R, probs.t):
+        assert np.all(np.asarray(truth.result._value) == 0)
+        assert _rot_err(truth, probs).max() < 10.0
 
 
 def test_rays_from_rig_origins():
