@@ -1,4 +1,4 @@
-"""Running a one-problem function over a large batch, fast on CPU."""
+"""Running a one-problem function over a large batch, fast on CPU, on several devices."""
 
 import functools
 from collections.abc import Callable
@@ -9,31 +9,108 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 
+def _chunked(fn, size, args):
+    """``fn`` over the leading axis of ``args`` (one device's share) as ``lax.map`` over
+    chunks of ``size`` problems, the share padded *locally* to whole chunks with copies
+    of its last problem (one compiled chunk shape) and cut back: no data crosses
+    devices."""
+    q = jax.tree_util.tree_leaves(args)[0].shape[0]
+    pad = -q % size
+    if pad:
+        args = jax.tree_util.tree_map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), args)
+    # Chunks of one are mapped without a vmap: a vmap of size one would still turn every
+    # `lax.cond` into a select of both branches and batch every while loop's predicate
+    # (the robust estimator at 50 % outliers: 14.3 against 17.4 ms per problem, compile
+    # 35 against 53 s).
+    if size == 1:
+        out = jax.lax.map(lambda x: fn(*x), args)
+    else:
+        out = jax.lax.map(lambda x: fn(*x), args, batch_size=size)
+    return jax.tree_util.tree_map(lambda x: x[:q], out) if pad else out
+
+
+def _is_traced(leaves):
+    return any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
 def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     """``fn`` (one problem) mapped over the leading axis of all its array arguments:
-    the same values as ``jax.vmap(fn)``, computed faster for large batches.
+    the same values as ``jax.vmap(fn)``, computed faster for large batches and spread
+    over several devices.
 
-    The batch is split across ``devices`` (default: all of ``jax.devices()``) with
-    ``jax.shard_map``, and each device's share runs as ``jax.lax.map`` over chunks of
-    ``batch_size`` problems, each chunk vmapped (``batch_size=1``: no vmap, so each
-    ``lax.cond`` runs one branch and each loop stops when its problem does; the choice
-    for RANSAC-like estimators, whose loops vary most). Chunks keep the
-    per-correspondence intermediates in cache, and a solver loop runs only as long as
-    the slowest problem *of its chunk* (a vmapped ``while_loop`` runs to the slowest of
-    the batch). On the 2-core CPU this made the whole estimation pipeline 5× faster per
-    problem than one vmap over 4096 problems on one device (512 → 104 µs,
-    ``experiments/benchmark.py``).
-    To use both cores of a CPU, start Python with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
-    Batches that are not whole chunks on every device are padded with copies of the
-    last problem, whose results are dropped (one compiled chunk shape). Jittable:
-    ``jax.jit(batched(fn))``.
+    Each device's share runs as ``jax.lax.map`` over chunks of ``batch_size`` problems,
+    each chunk vmapped (``batch_size=1``: no vmap, so each ``lax.cond`` runs one branch
+    and each loop stops when its problem does; the choice for RANSAC-like estimators,
+    whose loops vary most). Chunks keep the per-correspondence intermediates in cache,
+    and a solver loop runs only as long as the slowest problem *of its chunk* (a
+    vmapped ``while_loop`` runs to the slowest of the batch): on a 2-core CPU the whole
+    estimation pipeline ran 5× faster per problem than one vmap over 4096 problems on
+    one device (104 against 512 µs, ``experiments/benchmark.py``).
+
+    Devices (default ``jax.devices()``; on CPU start Python with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` to get one per core). No
+    device ever waits inside a compiled program for another device's share: XLA:CPU
+    aborts the whole process when a collective waits longer than its timeout (40 s),
+    and work is uneven (a robust estimate with no true match runs to its sample cap).
+    So the shares are computed by a ``jax.shard_map`` with no collective in it, and
+    moved only after every device has finished:
+
+    - Called directly (not under ``jax.jit`` or another transformation), the problems
+      are dealt round-robin (device ``k`` gets problems ``k, k + D, …``), so that a
+      batch sorted by difficulty still balances; every device's share is padded
+      locally; the compiled program is cached by ``batched``'s returned function; the
+      results are gathered back into the input order once all devices are done.
+      Returns arrays on the default device.
+    - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …), the program must hand
+      back one array of ``n`` rows, and an array that is not split evenly over the
+      devices would be moved between them *inside* the program (a collective waiting
+      for the slowest device). The batch is then split in contiguous blocks over the
+      largest number of devices that divides ``n`` (``n`` a multiple of the device
+      count: all of them; a prime ``n``: one device). Pad the batch to a multiple of
+      the device count to use them all under an outer ``jit``.
 
     ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices
     (its steps use :class:`gem_jax._lineax.NormalEquations`; lineax's default QR
     solver failed inside ``jax.shard_map`` and its LAPACK call could deadlock).
+
+    **Arguments:**
+
+    - `fn`: a function of one problem's arrays, returning a pytree of arrays.
+    - `batch_size`: problems per vmapped chunk (a positive int).
+    - `devices`: the devices to split the batch over (default: all of ``jax.devices()``).
+
+    Raises ``ValueError`` for a bad ``batch_size``, no array argument, or arguments
+    without a common leading (batch) axis.
     """
     if not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")
+
+    def sharded(args, devs, size):
+        mesh = Mesh(np.array(devs), ("batch",))
+        spec = PartitionSpec("batch")
+        return jax.shard_map(functools.partial(lambda *a, s: _chunked(fn, s, a), s=size),
+                             mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    def dealt(n, devs, size, args):
+        # Round-robin: row k * q + i of the padded batch is problem i * D + k.
+        d = len(devs)
+        q = -(-n // d)
+
+        def deal(x):
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], d * q - n, 0)]) if d * q > n else x
+            return x.reshape(q, d, *x.shape[1:]).swapaxes(0, 1).reshape(x.shape)
+
+        return sharded(jax.tree_util.tree_map(deal, args), devs, size)
+
+    @functools.partial(jax.jit, static_argnums=(0, 1))
+    def undeal(n, d, out):
+        def one(x):
+            q = x.shape[0] // d
+            return x.reshape(d, q, *x.shape[1:]).swapaxes(0, 1).reshape(x.shape)[:n]
+
+        return jax.tree_util.tree_map(one, out)
 
     def run(*args):
         leaves = jax.tree_util.tree_leaves(args)
@@ -45,35 +122,32 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
                 "every argument of a `batched` function needs the same leading "
                 "(batch) axis."
             )
-
-        def local(*a, size):
-            # Chunks of one are mapped without a vmap: a vmap of size one would still
-            # turn every `lax.cond` into a select of both branches and batch every
-            # while loop's predicate (the robust estimator at `batch_size=1`: 17.4 →
-            # 14.3 ms per problem at 50 % outliers, compile 53 → 35 s; README
-            # "Robust estimation").
-            if size == 1:
-                return jax.lax.map(lambda x: fn(*x), a)
-            return jax.lax.map(lambda x: fn(*x), a, batch_size=size)
-
-        if n <= batch_size:  # one chunk, on one device
-            return local(*args, size=n)
-        devs = list(jax.devices() if devices is None else devices)
-        per_device = -(-n // len(devs))
-        chunk = min(batch_size, per_device)
-        # Pad to whole chunks on every device: one compiled chunk shape, no remainder.
-        pad = len(devs) * chunk * -(-per_device // chunk) - n
-        if pad:
-            args = jax.tree_util.tree_map(
-                lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), args)
-        mesh = Mesh(np.array(devs), ("batch",))
-        spec = PartitionSpec("batch")
-
-        if len(devs) == 1:
-            out = local(*args, size=chunk)
-        else:
-            out = jax.shard_map(functools.partial(local, size=chunk), mesh=mesh,
-                                in_specs=spec, out_specs=spec, check_vma=False)(*args)
-        return jax.tree_util.tree_map(lambda x: x[:n], out) if pad else out
+        devs = tuple(jax.devices() if devices is None else devices)
+        if not devs:
+            raise ValueError("`devices` must name at least one device.")
+        d = min(len(devs), -(-n // batch_size))  # no device with nothing but padding
+        traced = _is_traced(leaves)
+        if traced:
+            d = max(k for k in range(1, d + 1) if n % k == 0)
+        if d == 1:
+            with jax.default_device(devs[0]) if not traced else _nullcontext():
+                return _chunked(fn, min(batch_size, n), args)
+        size = min(batch_size, -(-n // d))
+        if traced:
+            return sharded(args, devs[:d], size)
+        # Every input is ready before any device starts (a device must not reach the
+        # dealing's transfers while another is still producing its input), and the
+        # results are gathered only once every device has finished its share.
+        jax.block_until_ready(args)
+        out = jax.block_until_ready(dealt(n, devs[:d], size, args))
+        return undeal(n, d, out)
 
     return run
+
+
+class _nullcontext:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False

@@ -5,7 +5,7 @@
 unrolled 3×3..18×18 linear algebra and the solver loops) took longer to compile and
 ran no faster: ``jax.jit(estimate_relative_pose)`` for one problem compiled in 8.2 s
 of XLA time with them and 5.4 s without, with the same results and batched speed
-(README, "Speed", item 3). The public estimators are compiled with these options when
+(``docs/design.md``). The public estimators are compiled with these options when
 called directly; called inside a ``jax.jit`` of yours they compile with *your*
 options (JAX accepts compiler options on the outermost ``jit`` only), so pass them
 on: ``jax.jit(f, compiler_options=gem_jax.COMPILER_OPTIONS)``. Other backends ignore

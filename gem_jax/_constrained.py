@@ -95,7 +95,7 @@ def constrained_17pt(
 
     Projecting the linear 6×6 onto the nearest GEM (:func:`gem_jax.project_to_gem`)
     instead was measured to make the estimate less accurate than the unconstrained
-    one (``experiments/projection_start.py``), so it is not used.
+    one (``experiments/investigations/projection_start.py``), so it is not used.
     """
     check_objective(objective)
     l1, l2, w, ok, code, _ = check_input(lines1, lines2, weights, None, None)

@@ -186,7 +186,7 @@ def algebraic_normal_eq(M, Gamma, moments=None):
     :func:`moment_form` of the lines, ``P`` itself (float64) or a factor ``F`` with
     ``FᵀF = P`` (float32), for which the objective is the sum of squares ``‖F x‖²``:
     in float32 ``xᵀ P x`` loses ~5 % of the cost at 1 px to rounding and the
-    iterations never settled (README, "Reliability")."""
+    iterations do not settle (``docs/reliability.md``)."""
 
     def vec(R, t):
         x = pose_vector(R, t)

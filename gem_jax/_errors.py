@@ -37,7 +37,7 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       instead (success, ``scale_observable`` False).
     - ``rays_behind``: the refinement (geometric cost) converged to a
       metric pose where most rays, crossing at a clear angle, meet behind their
-      cameras: a wrong local minimum of the cost (README, "Reliability"). Returned by
+      cameras: a wrong local minimum of the cost (``docs/reliability.md``). Returned by
       :func:`refine` and :func:`estimate_relative_pose`; try
       :func:`estimate_relative_pose_robust` or another start.
     - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did

@@ -314,7 +314,7 @@ def linear_core(l1, l2, w, ok, code, central):
         # of the iteration, ε^1.5 trace S (measured: ≤ 4.2e-11 on those problems,
         # valid ones ≥ 2.3e-6; tolerance 10 ε^1.25). Without the ridge, null directions
         # of A_R (locally central rows) are eliminated with the rest: one direction,
-        # so by interlacing λ3(S') ≥ λ2(S) of the true S (README, "Reliability").
+        # so by interlacing λ3(S') ≥ λ2(S) of the true S (docs/reliability.md).
         F_RE = qr_r(jnp.concatenate([A[:, 9:], A[:, :9]], 1) * jnp.sqrt(w)[:, None])
         F_EE = F_RE[9:, 9:]
         fw, _, f_scale = smallest_eigh(F_EE.T @ F_EE, 4, factor=F_EE)

@@ -5,11 +5,11 @@ optimistix's Gauss-Newton and Dogleg solve each step with ``lx.AutoLinearSolver`
 (QR for the N×6 Jacobian) and Levenberg-Marquardt with ``lx.QR``: batched LAPACK
 ``geqrf`` calls, which cost more than their arithmetic under ``jax.vmap`` on CPU and
 which, in jaxlib 0.10, deadlock when as many run at once as XLA's pool has threads
-(captured here with gdb: both pool threads in ``lapack_dgeqrf_ffi`` →
-``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``; README). :class:`NormalEquations`
-forms ``AᵀA`` (6×6) and solves it by the unpivoted Gauss-Jordan of
-:mod:`gem_jax._small`, as the built-in solvers do; ``refine`` puts it into an
-optimistix solver's descent in place of those two defaults.
+(captured with gdb: both pool threads in ``lapack_dgeqrf_ffi`` →
+``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``; ``docs/design.md``).
+:class:`NormalEquations` forms ``AᵀA`` (6×6) and solves it by the unpivoted
+Gauss-Jordan of :mod:`gem_jax._small`, as the built-in solvers do; ``refine`` puts it
+into an optimistix solver's descent in place of those two defaults.
 """
 
 from typing import Any
@@ -85,6 +85,6 @@ def optimistix_gauss_newton(dtype=jnp.float64) -> optx.GaussNewton:
     Under ``jax.vmap`` a chunk runs as many steps as its slowest problem, so the
     largest count is what costs. In float32, ``2e-5`` (the built-in's step
     tolerance) converges on every problem where ``1e-7`` fails on a third
-    (rounding). README, "Speed"."""
+    (rounding). See ``docs/design.md``."""
     atol = 1e-6 if jnp.dtype(dtype) == jnp.float64 else 2e-5
     return optx.GaussNewton(rtol=0.0, atol=atol, linear_solver=NormalEquations())

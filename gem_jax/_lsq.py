@@ -64,7 +64,7 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapo
     large second-order terms that ``JᵀJ`` lacks) Gauss-Newton converges only linearly:
     measured on locally central rays of a rig at rest, cosine 1.0000 and ``ρ``
     0.79-0.87 from the 13th step on, and 23-54 % of such problems out of 30 steps
-    (README, "Reliability"). Quadratic convergence (``ρ`` ≪ 0.3) never triggers it.
+    (``docs/reliability.md``). Quadratic convergence (``ρ`` ≪ 0.3) never triggers it.
 
     Returns ``(R, t, cost, steps, converged, H)``: converged when a kept step met
     :func:`tolerances` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at

@@ -144,8 +144,8 @@ def project_to_gem(M: Float[Array, "6 6"], *, max_steps: int = 20) -> GEMProject
     the scale, since a linear 17-point estimate is only defined up to scale.
 
     Note: for estimation from lines, projecting a linear estimate this way was
-    measured to *hurt* accuracy (``experiments/projection_start.py``); use
-    :func:`gem_jax.constrained_17pt` instead.
+    measured to *hurt* accuracy (``experiments/investigations/projection_start.py``);
+    use :func:`gem_jax.constrained_17pt` instead.
     """
     M = check_array(M, "M", (6, 6))
     R0, t0 = _naive_block_projection(M)

@@ -68,9 +68,9 @@ def _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins):
     Near and at rest (``R ≈ I``, ``t ≈ 0``) the GEM is close to ``(E, R) = (0, I)``,
     which the linear stage's elimination of ``R`` (``‖e‖ = 1``) cannot express: its
     estimate, and the constrained one from it, are then degrees off, and the
-    refinement from them ended up to 180° off with success codes (README,
-    "Reliability"). So the pose at rest is a second start, judged by the same cost
-    (pivoted about the same camera centres) where at least six pairs are
+    refinement from them alone can end up to 180° off with success codes
+    (``docs/reliability.md``). So the pose at rest is a second start, judged by the
+    same cost (pivoted about the same camera centres) where at least six pairs are
     cross-camera (their two origins apart): a locally central pair's pivot baseline
     vanishes at rest, and with it its Sampson error, so on locally central rays
     alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes
@@ -104,7 +104,7 @@ def _squared_errors(system, corigins):
 # rig's size) and turns by at most this many radians from the rotation fit to the
 # bearings. Measured on the 89 of 256 problems at rest (1 px) that ran out of 30 steps:
 # median 1.9e-4 and 2.5e-4, largest 1.1e-2 and 7.2e-4; moving rigs' iterates after two
-# steps: median 5.7 and 0.13; wrong matches' iterates wander (README, "Reliability").
+# steps: median 5.7 and 0.13; wrong matches' iterates wander (docs/reliability.md).
 _REST_ITERATE = 1e-2
 
 
@@ -125,7 +125,7 @@ def _at_rest_if_stalled(ref, w, central, system, errors2):
     most ``REST_RATIO`` times the Sampson cost of the last iterate (measured 2.0-3.7 at
     rest; a parallax above the noise adds to the first only, e.g. 112-292 (p10-max) at
     0.1 m and 0.01 rad). Without the first, rows of wrong matches, whose iterates wander
-    as far in both costs, passed the second (README, "Reliability"). The cost is then
+    as far in both costs, pass the second (``docs/reliability.md``). The cost is then
     the sum of the crossing errors' squares; the rest is metric for a rig
     (``scale_observable``), not for central data (no translation seen). ``errors2``:
     :func:`_squared_errors` of the refinement's pivots."""
@@ -193,7 +193,7 @@ def estimate_relative_pose(
     rest: ``R`` fit to the bearings alone about the lines' meeting point (``t ≈ 0``),
     with a success code, ``cost``
     the sum of the squared crossing errors (:func:`gem_jax._rest.crossing_errors2`;
-    README, "Reliability"). Assumes every
+    ``docs/reliability.md``). Assumes every
     correspondence is right: with wrong matches use
     :func:`estimate_relative_pose_robust`.
     """

@@ -151,7 +151,7 @@ def finish(R, t, code, ok, central, steps, cost, observable=None):
 # with mixed rays, 0.13 with locally central ones (0.40 at 10 RMS errors); the wrong
 # local minima of that family (success codes 18-180° off) 0.9-1.0 on about half of
 # them, whichever margin of 10-30. Without origins (the cameras' stand-ins) no right
-# pose of 1,024 each of ten configurations was flagged (README, "Reliability").
+# pose of 1,024 each of ten configurations was flagged (docs/reliability.md).
 CONTRADICTED_PARALLAX = 20.0
 
 
@@ -190,9 +190,10 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
       (10 px), 0.03 (zero translation), 0.004 (cross-camera), 0.034 (float32); the
       flagged ones (points 200-400 m away, a 1 mm rig, a rig that hardly rotates) had
       ``‖t‖`` off by a median 41-230 %. Noise-free locally central rays of a rig
-      that only translates gave metric successes with ``‖t‖`` 1e5 times too long;
-      now flat. With noise that case mostly still gives a metric ``t`` that is too
-      short (the noise fixes a spurious scale that the local spread cannot see).
+      that only translates leave the cost flat along ``t̂`` (unflagged, they give
+      metric successes with ``‖t‖`` 1e5 times too long). With noise that case mostly
+      still gives a metric ``t`` that is too short (the noise fixes a spurious scale
+      that the local spread cannot see).
 
     Sign: the one with the smaller weighted count of rays meeting behind their camera
     centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``

@@ -3,7 +3,7 @@
 Locally central rays of a rig that does not move (``t = 0``, ``R = I`` up to the
 noise) have no baseline: every camera's pivot baseline ``(R − I) c + t`` vanishes, and
 with it the Sampson error of the generalized epipolar constraint, which is then
-homogeneous of degree 0 in that baseline (README, "Reliability"). Such rays fix only
+homogeneous of degree 0 in that baseline (``docs/reliability.md``). Such rays fix only
 the rotation, ``d2 ≈ R d1``; the error of a pair is the angle at which its two rays
 cross, over ``√2`` (two components of error, where the Sampson error has one).
 """
@@ -18,7 +18,7 @@ from ._so3 import skew, vee
 
 # At rest the rotation-only cost is about 2-3.7 times the moving pose's Sampson cost
 # (the crossing angle carries the noise of both bearings in two components; measured on
-# 256 problems at 1 px, README "Reliability"); a parallax above the noise adds to it.
+# 256 problems at 1 px, docs/reliability.md); a parallax above the noise adds to it.
 REST_RATIO = 3.0
 
 
@@ -29,7 +29,7 @@ def polar(M, steps, scaled=False):
     ``M`` to unit determinant where ``scaled`` (Higham's scaling, for a start far from
     orthogonal). Its derivative is that of the exact factor (:func:`_polar_jvp`), not
     of the unrolled steps, whose linearization made the gradient of the robust
-    estimator compile 3.7 times longer (README, "Robust estimation")."""
+    estimator compile 3.7 times longer (``docs/gradients.md``)."""
     for _ in range(steps):
         if scaled:
             M = M / jnp.cbrt(det3(M))

@@ -41,8 +41,9 @@ from ._solution import nan_if, no_estimate
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
 ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
 # The exploiting draws pick a camera pair in proportion to the cube of its chance of
-# a good sample (README, "Robust estimation": fewer samples than in proportion to the
-# chance, and unlike always the best pair, not stuck on a wrong pose's favourite).
+# a good sample (docs/design.md, "The robust sampler": fewer samples than in
+# proportion to the chance, and unlike always the best pair, not stuck on a wrong
+# pose's favourite).
 FOCUS = 3
 PARALLAX = 4.0  # the cheirality test's smallest crossing angle, in thresholds
 # After this many samples (the stopping rule not yet met: at 50 % outliers a few hundred
@@ -258,13 +259,14 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     chance by ~2.5. After ``LONG_RUN`` samples every chunk's best finalist is polished
     and kept if its polished score is the better: at 70 % outliers a raw hypothesis of
     the true pose (a noisy sample, a noisy scale) can score below a polished wrong
-    pose with a dozen inliers, which then held the loop to the cap (README).
+    pose with a dozen inliers, which then holds the loop to the cap (``docs/design.md``,
+    "The robust sampler").
 
     Sampling: until a pose has ``min_inliers`` inliers (one with fewer would be
     rejected at the end, and at 70 % outliers such a wrong pose, steering the draws
-    to its favourite pair, starved the pairs where the true pose's good samples were:
-    README, "Robust estimation"), the anchor of a sample is uniform among the
-    correspondences whose camera pair has five; then a share ``1 − explore`` of the
+    to its favourite pair, starves the pairs where the true pose's good samples are:
+    ``docs/design.md``, "The robust sampler"), the anchor of a sample is uniform among
+    the correspondences whose camera pair has five; then a share ``1 − explore`` of the
     draws picks the anchor's camera pair with probability proportional to the cube of
     the chance ``P_g`` that a sample of it is good for the best pose's inliers
     (:func:`_good_chance`; the pairs' inlier ratios differ, and the chance goes with
@@ -274,8 +276,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     below ``1 − confidence`` (exact for any sampling history, given the best pose's
     inliers). Its log, ``Σ m_g log(1 − P_g)``, is linear in the samples per pair, so
     for a right pose drawing from its best pair reaches the bound in the fewest
-    samples; drawing only from there got stuck on a wrong pose's favourite pair at 70 %
-    outliers, the cube is the compromise (measured, README)."""
+    samples; drawing only from there gets stuck on a wrong pose's favourite pair at 70 %
+    outliers, the cube is the compromise (measured: ``docs/design.md``, "The robust
+    sampler")."""
     dtype = l1.dtype
     n = l1.shape[0]
     valid = w > 0
@@ -357,7 +360,8 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     # The initial state as a function of the data (a select on it), so that under
     # jax.vmap every part of the loop state is batched from the start: the while
     # loop's batching rule then batches the body once less (jax.jit of the vmapped
-    # estimator, 4 problems: trace and lower 10.9 → 9.4 s, mean of 3 interleaved runs).
+    # estimator, 4 problems: trace and lower 9.4 s against 10.9 s with an unbatched
+    # initial state, mean of 3 interleaved runs).
     inf = jnp.asarray(jnp.inf, dtype)
     s0 = _Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
                  jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
@@ -439,10 +443,10 @@ def _at_rest(R, d1, d2, w, sw, c2, e2_moving):
     ratio is 2 in expectation (the crossing angle carries the noise of both bearings
     in two components, halved below, the Sampson error in one), measured 2.0-3.0 on
     six problems at 1 px; a parallax at the noise level adds to the first only
-    (measured 3.0-4.3 at 1 cm and 4-8 m; 1.98-3.72 on 256 problems at rest, README
-    "Reliability"). Then the rig is at rest within the noise (the caller turns it about
-    the inliers' meeting point, ``t ≈ 0``), and the bearings are fit by the rotation
-    alone, two rounds of:
+    (measured 3.0-4.3 at 1 cm and 4-8 m; 1.98-3.72 on 256 problems at rest,
+    ``docs/reliability.md``). Then the rig is at rest within the noise (the caller
+    turns it about the inliers' meeting point, ``t ≈ 0``), and the bearings are fit by
+    the rotation alone, two rounds of:
     the correspondences (weights ``sw``) within the threshold, then ``R`` the rotation
     factor of ``Σ sw d2 d1ᵀ`` over them. The error is the crossing angle over ``√2``
     (two components of error, where the Sampson error has one). Locally central rays
@@ -581,9 +585,9 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     sl1, sl2, sw, sp1, sp2 = jax.lax.stop_gradient((l1, l2, w, p1, p2))
     # The search works in conditioned coordinates (the lines' meeting point at the
     # origin, their RMS distance from it 1): its constraints then do not cancel digits
-    # where the input is far from its origin (float32, a rig 10 km away in km: success
-    # 0.81 and 2,800 samples against 1.000 and 43 near the origin, README
-    # "Reliability"). Scores are angles, the same in any such frame.
+    # where the input is far from its origin (float32, a rig 10 km away in km, searched
+    # in the input coordinates: success 0.81 and 2,800 samples against 1.000 and 43 near
+    # the origin, docs/reliability.md). Scores are angles, the same in any such frame.
     wf = condition(sl1, sl2, sw)
     wl1, wl2, wp1, wp2 = wf.lines(sl1), wf.lines(sl2), wf.points(sp1), wf.points(sp2)
     wcols = (V.cols(wl1[:, :3]), V.cols(wl2[:, :3]), V.cols(wp1), V.cols(wp2))

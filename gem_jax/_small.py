@@ -6,7 +6,7 @@ Why: under ``jax.vmap`` on CPU, ``jnp.linalg.eigh``/``solve``/``det`` of a batch
 and jaxlib 0.10's CPU LAPACK kernels split a batch over XLA's intra-op thread pool and
 block waiting for the pieces: when as many independent batched LAPACK calls run at
 once as the pool has threads, every thread waits and the process hangs (measured
-here on 2 cores, see the README). Everything in the estimators' path uses these
+on 2 cores: ``docs/design.md``). Everything in the estimators' path uses these
 instead.
 """
 
@@ -61,7 +61,7 @@ def spd_solve(A, B):
 def rounding_floor(D):
     """The diagonal added to a Gauss-Newton matrix with diagonal ``D`` before an
     unpivoted solve: ``10 ε D`` (relative to each entry: a weak direction, such as the
-    scale of t at ~1e-6 of the largest entry, is not damped; README "Reliability")
+    scale of t at ~1e-6 of the largest entry, is not damped; ``docs/reliability.md``)
     plus ``ε² max(D)`` against an exactly zero column."""
     eps = jnp.finfo(D.dtype).eps
     return 10 * eps * D + eps * eps * jnp.max(D)

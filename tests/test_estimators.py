@@ -80,13 +80,14 @@ linear_batch = jax.jit(jax.vmap(lambda a, b, w: gj.linear_17pt(a, b, w, throw=Fa
 
 def test_rank_test_in_float32_as_in_float64():
     """The rank test of the linear stage gives the same verdict in both precisions.
-    Four valid but weak problems of the fuzz (third eigenvalue of the reduced system
-    3.5-5.3e-5 of its trace) came back ``rank_deficient`` in float32 only; and of
-    17-point problems with only 15 distinct rows (three null directions), 23 of 1024
-    passed it in float32 (4 of them shown here, padded to the weak problems' 100 rows
-    with weight 0: one compilation per dtype), some as successes 24° off later.
-    Before, float32 read the spectrum of the reduced system formed from ``P``, whose
-    rounding and ridge bias are ~1e3 ε of its trace; now the QR factor's."""
+    In float32 it reads the spectrum of the QR factor of the reduced system: read from
+    the reduced system formed from ``P``, whose rounding and ridge bias are ~1e3 ε of
+    its trace, four valid but weak problems of the fuzz (third eigenvalue of the
+    reduced system 3.5-5.3e-5 of its trace) come back ``rank_deficient`` in float32
+    only, and of 17-point problems with only 15 distinct rows (three null directions)
+    23 of 1024 pass it in float32 (4 of them shown here, padded to the weak problems'
+    100 rows with weight 0: one compilation per dtype), some as successes 24° off
+    later."""
     keys = jax.random.split(jax.random.key(15), 8192)[np.array([706, 5336, 5577, 8170])]
     weak = jax.vmap(lambda k: sim.make_problem(k, num_points=100, noise_px=1.0,
                                                fov_deg=120.0))(keys)
@@ -120,9 +121,10 @@ def test_accuracy_under_noise_constrained_beats_linear():
 
 def test_float32_iterations_settle():
     """float32, 100 points at 1 px: the constrained and refined iterations converge in
-    a few steps, as in float64. Before, the constrained one evaluated ``xᵀ P x`` with
-    ~5 % rounding error and the Gauss-Newton floor damped the weak scale-of-t
-    direction: 5 % of constrained and 1.5 % of refined estimates took 9-30 steps."""
+    a few steps, as in float64. Where the constrained one evaluates ``xᵀ P x`` (~5 %
+    rounding error) instead of ``‖F x‖²`` and the Gauss-Newton floor damps the weak
+    scale-of-t direction, 5 % of constrained and 1.5 % of refined estimates take 9-30
+    steps."""
     probs = problems(64, seed=5, num_points=100, noise_px=1.0, fov_deg=120.0,
                       dtype=jnp.float32)
     lin, con, ref = pipeline(probs.lines1, probs.lines2)
@@ -188,13 +190,14 @@ def test_eager_jit_vmap_agree():
 
 def test_nearly_central_rig_gives_the_rotation_and_the_direction_of_t():
     """Cameras 1 mm apart, 1 px: the metric scale is barely determined. Of this
-    batch's constrained estimates two ran off along the scale (``scale_diverged``)
-    and four converged with ``t`` pointing the wrong way (a nearly central rig's
-    Sampson error hardly tells ``t`` from ``−t``); the pipeline used to return those
-    as they were (measured on 1,024 such problems: 289 ``scale_diverged``, 288 of
-    the 735 successes with ``t`` reversed). Now every refined estimate is a success
-    with the right rotation and the right direction of ``t``; where the scale is not
-    determined, a unit ``t`` with ``scale_observable`` False."""
+    batch's constrained estimates two run off along the scale (``scale_diverged``)
+    and four converge with ``t`` pointing the wrong way (a nearly central rig's
+    Sampson error hardly tells ``t`` from ``−t``). Without the refinement's
+    direction-only test the pipeline returns those as they are (measured on 1,024
+    such problems: 289 ``scale_diverged``, 288 of the 735 successes with ``t``
+    reversed). With it every refined estimate is a success with the right rotation
+    and the right direction of ``t``; where the scale is not determined, a unit ``t``
+    with ``scale_observable`` False."""
     probs = problems(B, seed=6, num_points=N, noise_px=1.0, offset=1e-3)
     _, con, ref = pipeline(probs.lines1, probs.lines2)
     assert np.sum(codes(con) == gj.RESULTS.scale_diverged._value) == 2
@@ -251,8 +254,9 @@ def test_rank_deficient_axial_locally_central_is_reported():
 
 def test_rank_deficient_identical_frame1_rows_is_reported():
     """Every frame-1 line the same (rank 6): the reduced 9×9 system is rounding noise
-    (trace 1e-13 of the whole), whose own spectrum passed the rank tests relative to
-    its trace: problem 5 of this seed came back from the linear stage as a success."""
+    (trace 1e-13 of the whole), whose own spectrum can pass the rank tests relative to
+    its trace: without the test of its trace against the whole system's, problem 5 of
+    this seed passes the linear stage as a success."""
     probs = problems(B, seed=9, num_points=N, noise_px=1.0)
     l1 = jnp.broadcast_to(probs.lines1[:, :1], probs.lines1.shape)
     lin, con, ref = pipeline(l1, probs.lines2)
@@ -264,8 +268,9 @@ def test_rank_deficient_identical_frame1_rows_is_reported():
 def test_scale_running_off_is_reported():
     """Problem 226 of the default sweep's 5 px level: the linear start has ‖t‖ 0.055
     against 1.03, and the constrained objective decreases along the scale of t without
-    bound (Gauss-Newton reached ‖t‖ ~1e10 m and stopped on a flat cost, a success
-    code before). Now ``scale_diverged`` with a NaN pose."""
+    bound (Gauss-Newton reaches ‖t‖ ~1e10 m and stops on a flat cost, which without
+    the test of the scale would be a success). The result is ``scale_diverged`` with a
+    NaN pose."""
     keys = jax.random.split(jax.random.fold_in(jax.random.key(0), 10), 1000)
     p = sim.make_problem(keys[226], num_points=100, noise_px=5.0, fov_deg=120.0)
     est = gj.constrained_17pt(p.lines1, p.lines2, throw=False)

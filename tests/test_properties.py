@@ -88,7 +88,8 @@ unit_vectors = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.nor
 # A rig that only translates, locally central rays, noise-free (the flat scale).
 @example(seed=3, axis=(1.0, 0.0, 0.0), angle=0.0, t_dir=(0.3, -0.5, 0.8), t_norm=1.0,
          off_dir=(0.0, 1.0, 0.0), off_norm=0.0, log_s=0.0, noisy=False, mixed=False)
-# A rig at rest, mixed rays, noise-free: seed 4 was a silent failure (0.015° off).
+# A rig at rest, mixed rays, noise-free: seed 4 is a silent failure (0.015° off) without
+# the pose at rest as the refinement's second start.
 @example(seed=4, axis=(1.0, 0.0, 0.0), angle=0.0, t_dir=(0.3, -0.5, 0.8), t_norm=0.0,
          off_dir=(0.0, 1.0, 0.0), off_norm=1e4, log_s=0.0, noisy=False, mixed=True)
 def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, log_s, noisy,
@@ -109,10 +110,11 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # t + R c − c ≈ t, the same for all, so the metric scale of t is not
         # determined (with t ≈ 0 the true GEM is the spurious (0, I) itself): a known
         # degeneracy of generalized relative pose. With noise the estimate may keep a
-        # spurious metric scale (README), so only noise-free draws with motion are
-        # checked: the rotation exact, and t exact where it is reported metric, else
-        # its direction, with `scale_observable` False (without rotation the cost is
-        # flat along t; it used to return t up to 1e5 times too long).
+        # spurious metric scale (docs/reliability.md), so only noise-free draws with
+        # motion are checked: the rotation exact, and t exact where it is reported
+        # metric, else its direction, with `scale_observable` False (without rotation
+        # the cost is flat along t; reported metric, t would be up to 1e5 times too
+        # long).
         if noisy or t_norm < 1e-3:
             return
         assert _check_codes(ref) == 0
@@ -131,9 +133,9 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # may not settle within max_steps, and the linear stage cannot express the GEM
         # at rest, (0, I). Exactly at rest, noise-free, the pipeline starts its
         # refinement from the pose at rest (zero cost) and is exact in all three copies;
-        # before, a CI run found a success 0.015° off (seed 4) and a swapped problem
-        # `rank_deficient` (seed 26). Near rest (1e-4 rad, 1e-6 m) and with noise it
-        # is not checked here (README, "Reliability").
+        # without that start, seed 4 gives a success 0.015° off and seed 26 a swapped
+        # problem `rank_deficient`. Near rest (1e-4 rad, 1e-6 m) and with noise it is
+        # not checked here (docs/reliability.md).
         if mixed and not noisy and angle == 0.0 and t_norm == 0.0:
             for est in (ref, out["similar"][2], out["swapped"]):
                 assert _check_codes(est) == 0
@@ -142,10 +144,11 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
                     1 + float(np.linalg.norm(off)))
         return
     if noisy and t_norm > 10.0:
-        # ‖t‖ = 100 m against a 6 m scene, with noise: a CI run found plain and swapped
-        # estimates 3.1° apart and the similar copy's t 9 m off (seed 76, 1 rad). Its
-        # twisted-pair minima are now `rays_behind` or turned back, but the copies can
-        # still reach different minima: an open finding (README), left out here.
+        # ‖t‖ = 100 m against a 6 m scene, with noise: the copies can reach different
+        # local minima (seed 76, 1 rad, with twisted-pair minima unflagged: plain and
+        # swapped estimates 3.1° apart, the similar copy's t 9 m off). Twisted-pair
+        # minima are `rays_behind` or turned back, but the copies can still reach
+        # different minima: an open finding (docs/reliability.md), left out here.
         return
     assert _check_codes(ref) == 0 and _check_codes(out["swapped"]) == 0
     tn = float(np.linalg.norm(t_true))

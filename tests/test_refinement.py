@@ -40,7 +40,7 @@ def test_optimistix_solvers_reach_the_same_minimum():
     """optimistix's Gauss-Newton (``solver="optimistix"``: its tolerances for the pose
     chart) and Levenberg-Marquardt reach the built-in solver's minimum, the first in at
     most two steps more, and the optimistix path calls no LAPACK routine (jaxlib
-    0.10's batched LAPACK kernels can deadlock; README): the default QR step is
+    0.10's batched LAPACK kernels can deadlock; docs/design.md): the default QR step is
     replaced by the normal equations, and a linear solver the user chose is kept."""
     import lineax as lx
     import optimistix as optx
@@ -220,11 +220,11 @@ def test_gradients_of_the_constrained_estimate_match_finite_differences():
 
 def test_rig_at_rest_with_origins():
     """``R = I``, ``t = 0``, cross-camera and mixed rays with their origins: the linear
-    stage cannot express the GEM at rest, ``(0, I)``, and the refinement started from
-    its estimate; noise-free, 2 of 8 such problems ended 0.9° and 180° off, at 1 px
-    successes up to 1.1° off (README, "Reliability"). The pose at rest is now a second
-    start, judged by the same cost: exact noise-free, and at 1 px as accurate as a
-    moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact; and the
+    stage cannot express the GEM at rest, ``(0, I)``, and a refinement started from its
+    estimate alone ends, noise-free, 0.9° and 180° off on 2 of 8 such problems, and at
+    1 px gives successes up to 1.1° off (docs/reliability.md). The pose at rest is a
+    second start, judged by the same cost: exact noise-free, and at 1 px as accurate as
+    a moving rig's estimate; and a rig that moves by 1 cm, noise-free, exact; and the
     refinement at rest converges within its steps where it converges linearly; and
     locally central rays at rest, where it may not converge, give the rig at rest."""
     f = lambda p: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
@@ -249,8 +249,8 @@ def test_rig_at_rest_with_origins():
     assert est.result == gj.RESULTS.successful
     np.testing.assert_allclose(est.t, p.t, atol=1e-12)
     # Mixed rays at rest, 1 px: Gauss-Newton converges only linearly there (the locally
-    # central pairs' baselines vanish); these two ran out of its 30 steps before the
-    # extrapolation of parallel, shrinking steps (README, "Reliability", near rest).
+    # central pairs' baselines vanish); these two run out of its 30 steps without the
+    # extrapolation of parallel, shrinking steps (docs/reliability.md, near rest).
     for seed in (23, 38):
         p = sim.make_problem(jax.random.key(seed), num_points=N, mode="mixed", noise_px=1.0,
                              **rest)
@@ -258,11 +258,11 @@ def test_rig_at_rest_with_origins():
         assert est.result == gj.RESULTS.successful and int(est.steps) < 30
         assert float(sim.rotation_error_deg(est.R, p.R)) < 0.1
     # Locally central rays at rest, 1 px: no baseline at all, and Gauss-Newton may not
-    # settle (it ran out of 30 steps on 35 % of 256 such problems: README,
-    # "Reliability", a rig at rest in the pipeline). Where it runs out of steps (here
-    # after one, so that it does whatever the rounding) the rig is at rest within the
-    # noise: the rotation fit to the bearings alone, about the lines' meeting point
-    # (t ≈ 0); a moving rig's run out of steps stays so.
+    # settle (it ran out of 30 steps on 35 % of 256 such problems: docs/reliability.md,
+    # a rig at rest in the pipeline). Where it runs out of steps (here after one, so
+    # that it does whatever the rounding) the rig is at rest within the noise: the
+    # rotation fit to the bearings alone, about the lines' meeting point (t ≈ 0); a
+    # moving rig's run out of steps stays so.
     # One compilation for the estimates and the gradient check below: the value and
     # gradient of a scalar of the pose, with the estimate as auxiliary output.
     def loss(l1, l2, o1, o2):

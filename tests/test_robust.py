@@ -71,11 +71,10 @@ def test_origins_pivot_cross_camera():
 def test_refine_reports_a_length_of_t_that_the_data_leave_open():
     """A rig that only translates, each point seen by the same camera in both frames:
     every camera's baseline is ``t``, so the cost is flat along ``t̂`` and the length
-    of ``t`` is not determined. ``refine`` from the true pose (noise-free) used to
-    return it as metric (and the pipeline, from its own start, ``‖t‖`` up to 1e5
-    times too long); now the rotation, the unit direction of ``t`` and
-    ``scale_observable`` False. With a small rotation (0.05 rad) the same problems
-    are metric and exact."""
+    of ``t`` is not determined. ``refine`` from the true pose (noise-free) returns
+    the rotation, the unit direction of ``t`` and ``scale_observable`` False (reported
+    as metric, the pipeline's ``‖t‖`` from its own start would be up to 1e5 times too
+    long). With a small rotation (0.05 rad) the same problems are metric and exact."""
     keys = jax.random.split(jax.random.key(5), 64)
     dirs = jax.random.normal(jax.random.key(6), (64, 3))
     dirs = dirs / jnp.linalg.norm(dirs, axis=1, keepdims=True)
@@ -93,12 +92,12 @@ def test_refine_reports_a_length_of_t_that_the_data_leave_open():
 def test_refine_from_the_twisted_pair_fails_or_turns_back():
     """A rig 100 m from a 6 m scene (1 px, mixed rays, rotation 1 rad) is nearly
     central there, and the twisted pair of its pose, ``(H R, ±t)`` with ``H`` the half
-    turn about ``t̂``, is a local minimum of the geometric cost. Refined from it, every
-    result used to be a success 177-180° off (metric or direction only). Now a metric
-    minimum that most rays with parallax contradict is ``rays_behind`` (NaN), and a
-    direction-only one is turned back by the depths' signs (a few degrees off, as
-    direction-only rotations are in this family); from the true pose, none is
-    flagged."""
+    turn about ``t̂``, is a local minimum of the geometric cost. Refined from it,
+    without the depths' test, every result is a success 177-180° off (metric or
+    direction only). A metric minimum that most rays with parallax contradict is
+    ``rays_behind`` (NaN), and a direction-only one is turned back by the depths'
+    signs (a few degrees off, as direction-only rotations are in this family); from
+    the true pose, none is flagged."""
 
     def family(k):
         k1, k2, k3 = jax.random.split(k, 3)
@@ -218,12 +217,13 @@ def test_robust_straight_motion_leaves_the_scale_open():
     """Locally central rays of a rig that only translates: every camera's baseline is
     ``t``, so its length is not observable. Noise-free, 25 % outliers: the exact
     rotation and inlier set, the exact direction of ``t`` as a unit vector with
-    `scale_observable` False. Before, the samples' scales (noise over noise, down to
-    1e-13 m) sent ``t`` to rounding level and through zero to ``−t``, and the
-    cheirality test then rejected most true inliers (F1 0.05-0.5 on 8 of 64). At 1 px
+    `scale_observable` False. Left to the samples' scales (noise over noise, down to
+    1e-13 m), ``t`` goes to rounding level and through zero to ``−t``, and the
+    cheirality test then rejects most true inliers (F1 0.05-0.5 on 8 of 64). At 1 px
     the direction and the inliers hold too. At rest (``t = 0``) every epipolar
     geometry with ``R`` fits, wrong matches too: the rotation alone is fit, ``t = 0``
-    (before: wrong matches accepted, F1 0.945 over 128 noise-free problems)."""
+    (with ``t`` free, wrong matches are accepted: F1 0.945 over 128 noise-free
+    problems)."""
     probs = _straight(11, outlier_fraction=0.25)
     est = _run(probs, 1e-7)
     assert np.all(np.asarray(est.result._value) == 0)
@@ -322,7 +322,7 @@ def test_robust_nearly_central_rig():
     determined and the final refinement may run off along it. The rotation is kept
     (success, under 0.5°); a refinement that did not converge says so (`refined`
     False), and a runaway scale comes back as a unit `t` with `scale_observable`
-    False. Before the cheirality test two of these twelve were silent twisted pairs,
+    False. Without the cheirality test two of these twelve are silent twisted pairs,
     180° off with a success code."""
     for seed in (4, 5, 6):
         probs = _problems(B, seed=seed, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
