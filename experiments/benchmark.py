@@ -20,6 +20,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402  (first: sets the host device count)
+from _report import parse, Capture, add_page_argument, atomic_write, printed_sections, write_page  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -70,7 +71,8 @@ def parse_args(argv=None):
                     help="also time jaxopt's Levenberg-Marquardt among the back ends")
     ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))), "results", "benchmark.json"))
-    return ap.parse_args(argv)
+    add_page_argument(ap)
+    return parse(ap, argv)
 
 
 def _stage_fns():
@@ -368,6 +370,22 @@ def versions():
 
 def main(argv=None):
     args = parse_args(argv)
+    with Capture() as cap:
+        out = _measure(args)
+    intro = (
+        "Throughput and latency of each stage of `gem_jax.estimate_relative_pose` "
+        "(linear, constrained, refine, pipeline), PoseLib's refinement "
+        "(`refine_generalized_relative_pose`) timed in the same run on the same problems "
+        "from the same start, one problem's trace/lower/compile times and latency, and "
+        "refinement back ends on identical problems. gem_jax batches run through "
+        "`jax.jit(gem_jax.batched(...))` over all devices; compile time (first call) is "
+        "apart from the steady state (best of the repeats); PoseLib runs on one core.")
+    sections = printed_sections(cap.text)
+    write_page("benchmark", "Speed", intro, sections, out, page_dir=args.page_dir,
+               argv=[__file__, *args.argv])
+
+
+def _measure(args):
     devs, device_note = select_device(args)
     args.devs = devs
     print(f"backend {devs[0].platform}, devices {devs}, {args.points} points, "
@@ -376,17 +394,19 @@ def main(argv=None):
     base = poselib_baseline(args, rows, used)
     lat = latency_and_compile(args)
     back = backends(args)
-    print("\n| stage | dtype | batch | us/problem | problems/s | compile (s) |")
+    print("\nEvery stage (gem_jax; per problem at each batch size):")
+    print("| stage | dtype | batch | us/problem | problems/s | compile (s) |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['stage']} | {r['dtype']} | {r['batch']} | {r['per_problem_us']:.1f} | "
               f"{r['problems_per_s']:.0f} | {r['compile_s']:.2f} |")
-    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as fh:
-        json.dump(dict(backend=devs[0].platform, devices=[str(d) for d in devs],
-                       device_note=device_note, versions=versions(), config={k: v for k, v in vars(args).items() if k != "devs"},
-                       rows=rows, poselib=base, latency=lat, backends=back), fh, indent=2)
+    out = dict(backend=devs[0].platform, devices=[str(d) for d in devs],
+               device_note=device_note, versions=versions(),
+               config={k: v for k, v in vars(args).items() if k != "devs"},
+               rows=rows, poselib=base, latency=lat, backends=back)
+    atomic_write(args.json, json.dumps(out, indent=2, default=str))
     print(f"\nwritten {args.json}")
+    return out
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
 from _common import (  # noqa: E402
     inlier_f1, poselib_robust_pairs, pycolmap_robust_pairs, use_all_cpu_cores,
 )
@@ -55,7 +56,8 @@ def parse_args(argv=None):
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "colmap_rig"))
-    return ap.parse_args(argv)
+    add_page_argument(ap)
+    return parse(ap, argv)
 
 
 def make_dataset(args):
@@ -217,12 +219,28 @@ def main(argv=None):
     print(f"gem_jax: one batched call over {len(pairs)} pairs padded to {n} matches; "
           f"compile {first - dt * len(pairs):.1f} s")
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "summary.md"), "w") as fh:
-        fh.write(table + "\n")
-    with open(os.path.join(args.out, "run.json"), "w") as fh:
-        json.dump(dict(args=vars(args), sizes=sizes, summary=summary,
-                       per_pair={k: [list(map(float, r)) for r in v] for k, v in rows.items()}),
-                  fh, indent=1)
+    atomic_write(os.path.join(args.out, "summary.md"), table + "\n")
+    atomic_write(os.path.join(args.out, "run.json"), json.dumps(
+        dict(args=vars(args), sizes=sizes, summary=summary,
+             per_pair={k: [list(map(float, r)) for r in v] for k, v in rows.items()}), indent=1))
+    cross = float(np.mean(np.concatenate([p[2] != p[3] for p in pairs])))
+    inl = float(np.mean(np.concatenate([p[4] for p in pairs])))
+    intro = (
+        f"COLMAP's own synthetic multi-camera rig (`pycolmap.synthesize_dataset`): one rig "
+        f"of {args.cameras} SIMPLE_RADIAL cameras (with distortion), {len(frames)} frames, "
+        f"{args.points3D} points, `inlier_match_ratio={args.inlier_ratio:g}`, "
+        f"{args.noise_px:g} px keypoint noise; all {len(pairs)} pairs of frames, every "
+        f"match between any camera of one frame and any camera of the other "
+        f"({min(sizes)}–{n} matches per pair, {inl:.0%} right, {cross:.0%} cross-camera). "
+        f"Rays through each camera's `cam_ray_from_img`; threshold {args.threshold_px:g} px "
+        f"({thr:.3g} rad). gem_jax: one batched call over all pairs (padded with weight 0, "
+        f"with the rays' origins), compile {first - dt * len(pairs):.1f} s excluded; "
+        f"PoseLib's `estimate_generalized_relative_pose` and pycolmap's (at most "
+        f"{args.colmap_max_trials} RANSAC trials; no nonlinear refinement) per call on one "
+        f"core. Translations in the rig's units; success: rotation error < 1°.")
+    write_page("colmap_rig", "COLMAP rig", intro, [("Results", table)],
+               dict(summary=summary, sizes=sizes, config=vars(args)), page_dir=args.page_dir,
+               argv=[__file__, *args.argv])
     try:
         import matplotlib
 

@@ -27,6 +27,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402,F401  (first: sets the host device count)
+from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -168,43 +169,71 @@ def run_config(name, count, points, kw, extra, seed):
                 seconds=wall, **extra_fields)
 
 
+def _config_path(args, i):
+    return os.path.join(args.json + ".d", f"{i:03d}.json")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scale", type=float, default=1.0, help="problems per config × scale")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--configs", nargs="+", default=None)
     ap.add_argument("--json", default=os.path.join(os.path.dirname(HERE), "results", "fuzz.json"))
-    args = ap.parse_args(argv)
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the configurations that an earlier run with the same --scale "
+                         "and --seed wrote to <--json>.d/ (each is written as it finishes)")
+    add_page_argument(ap)
+    args = parse(ap, argv)
     rows = []
     for i, (name, count, points, kw, extra) in enumerate(CONFIGS):
         if args.configs and name not in args.configs:
             continue
         n = max(32, int(count * args.scale))
-        r = run_config(name, n, points, kw, extra, args.seed + i)
+        key = dict(name=name, n=n, seed=args.seed)
+        path = _config_path(args, i)
+        saved = None
+        if args.resume and os.path.exists(path):
+            with open(path) as fh:
+                saved = json.load(fh)
+        if saved is not None and saved.get("key") == key:
+            r = saved["row"]
+        else:
+            r = run_config(name, n, points, kw, extra, args.seed + i)
+            atomic_write(path, json.dumps(dict(key=key, row=r)))
         rows.append(r)
         print(json.dumps(r), flush=True)
-    print("\n| configuration | problems | crashes | silent failures | failures with a pose "
-          "| failure codes | successes > 5° off | t direction > 5° off | scale unobservable "
-          "| median rot. (deg) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    lines = ["| configuration | problems | crashes | silent failures | failures with a pose "
+             "| failure codes | successes > 5° off | t direction > 5° off | scale unobservable "
+             "| median rot. (deg) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         codes = ", ".join(f"{k} {v}" for k, v in r.get("failure_codes", {}).items()) or "none"
-        print(f"| {r['config']} | {r['problems']} | {r['crashes']} | {r.get('silent_failures', '-')} "
-              f"| {r.get('failures_with_pose', '-')} | {codes} | {r.get('gross_over_5deg', '-')} "
-              f"| {r.get('t_dir_over_5deg', '-')} | {r.get('scale_unobservable', '-')} "
-              f"| {r.get('median_rot_deg', float('nan')):.3g} |")
+        lines.append(
+            f"| {r['config']} | {r['problems']} | {r['crashes']} | {r.get('silent_failures', '-')} "
+            f"| {r.get('failures_with_pose', '-')} | {codes} | {r.get('gross_over_5deg', '-')} "
+            f"| {r.get('t_dir_over_5deg', '-')} | {r.get('scale_unobservable', '-')} "
+            f"| {r.get('median_rot_deg', float('nan')):.3g} |")
     total = sum(r["problems"] for r in rows)
-    print(f"\n{total} problems in all; crashes {sum(r['crashes'] for r in rows)}, silent failures "
-          f"{sum(r.get('silent_failures', 0) for r in rows)}, failures with a pose "
-          f"{sum(r.get('failures_with_pose', 0) for r in rows)}")
+    notes = [f"{total} problems in all; crashes {sum(r['crashes'] for r in rows)}, silent "
+             f"failures {sum(r.get('silent_failures', 0) for r in rows)}, failures with a pose "
+             f"{sum(r.get('failures_with_pose', 0) for r in rows)}."]
     f32 = next((r for r in rows if "f32_over_f64_median" in r), None)
     if f32:
-        print(f"float32 vs float64 on the same {f32['problems']} problems: median rot. error "
-              f"ratio {f32['f32_over_f64_median']:.4f}, failures {f32['f32_failures']} vs "
-              f"{f32['f64_failures']} ({f32['f32_fails_where_f64_succeeds']} fail only in float32)")
-    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as fh:
-        json.dump(dict(rows=rows, total=total, versions=dict(jax=jax.__version__)), fh, indent=2)
+        notes.append(
+            f"float32 against float64 on the same {f32['problems']} problems: median rotation "
+            f"error ratio {f32['f32_over_f64_median']:.4f}, failures {f32['f32_failures']} "
+            f"against {f32['f64_failures']} ({f32['f32_fails_where_f64_succeeds']} fail only "
+            f"in float32).")
+    table = "\n".join(lines)
+    print("\n" + table + "\n\n" + "\n".join(notes))
+    atomic_write(args.json, json.dumps(dict(rows=rows, total=total,
+                                            versions=dict(jax=jax.__version__)), indent=2))
+    doc = (__doc__ or "").split("\n\n")
+    intro = ("Every public estimator on many configurations, each problem's result code and "
+             "pose checked. " + " ".join(doc[2].split()) if len(doc) > 2 else "")
+    write_page("fuzz", "Fuzzing", intro, [("Results", table + "\n\n" + " ".join(notes))],
+               dict(rows=rows, total=total, config=vars(args)), page_dir=args.page_dir,
+               argv=[__file__, *args.argv])
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ timings).
 
 import argparse
 import csv
+import io
 import importlib.metadata as md
 import json
 import os
@@ -25,6 +26,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+
+from _report import parse, add_page_argument, atomic_write, page_paths, write_page  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -57,7 +60,11 @@ def parse_args(argv=None):
                     help="trials per level for PoseLib (default: all)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "noise_sweep"))
     ap.add_argument("--no-progress", action="store_true")
-    return ap.parse_args(argv)
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the noise levels that an earlier run with the same arguments "
+                         "wrote to --out/levels/ (each level is written there as it finishes)")
+    add_page_argument(ap)
+    return parse(ap, argv)
 
 
 def _versions():
@@ -191,7 +198,14 @@ def run(args):
     if have_poselib:
         timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
     t_start = time.perf_counter()
+    run_key = _run_key(args)
     for li, lv in enumerate(args.noise_levels):
+        done = _load_level(args, li, run_key)
+        if done is not None:  # --resume: this level is on disk from an earlier run
+            rows += done
+            bar.update(len(jax_methods) + int(have_poselib))
+            continue
+        first_row = len(rows)
         keys, padded = C.shard_keys(args.seed, li, args.trials)
         probs = jax.block_until_ready(gen(keys, jnp.asarray(lv, dtype)))
         results = {}
@@ -247,6 +261,7 @@ def run(args):
                                  t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
                                  result=int(code[i]), steps=-1, scale_observable=True))
             bar.update(1)
+        _save_level(args, li, run_key, rows[first_row:])
     bar.close()
     wall = time.perf_counter() - t_start
     methods_out = jax_methods + (["poselib"] if have_poselib else [])
@@ -261,13 +276,13 @@ def run(args):
             f"metric scale; 'direction only': successes that return the direction of t "
             f"only); failures counted from result codes."
             + ("" if have_poselib or not want_poselib else " PoseLib not installed: skipped."))
-    with open(os.path.join(args.out, "trials.csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(os.path.join(args.out, "trials.csv"), buf.getvalue())
     md_text = markdown(table, note)
-    with open(os.path.join(args.out, "summary.md"), "w") as fh:
-        fh.write(md_text)
+    atomic_write(os.path.join(args.out, "summary.md"), md_text)
     pngs = plot(table, methods_out, args.out)
     n_problems = args.trials * len(args.noise_levels)
     for m in fns:
@@ -280,12 +295,76 @@ def run(args):
                 devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
                 platform=platform.platform(), wall_time_s=wall, timings=timings,
                 summary=table, files=["trials.csv", "summary.md"] + [os.path.basename(p) for p in pngs])
-    with open(os.path.join(args.out, "run.json"), "w") as fh:
-        json.dump(meta, fh, indent=2, default=str)
+    atomic_write(os.path.join(args.out, "run.json"), json.dumps(meta, indent=2, default=str))
+    _page(args, table, md_text, pngs, timings, wall)
     print(md_text)
     print(f"wall time {wall:.1f} s on {len(jax.devices())} {jax.default_backend()} device(s); "
           f"outputs in {args.out}")
     return meta
+
+
+# Arguments that do not change the measured rows.
+_NOT_IN_KEY = ("resume", "no_progress", "page_dir", "out", "argv")
+
+
+def _run_key(args):
+    return json.dumps({k: v for k, v in sorted(vars(args).items()) if k not in _NOT_IN_KEY})
+
+
+def _level_path(args, li):
+    return os.path.join(args.out, "levels", f"{li:03d}.json")
+
+
+def _save_level(args, li, run_key, rows):
+    """One noise level's rows, written atomically as soon as the level is done."""
+    atomic_write(_level_path(args, li), json.dumps(dict(key=run_key, rows=rows)))
+
+
+def _load_level(args, li, run_key):
+    """With ``--resume``: that level's rows from an earlier run with the same arguments
+    (floats round-trip exactly through JSON), else None."""
+    if not args.resume:
+        return None
+    try:
+        with open(_level_path(args, li)) as fh:
+            saved = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    return saved["rows"] if saved.get("key") == run_key else None
+
+
+def _page(args, table, md_text, pngs, timings, wall):
+    """``docs/benchmarks/noise_sweep.md`` (with the plots beside it) and its JSON."""
+    import shutil
+
+    if args.page_dir != "":
+        folder = os.path.dirname(page_paths("noise_sweep", args.page_dir)[0])
+        os.makedirs(folder, exist_ok=True)
+        for p in pngs:
+            shutil.copyfile(p, os.path.join(folder, "noise_sweep_" + os.path.basename(p)))
+    intro = (
+        "Constrained against unconstrained linear estimates, the geometric refinement and "
+        "PoseLib's refinement (`refine_generalized_relative_pose`, started from the same "
+        "constrained estimate) on OpenGV's non-central protocol (`gem_jax.sim`): every "
+        "method sees the same problems. Rotation errors in degrees, translation errors in "
+        "metres; medians and means over the trials with a successful result code. PoseLib "
+        "takes pinhole points, so trials with a ray behind its camera are counted as its "
+        "failures. Per-trial rows: `results/noise_sweep/trials.csv`.")
+    figures = ("![median rotation error against noise](noise_sweep_rotation.png)\n\n"
+               "![median translation error against noise](noise_sweep_translation.png)")
+    timing = "\n".join(
+        ["| method | compile and first call (s) | µs per problem after compile |",
+         "|---|---|---|"]
+        + [f"| {m} | {t.get('compile_and_first_s') or float('nan'):.1f} | "
+           f"{t.get('per_problem_us_after_compile', t.get('solver_per_problem_us', float('nan'))):.1f} |"
+           for m, t in timings.items()]
+        + ["", f"Wall time of the sweep: {wall:.1f} s (PoseLib: its solver's time per problem)."])
+    write_page("noise_sweep", "Noise sweep", intro,
+               [("Results", md_text), ("Figures", figures), ("Timings", timing)],
+               dict(summary=table, timings=timings, wall_time_s=wall,
+                    config={k: v for k, v in vars(args).items() if k != 'argv'}),
+               page_dir=args.page_dir,
+               argv=[__file__, *args.argv])
 
 
 if __name__ == "__main__":

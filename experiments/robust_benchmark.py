@@ -25,6 +25,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+from _report import parse, add_page_argument, atomic_write, versions, write_page  # noqa: E402
 from _common import (  # noqa: E402
     camera_bearings, inlier_f1, poselib_available, poselib_robust_pairs, pycolmap_robust_pairs,
     use_all_cpu_cores,
@@ -64,7 +65,8 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
                                                   "robust_benchmark.json"))
-    return ap.parse_args(argv)
+    add_page_argument(ap)
+    return parse(ap, argv)
 
 
 def _motion(key, args, dtype):
@@ -205,26 +207,39 @@ def main(argv=None):
                          f"counting their poses: {r['success_any_code']:.3f}), mean samples "
                          f"{r['mean_samples']:.0f}, scale observable "
                          f"{r['scale_observable']:.3f}" if "mean_samples" in r else ""), flush=True)
-    print("\n| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
-          "| t direction median (deg) | inlier F1 median / mean | ms per problem |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['outliers']:.0%} | {r['method']} | {r['success']:.3f} | "
-              f"{r['rot_median_deg']:.4f} | {r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
-              f"{r['t_dir_median_deg']:.3f} | "
-              f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    import importlib.metadata as md
-    versions = {}
-    for p in ("jax", "jaxlib", "equinox", "optimistix", "poselib", "pycolmap", "numpy"):
-        try:
-            versions[p] = md.version(p)
-        except md.PackageNotFoundError:
-            pass
-    with open(args.out, "w") as fh:
-        json.dump(dict(args=vars(args), versions=versions, devices=str(jax.devices()),
-                       rows=rows), fh, indent=1)
+    table = "\n".join(
+        ["| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
+         "| t direction median (deg) | inlier F1 median / mean | ms per problem |",
+         "|---|---|---|---|---|---|---|---|---|"]
+        + [f"| {r['outliers']:.0%} | {r['method']} | {r['success']:.3f} | "
+           f"{r['rot_median_deg']:.4f} | {r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
+           f"{r['t_dir_median_deg']:.3f} | "
+           f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |"
+           for r in rows])
+    print("\n" + table)
+    atomic_write(args.out, json.dumps(dict(args=vars(args), versions=versions(),
+                                           devices=str(jax.devices()), rows=rows), indent=1))
     print(f"wrote {args.out}")
+    intro = (
+        f"LO-RANSAC with wrong matches: `gem_jax.estimate_relative_pose_robust` against "
+        f"PoseLib's `estimate_generalized_relative_pose` (5+1 minimal solver, default "
+        f"options, `max_epipolar_error` = the threshold) and pycolmap's "
+        f"`estimate_generalized_relative_pose` (generalized 6-point solver, no nonlinear "
+        f"refinement) on the same problems in the same run. OpenGV's non-central protocol "
+        f"(`gem_jax.sim`): 4 cameras at 0.5 m, 120° field of view, {args.points} "
+        f"{args.mode.replace('_', ' ')} correspondences, {args.noise_px:g} px uniform noise "
+        f"of an 800 px camera; a fraction of the frame-2 bearings replaced by random pixels "
+        f"of the same camera. Every method: threshold {args.threshold_px:g} px of Sampson "
+        f"error (gem_jax: {args.threshold_px:g}/800 rad). {args.trials} problems per level "
+        f"for gem_jax, the first {args.peer_trials} for PoseLib and the first "
+        f"{args.colmap_trials} for pycolmap (seconds per call; few problems, not a "
+        f"statistic), and gem_jax's figures on PoseLib's problems too. Success: rotation "
+        f"error < 1° and a successful result code. Time: gem_jax per problem from one "
+        f"batched call over all problems (`batch_size=1`, all devices), the peers per call "
+        f"on one core. `t direction`: the angle between the estimated and the true `t`.")
+    write_page("robust_benchmark", "Robust estimation", intro, [("Results", table)],
+               dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
+               argv=[__file__, *args.argv])
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from ._compile import COMPILER_OPTIONS
+
 
 def _chunked(fn, size, args):
     """``fn`` over the leading axis of ``args`` (one device's share) as ``lax.map`` over
@@ -61,7 +63,7 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
       batch sorted by difficulty still balances; every device's share is padded
       locally; the compiled program is cached by ``batched``'s returned function; the
       results are gathered back into the input order once all devices are done.
-      Returns arrays on the default device.
+      Compiled with :data:`gem_jax.COMPILER_OPTIONS`.
     - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …), the program must hand
       back one array of ``n`` rows, and an array that is not split evenly over the
       devices would be moved between them *inside* the program (a collective waiting
@@ -92,7 +94,11 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         return jax.shard_map(functools.partial(lambda *a, s: _chunked(fn, s, a), s=size),
                              mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2))
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2), compiler_options=COMPILER_OPTIONS)
+    def one_device(n, dev, size, args):
+        return _chunked(fn, size, args)
+
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2), compiler_options=COMPILER_OPTIONS)
     def dealt(n, devs, size, args):
         # Round-robin: row k * q + i of the padded batch is problem i * D + k.
         d = len(devs)
@@ -130,8 +136,10 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         if traced:
             d = max(k for k in range(1, d + 1) if n % k == 0)
         if d == 1:
-            with jax.default_device(devs[0]) if not traced else _nullcontext():
+            if traced:
                 return _chunked(fn, min(batch_size, n), args)
+            with jax.default_device(devs[0]):
+                return one_device(n, devs[0], min(batch_size, n), args)
         size = min(batch_size, -(-n // d))
         if traced:
             return sharded(args, devs[:d], size)
@@ -144,10 +152,3 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
 
     return run
 
-
-class _nullcontext:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False

@@ -40,7 +40,8 @@ def _read(folder):
 def one_device_sweep(tmp_path_factory):
     """Run in this process (sharing compiled code with the other in-process runs)."""
     out = str(tmp_path_factory.mktemp("sweep1"))
-    noise_sweep.run(noise_sweep.parse_args(SWEEP_ARGS + ALL + ["--out", out]))
+    noise_sweep.run(noise_sweep.parse_args(SWEEP_ARGS + ALL + ["--out", out,
+                                                               "--page-dir", out]))
     return out
 
 
@@ -60,15 +61,58 @@ def test_noise_sweep_outputs(one_device_sweep):
     assert meta["versions"]["jax"] and meta["wall_time_s"] > 0
 
 
-def test_noise_sweep_same_numbers_on_two_devices(one_device_sweep, tmp_path):
+def test_benchmark_page_is_stamped(one_device_sweep):
+    """The page generator on a tiny run: the page and its JSON carry the command, the
+    date, the machine, the versions and the commit, and the measured table."""
+    with open(os.path.join(one_device_sweep, "noise_sweep.md")) as fh:
+        page = fh.read()
+    with open(os.path.join(one_device_sweep, "noise_sweep.json")) as fh:
+        data = json.load(fh)
+    s = data["stamp"]
+    assert s["command"].startswith("python ") and "--trials 6" in s["command"]
+    assert s["date"][:2] == "20" and s["machine"]["cores"] >= 1 and s["machine"]["devices"] >= 1
+    assert s["versions"]["jax"] and s["versions"]["python"]
+    assert s["commit"] is None or len(s["commit"]) >= 12
+    for field in (s["command"], s["date"], s["versions"]["jax"], str(s["commit"])):
+        assert field in page
+    assert "| refined_geometric | 1 |" in page
+    assert [r["method"] for r in data["results"]["summary"]][:1] == ["linear"]
+
+
+def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
+    """Two devices, killed with SIGKILL once its first noise level is on disk, then
+    resumed: the levels on disk are kept as they are, the rest computed, and the rows
+    equal the one-device run's."""
+    import signal
+    import time
+
     out = str(tmp_path / "sweep2")
     methods = ["--methods", "linear", "refined_geometric"]
-    _run([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
-         + methods + ["--out", out],
-         {"XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"})
+    levels = ["--noise-levels", "0", "1", "2", "3", "4", "5", "6", "7"]
+    cmd = ([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
+           + methods + levels + ["--out", out, "--page-dir", ""])
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    first = os.path.join(out, "levels", "000.json")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not os.path.exists(first) and proc.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert os.path.exists(first), proc.stderr.read().decode()[-2000:]
+    assert not os.path.exists(os.path.join(out, "trials.csv"))  # killed before the end
+    with open(first) as fh:
+        kept = json.load(fh)["rows"]
+    _run(cmd + ["--resume"], {"XLA_FLAGS": env["XLA_FLAGS"]})
     rows2, meta2 = _read(out)
+    assert len(meta2["devices"]) == 2 and len(rows2) == 2 * 8 * 6
+    for a, b in zip(kept, rows2):  # the killed run's level, as it wrote it
+        assert {k: str(v) for k, v in a.items()} == {k: str(v) for k, v in b.items()} or (
+            a["method"] == b["method"] and float(a["rot_err_deg"]) == float(b["rot_err_deg"]))
     rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
-    assert len(meta2["devices"]) == 2 and len(rows1) == len(rows2) == 24
+    rows2 = [r for r in rows2 if float(r["noise_px"]) <= 1]
+    assert len(rows1) == len(rows2) == 24
     for a, b in zip(rows1, rows2):
         assert a["method"] == b["method"] and a["trial"] == b["trial"]
         # atol: noise-free trials sit at the rounding floor (~1e-12), where a different
@@ -82,7 +126,7 @@ def test_failed_trial_is_counted_not_fatal(tmp_path):
     trial fails with a result code and the sweep still completes."""
     out = str(tmp_path / "sweep_fail")
     meta = noise_sweep.run(noise_sweep.parse_args(
-        SWEEP_ARGS + ["--rig", "axial", "--methods", "linear", "--out", out]))
+        SWEEP_ARGS + ["--rig", "axial", "--methods", "linear", "--out", out, "--page-dir", ""]))
     rows, _ = _read(out)
     assert len(rows) == 12 and all(int(r["result"]) != 0 for r in rows)
     assert [r["failures"] for r in meta["summary"]] == [6, 6]
@@ -97,10 +141,12 @@ def test_benchmark_small(tmp_path):
     benchmark.main(["--batch-sizes", "4", "--points", "30", "--repeats", "1",
                     "--dtypes", "float64", "--stages", "linear", "constrained", "--no-poselib",
                     "--no-backends", "--latency-options", "gem_jax", "--latency-calls", "3",
-                    "--json", out])
+                    "--json", out, "--page-dir", str(tmp_path)])
     with open(out) as fh:
         data = json.load(fh)
     assert {r["stage"] for r in data["rows"]} == {"linear", "constrained"}
+    with open(tmp_path / "benchmark.md") as fh:
+        assert "| linear | float64 | 4 |" in fh.read()
     for r in data["rows"]:
         assert r["per_problem_us"] > 0 and np.isfinite(r["problems_per_s"])
 
