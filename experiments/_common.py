@@ -69,16 +69,35 @@ def method_fn(method, *, solver="gauss_newton", max_steps=30):
     raise ValueError(f"unknown method {method!r}")
 
 
+def add_distributed_arguments(ap):
+    """The arguments of ``jax.distributed.initialize``: run one process per host (or per
+    GPU), each with its ``--process-id``; process 0 writes the outputs."""
+    g = ap.add_argument_group("several processes (jax.distributed)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="process 0's address, the same for every process")
+    g.add_argument("--num-processes", type=int, default=1)
+    g.add_argument("--process-id", type=int, default=0)
+
+
+def init_distributed(args):
+    """``jax.distributed.initialize`` from the arguments (nothing for one process)."""
+    if args.num_processes > 1:
+        if not args.coordinator:
+            raise ValueError("--num-processes > 1 needs --coordinator HOST:PORT")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+
+
 def batch_sharding():
-    """A 1-D mesh over all devices; the batch axis is split across it."""
-    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    """A 1-D mesh over this process's devices; the batch axis is split across it."""
+    mesh = Mesh(np.array(jax.local_devices()), ("batch",))
     return NamedSharding(mesh, P("batch"))
 
 
 def shard_keys(seed, level_index, trials):
     """PRNG keys for the trials of one noise level, padded to a multiple of the
     device count and sharded over the batch axis."""
-    nd = len(jax.devices())
+    nd = len(jax.local_devices())
     padded = -(-trials // nd) * nd
     keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), level_index), padded)
     return jax.device_put(keys, batch_sharding()), padded

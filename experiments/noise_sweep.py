@@ -64,6 +64,9 @@ def parse_args(argv=None):
                     help="keep the noise levels that an earlier run with the same arguments "
                          "wrote to --out/levels/ (each level is written there as it finishes)")
     add_page_argument(ap)
+    from _common import add_distributed_arguments
+
+    add_distributed_arguments(ap)
     return parse(ap, argv)
 
 
@@ -176,6 +179,9 @@ def run(args):
 
     import jax
 
+    import gem_jax as gj
+
+    C.init_distributed(args)
     jax.config.update("jax_enable_x64", args.dtype == "float64")
     import jax.numpy as jnp
 
@@ -199,8 +205,13 @@ def run(args):
         timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
     t_start = time.perf_counter()
     run_key = _run_key(args)
+    lead = jax.process_index() == 0  # with several processes, process 0 writes
     for li, lv in enumerate(args.noise_levels):
-        done = _load_level(args, li, run_key)
+        done = _load_level(args, li, run_key) if lead else None
+        if args.num_processes > 1:  # every process skips the levels process 0 has
+            flag = gj.broadcast_from_process_zero(b"1" if done is not None else b"0")
+            if flag == b"1" and not lead:
+                continue
         if done is not None:  # --resume: this level is on disk from an earlier run
             rows += done
             bar.update(len(jax_methods) + int(have_poselib))
@@ -211,15 +222,23 @@ def run(args):
         results = {}
         thr_px = args.robust_threshold_px or max(2.0, 3.0 * lv)
         thr = jnp.full(probs.lines1.shape[:1], thr_px / 800.0, dtype)  # sim's focal: 800 px
+        share = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, thr)
+        if args.num_processes > 1:  # this process's problems (round-robin)
+            idx = gj.process_indices(padded)
+            share = tuple(jnp.asarray(np.asarray(x)[idx]) for x in share)
         for m, f in fns.items():
-            est, dt = C.timed(f, probs.lines1, probs.lines2, probs.origins1, probs.origins2, thr)
+            est, dt = C.timed(f, *share)
             if timings[m]["compile_and_first_s"] is None:
                 timings[m]["compile_and_first_s"] = dt
             else:
                 timings[m]["run_s"] += dt
+            if args.num_processes > 1:
+                est = gj.gather_to_process_zero(est, padded)
             results[m] = est
             if m in jax_methods:
                 bar.update(1)
+        if not lead:
+            continue
         for m in jax_methods:
             est = results[m]
             re, ta, tr, tang = (np.asarray(a) for a in errs(est.R, est.t, probs.R, probs.t))
@@ -263,6 +282,9 @@ def run(args):
             bar.update(1)
         _save_level(args, li, run_key, rows[first_row:])
     bar.close()
+    if jax.process_index() != 0:
+        gj.broadcast_from_process_zero(None)  # wait for process 0's outputs, then exit
+        return None
     wall = time.perf_counter() - t_start
     methods_out = jax_methods + (["poselib"] if have_poselib else [])
     table = summarize(rows, methods_out, args.noise_levels, metric=args.rig != "central")
@@ -297,6 +319,8 @@ def run(args):
                 summary=table, files=["trials.csv", "summary.md"] + [os.path.basename(p) for p in pngs])
     atomic_write(os.path.join(args.out, "run.json"), json.dumps(meta, indent=2, default=str))
     _page(args, table, md_text, pngs, timings, wall)
+    if args.num_processes > 1:
+        gj.broadcast_from_process_zero(b"written")
     print(md_text)
     print(f"wall time {wall:.1f} s on {len(jax.devices())} {jax.default_backend()} device(s); "
           f"outputs in {args.out}")
@@ -304,7 +328,8 @@ def run(args):
 
 
 # Arguments that do not change the measured rows.
-_NOT_IN_KEY = ("resume", "no_progress", "page_dir", "out", "argv")
+_NOT_IN_KEY = ("resume", "no_progress", "page_dir", "out", "argv", "coordinator",
+               "num_processes", "process_id")
 
 
 def _run_key(args):

@@ -7,6 +7,11 @@ Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a
 
 from ._batch import batched as batched
 from ._compile import COMPILER_OPTIONS as COMPILER_OPTIONS
+from ._distributed import (
+    broadcast_from_process_zero as broadcast_from_process_zero,
+    gather_to_process_zero as gather_to_process_zero,
+    process_indices as process_indices,
+)
 from ._conventions import (
     cam_from_rig as cam_from_rig,
     invert_pose as invert_pose,

@@ -50,7 +50,7 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     estimation pipeline ran 5× faster per problem than one vmap over 4096 problems on
     one device (104 against 512 µs, ``experiments/benchmark.py``).
 
-    Devices (default ``jax.devices()``; on CPU start Python with
+    Devices (default ``jax.local_devices()``: this process's; on CPU start Python with
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` to get one per core). No
     device ever waits inside a compiled program for another device's share: XLA:CPU
     aborts the whole process when a collective waits longer than its timeout (40 s),
@@ -80,7 +80,10 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
 
     - `fn`: a function of one problem's arrays, returning a pytree of arrays.
     - `batch_size`: problems per vmapped chunk (a positive int).
-    - `devices`: the devices to split the batch over (default: all of ``jax.devices()``).
+    - `devices`: the devices to split the batch over (default: all of
+      ``jax.local_devices()``). Across processes and hosts, each process runs its own
+      share (:func:`gem_jax.process_indices`) and
+      :func:`gem_jax.gather_to_process_zero` assembles the batch.
 
     Raises ``ValueError`` for a bad ``batch_size``, no array argument, or arguments
     without a common leading (batch) axis.
@@ -128,7 +131,7 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
                 "every argument of a `batched` function needs the same leading "
                 "(batch) axis."
             )
-        devs = tuple(jax.devices() if devices is None else devices)
+        devs = tuple(jax.local_devices() if devices is None else devices)
         if not devs:
             raise ValueError("`devices` must name at least one device.")
         d = min(len(devs), -(-n // batch_size))  # no device with nothing but padding

@@ -164,3 +164,34 @@ def test_poselib_conventions_noise_free():
     R, t, _ = C.poselib_refine(host, R0, np.asarray(p.t) + 0.01)
     np.testing.assert_allclose(R, np.asarray(p.R), atol=1e-8)
     np.testing.assert_allclose(t, np.asarray(p.t), atol=1e-8)
+
+
+def test_noise_sweep_two_processes(one_device_sweep, tmp_path):
+    """Two processes with ``jax.distributed`` on 127.0.0.1 (one device each), each
+    computing its share of every level: process 0 writes the same rows as a one-process
+    run."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = str(tmp_path / "sweep_mp")
+    methods = ["--methods", "linear", "refined_geometric"]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1"
+    procs = [subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
+        + methods + ["--out", out, "--page-dir", "", "--coordinator", f"127.0.0.1:{port}",
+                     "--num-processes", "2", "--process-id", str(i)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, o[-2000:] + e[-3000:]
+    rows2, meta2 = _read(out)
+    rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
+    assert len(rows1) == len(rows2) == 24
+    for a, b in zip(rows1, rows2):
+        assert a["method"] == b["method"] and a["trial"] == b["trial"]
+        np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(float(a["t_err"]), float(b["t_err"]), rtol=1e-6, atol=1e-9)
+        assert a["result"] == b["result"]

@@ -9,7 +9,7 @@ behind it: the process hangs with the CPU idle (``py-spy dump --native`` shows
 ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``). gem_jax's estimators therefore
 call no LAPACK routine (``gem_jax/_small.py``).
 
-    python experiments/lapack_hang.py            # prints "no hang", or exits 1 with a traceback when hung
+    python experiments/investigations/lapack_hang.py          # prints "no hang", or exits 1 with a traceback when hung
 """
 
 import faulthandler

@@ -2,7 +2,7 @@
 start of the constrained estimate? Measured on the default protocol (120° field of
 view, 4 cameras, 100 points, locally central), same problems for every variant.
 
-    python experiments/projection_start.py [--trials 200] [--noise-px 1.0]
+    python experiments/investigations/projection_start.py [--trials 200] [--noise-px 1.0]
 """
 
 import argparse

@@ -1,0 +1,125 @@
+"""The README and the documentation: every ``python`` block runs as it stands, the site
+builds in strict mode, the API reference lists every public name, the README is short
+and its headline table is the one the benchmark pages give."""
+
+import glob
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+import report  # noqa: E402
+
+# Hand-written pages (the benchmark pages are written by the experiment scripts).
+PAGES = sorted(["README.md"] + [os.path.relpath(p, ROOT) for p in glob.glob(
+    os.path.join(ROOT, "docs", "*.md"))])
+_BLOCK = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+def _blocks(page):
+    with open(os.path.join(ROOT, page)) as fh:
+        return _BLOCK.findall(fh.read())
+
+
+# Each page's blocks run in order in one fresh interpreter (so blocks of a page share
+# their compilations, as a reader's session would), each in its own namespace.
+_RUNNER = """
+import sys, traceback
+blocks = {blocks!r}
+for i, src in enumerate(blocks):
+    try:
+        exec(compile(src, f"{page} python block {{i + 1}}", "exec"), {{"__name__": "__main__"}})
+    except Exception:
+        traceback.print_exc()
+        sys.exit(f"{page}: python block {{i + 1}} failed")
+"""
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if _blocks(p)])
+def test_python_blocks_run(page):
+    code = _RUNNER.format(blocks=_blocks(page), page=page)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+
+
+def test_readme_is_short_and_for_users():
+    with open(os.path.join(ROOT, "README.md")) as fh:
+        text = fh.read()
+    assert len(text.splitlines()) <= 150
+    heads = [h for h in re.findall(r"^## (.*)$", text, re.M)]
+    order = ["Install", "Two commands", "Quick example", "Headline", "Documentation",
+             "Citing", "License"]
+    found = [next(i for i, h in enumerate(heads) if h.startswith(o)) for o in order]
+    assert found == sorted(found), heads
+    ex = _blocks("README.md")
+    assert len(ex) == 1 and len(ex[0].splitlines()) <= 20
+
+
+def test_no_diary_in_readme_docs_code_or_tests():
+    """No dated history, sessions or task numbers outside the benchmark pages (whose
+    stamps carry the date of their run)."""
+    files = PAGES + [os.path.relpath(p, ROOT) for pat in ("gem_jax/*.py", "tests/*.py")
+                     for p in glob.glob(os.path.join(ROOT, pat))]
+    words = re.compile(r"\bsessions?\b(?!\")|\b20\d\d-\d\d-\d\d\b|\b(issue|task) \d+",
+                       re.I)
+    hits = []
+    for f in files:
+        if f.endswith("test_docs.py"):
+            continue
+        with open(os.path.join(ROOT, f)) as fh:
+            for n, line in enumerate(fh, 1):
+                if words.search(line.replace('scope="session"', "")):
+                    hits.append(f"{f}:{n}: {line.strip()[:100]}")
+    assert not hits, "\n".join(hits)
+
+
+def test_api_reference_lists_every_public_name():
+    import gem_jax
+    from gem_jax import sim
+
+    for mod, page in ((gem_jax, "gem_jax.md"), (sim, "sim.md")):
+        with open(os.path.join(ROOT, "docs", "api", page)) as fh:
+            listed = set(re.findall(r"^::: ([\w.]+)$", fh.read(), re.M))
+        public = {f"{mod.__name__}.{n}" for n in dir(mod)
+                  if not n.startswith("_") and not isinstance(getattr(mod, n), type(sys))}
+        assert public == listed, (public - listed, listed - public)
+
+
+def test_headline_table_is_generated_from_the_pages():
+    assert report.main(["--check"]) == 0
+    with open(os.path.join(ROOT, "README.md")) as fh:
+        readme = fh.read()
+    assert len(report.rows()) <= 2 + 8
+    for line in report.rows()[2:]:
+        assert line in readme
+
+
+def test_headline_table_from_a_tiny_page(tmp_path):
+    """The generator on a page the noise sweep's writer makes: the row carries the
+    page's figures."""
+    import json
+
+    (tmp_path / "noise_sweep.json").write_text(json.dumps(dict(stamp={}, results=dict(
+        summary=[dict(method="refined_geometric", noise_px=1.0, trials=7,
+                      failure_rate=0.0, rot_median=0.0123),
+                 dict(method="poselib", noise_px=1.0, trials=7, failure_rate=1 / 7,
+                      rot_median=0.0456)]))))
+    rows = report.rows(str(tmp_path), link="x/")
+    assert rows[2] == ("| [refinement from the same start, 1 px, 7 problems](x/noise_sweep.md) "
+                       "| 1.000 · 0.0123° | 0.857 · 0.0456° | — |")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None,
+                    reason="the docs extra is not installed")
+def test_mkdocs_build_strict(tmp_path):
+    env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
+    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q",
+                           "-d", str(tmp_path / "site")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
