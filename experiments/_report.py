@@ -199,24 +199,25 @@ class Capture:
 
 
 def printed_sections(text):
-    """The markdown tables of printed output with the lines printed just before each
-    (their captions), as ``(heading, markdown)`` pairs; the heading is the caption's
-    first sentence."""
-    blocks, cur, caption = [], [], []
-    for line in text.splitlines() + [""]:
-        if line.startswith("|"):
-            cur.append(line)
+    """The markdown tables of printed output, each under the line printed just before it
+    (its caption: the heading is the caption up to its first colon), then the rest of
+    the printed lines as one ``text`` block ("Printed figures"), as ``(heading,
+    markdown)`` pairs."""
+    lines = text.splitlines()
+    out, rest, i = [], [], 0
+    while i < len(lines):
+        if lines[i].startswith("|"):
+            j = i
+            while j < len(lines) and lines[j].startswith("|"):
+                j += 1
+            caption = rest.pop().strip() if rest and rest[-1].strip() else ""
+            head = caption.split(":")[0].strip() or "Table"
+            out.append((head, (caption + "\n\n" if caption else "") + "\n".join(lines[i:j])))
+            i = j
             continue
-        if cur:
-            blocks.append((caption, cur))
-            cur, caption = [], []
-        if line.strip():
-            caption.append(line.strip())
-        else:
-            caption = caption if cur else caption
-    out = []
-    for caption, table in blocks:
-        words = " ".join(caption[-3:])
-        head = (caption[-1] if caption else "Table").split(":")[0].split(". ")[0][:80]
-        out.append((head or "Table", (words + "\n\n" if words else "") + "\n".join(table)))
+        rest.append(lines[i])
+        i += 1
+    rest = [x for x in rest if x.strip()]
+    if rest:
+        out.append(("Printed figures", "```text\n" + "\n".join(rest) + "\n```"))
     return out

@@ -56,6 +56,9 @@ def parse_args(argv=None):
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "colmap_rig"))
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the peers' results per frame pair that an earlier run with the "
+                         "same arguments wrote to --out/peers.json (written pair by pair)")
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -175,6 +178,16 @@ def main(argv=None):
     dt = (time.perf_counter() - t0) / len(pairs)
 
     rows = {"gem_jax": [], "PoseLib": [], "pycolmap": []}
+    # The peers' results, pair by pair, kept on disk as they come (--resume keeps them).
+    run_key = {k: v for k, v in sorted(vars(args).items())
+               if k not in ("resume", "page_dir", "out", "argv")}
+    peers_file = os.path.join(args.out, "peers.json")
+    peers = {}
+    if args.resume and os.path.exists(peers_file):
+        with open(peers_file) as fh:
+            saved = json.load(fh)
+        if saved.get("key") == run_key:
+            peers = {int(i): v for i, v in saved["pairs"].items()}
     for i, pair in enumerate(pairs):
         gt, Rg, tg = pair[4], pair[5], pair[6]
         m = len(pair[0])
@@ -182,6 +195,11 @@ def main(argv=None):
         R, t = np.asarray(est.R[i]), np.asarray(est.t[i])
         e = _errors(R, t, Rg, tg) if ok else (np.inf, np.inf, np.inf)
         rows["gem_jax"].append((*e, inlier_f1(np.asarray(est.inliers[i])[:m], gt), dt))
+        if i in peers:
+            for name, r in peers[i].items():
+                rows[name].append(tuple(r))
+            continue
+        done = {}
         for name, fn_peer in (("PoseLib", lambda: run_poselib(pair, cameras, cams_from_rig, args.threshold_px)),
                               ("pycolmap", lambda: run_colmap(pair, cameras, cams_from_rig,
                                                               args.threshold_px, args.colmap_max_trials))):
@@ -192,10 +210,14 @@ def main(argv=None):
             except ImportError:
                 continue
             if out is None:
-                rows[name].append((np.inf, np.inf, np.inf, 0.0, np.nan))
-                continue
-            R, t, mask, sec = out
-            rows[name].append((*_errors(R, t, Rg, tg), inlier_f1(mask, gt), sec))
+                done[name] = (np.inf, np.inf, np.inf, 0.0, np.nan)
+            else:
+                R, t, mask, sec = out
+                done[name] = (*map(float, _errors(R, t, Rg, tg)), float(inlier_f1(mask, gt)), sec)
+            rows[name].append(done[name])
+        peers[i] = done
+        os.makedirs(args.out, exist_ok=True)
+        atomic_write(peers_file, json.dumps(dict(key=run_key, pairs=peers)))
 
     lines = ["| method | pairs | success (< 1°) | rot. median (deg) | rot. p90 (deg) | "
              "t median (rig units) | t p90 | inlier F1 median | ms per pair |",

@@ -65,6 +65,9 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
                                                   "robust_benchmark.json"))
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the outlier levels that an earlier run with the same arguments "
+                         "wrote to <--out>.d/ (each level is written there as it finishes)")
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -146,7 +149,18 @@ def main(argv=None):
           f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px"
           + ("" if args.straight is None else f", straight motion of {args.straight} m")
           + (f", rotation {args.rotation_rad} rad" if args.rotation_rad else ""))
+    run_key = {k: v for k, v in sorted(vars(args).items())
+               if k not in ("resume", "page_dir", "out", "argv")}
     for li, frac in enumerate(args.fractions):
+        level_file = os.path.join(args.out + ".d", f"{li:03d}.json")
+        if args.resume and os.path.exists(level_file):
+            with open(level_file) as fh:
+                saved = json.load(fh)
+            if saved.get("key") == run_key:
+                rows += saved["rows"]
+                print(f"  {frac:4.2f}: kept from {level_file}", flush=True)
+                continue
+        first_row = len(rows)
         keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
         probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
             k, num_points=args.points, noise_px=args.noise_px, fov_deg=120.0,
@@ -197,6 +211,7 @@ def main(argv=None):
                 ff.append(inlier_f1(pinl, gt[i]))
                 times.append(sec)
             rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer, tdp))
+        atomic_write(level_file, json.dumps(dict(key=run_key, rows=rows[first_row:])))
         for r in rows[-4:]:
             if r["outliers"] == frac:
                 print(f"  {frac:4.2f} {r['method']:>22s}: success {r['success']:.3f}, median rot "

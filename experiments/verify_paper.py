@@ -4,7 +4,7 @@ For each statement: the worst deviation over the poses, in float64 and float32, 
 relative to max(1, the largest entry of the reference quantity). Poses: ‖t‖
 log-uniform in [1e-6, 1e3] plus exact zeros, rotation angles uniform in [0, π] plus
 exact identities and half-turns. Statements are checked in their corrected form
-(docs/errata.md).
+("The paper in code", docs/paper.md, section Errata).
 
     python experiments/verify_paper.py [--poses 100000] [--seed 0]
 """

@@ -5,8 +5,9 @@
 ``l1 = (d1, m1)`` in frame 1 and ``l2 = (d2, m2)`` in frame 2.
 
 The eigen- and singular value decompositions follow Miraldo & Araujo, with the
-errata listed in ``docs/errata.md`` corrected. Write ``τ = ‖t‖``,
-``σ+ = (τ + √(τ² + 4)) / 2`` (so ``σ+ − 1/σ+ = τ``), ``Γ = [γ1, γ2, γ3] ∈ SO(3)`` with
+errata listed in "The paper in code" (``docs/paper.md``, section Errata) corrected.
+Write ``τ = ‖t‖``, ``σ+ = (τ + √(τ² + 4)) / 2`` (so ``σ+ − 1/σ+ = τ``),
+``Γ = [γ1, γ2, γ3] ∈ SO(3)`` with
 ``γ1 = t / τ``, ``σ(1) = σ+ / √(1 + σ+²)`` and ``σ(2) = 1 / √(1 + σ+²)``.
 At ``t = 0`` every singular value is 1 and ``U`` is not unique: ``γ1 = e1`` is used,
 with finite gradients.

@@ -1,7 +1,7 @@
 """One test per proposition and theorem of Miraldo & Araujo, named after it.
 
-Each asserts what holds (see docs/errata.md); where the printed statement is wrong,
-the test also shows that the misprint fails.
+Each asserts what holds (see "The paper in code", docs/paper.md, section Errata); where
+the printed statement is wrong, the test also shows that the misprint fails.
 """
 
 import jax
