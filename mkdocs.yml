@@ -64,6 +64,7 @@ nav:
       - COLMAP rig: benchmarks/colmap_rig.md
       - Speed: benchmarks/benchmark.md
       - Fuzzing: benchmarks/fuzz.md
+      - Scaling: benchmarks/scaling.md
   - Design notes: design.md
   - FAQ: faq.md
   - API reference:

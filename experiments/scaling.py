@@ -14,6 +14,7 @@ import argparse
 import csv
 import json
 import os
+import shlex
 import socket
 import subprocess
 import sys
@@ -129,13 +130,14 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--hopeless-points", type=int, default=100,
                     help="matches of the pair with no true match")
-    ap.add_argument("--sweep", nargs="+",
-                    default=["--trials", "512", "--noise-levels", "0.5", "1", "2", "3",
-                             "--methods", "linear", "refined_geometric"],
-                    help="arguments of the noise sweep timed on 1 and 2 processes")
+    ap.add_argument("--sweep", default="--trials 512 --noise-levels 0.5 1 2 3 --methods "
+                                        "linear refined_geometric",
+                    help="arguments of the noise sweep timed on 1 and 2 processes "
+                         "(one string: --sweep='--trials 64 --noise-levels 1')")
     ap.add_argument("--no-processes", action="store_true")
     add_page_argument(ap)
     args = parse(ap, argv)
+    args.sweep = shlex.split(args.sweep)
     sections, results = [], {}
 
     if not args.no_processes:
@@ -167,8 +169,8 @@ def main(argv=None):
               for p in runs],
             "",
             f"The {len(r1)} rows of `trials.csv`: {'the same methods, trials and result codes' if same else 'DIFFERENT'}; "
-            f"largest difference of a rotation error {diff:.2g}° (the chunks of the batch "
-            f"differ, which moves the last bits at the noise-free rounding floor).",
+            f"largest difference of a rotation error {diff:.2g}° (the problems are "
+            f"chunked differently, which can move the last bits).",
         ])))
 
     cost = []

@@ -90,7 +90,7 @@ def direction_error_deg(t, t_true):
 # venv): test_robust 130, test_estimators 130, test_experiments 109, test_refinement 85,
 # test_properties 39, test_core 39, test_paper 12, test_conventions 4. Files not
 # listed run last.
-_FILE_ORDER = ["test_robust.py", "test_estimators.py", "test_experiments.py",
+_FILE_ORDER = ["test_robust.py", "test_estimators.py", "test_experiments.py", "test_docs.py",
                "test_refinement.py", "test_properties.py", "test_core.py", "test_paper.py",
                "test_conventions.py"]
 

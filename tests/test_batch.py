@@ -26,7 +26,7 @@ _SCRIPT = textwrap.dedent("""
     import gem_jax as gj
 
     def uneven(x):
-        # x[0] turns of a scalar loop: the second half of the batch takes seconds.
+        # x[0] turns of a scalar loop: the slow problems take seconds.
         def body(c):
             return c[0] + 1, jnp.sin(c[1]) + 1e-3
         s = jax.lax.while_loop(lambda c: c[0] < x[0], body, (jnp.int32(0), x[1]))[1]
@@ -34,10 +34,10 @@ _SCRIPT = textwrap.dedent("""
 
     # 126: not whole chunks of 32 per device (the padding cut off after the devices'
     # shares was a collective); 127: odd, not even shares under jit. Directly, the
-    # problems are dealt round-robin; the slow half is then shared by both devices.
+    # problems are dealt round-robin; the slow ones then go to both devices.
     for n, fs in ((126, (jax.jit(gj.batched(uneven)), gj.batched(uneven))),
                   (127, (jax.jit(gj.batched(uneven)),))):
-        slow = jnp.arange(n) >= n // 2
+        slow = jnp.arange(n) >= n - 2  # the last two problems: the second device's
         x = jnp.stack([jnp.where(slow, 10_000_000, 10), jnp.arange(n) * 0.1], 1)
         x = x.astype(jnp.float32)
         ref = jax.vmap(uneven)(x)

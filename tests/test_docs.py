@@ -26,25 +26,29 @@ def _blocks(page):
         return _BLOCK.findall(fh.read())
 
 
-# Each page's blocks run in order in one fresh interpreter (so blocks of a page share
-# their compilations, as a reader's session would), each in its own namespace.
+# All blocks run in order in one fresh interpreter, each in its own namespace: blocks
+# that make the same call share its compilation, as in a reader's session.
 _RUNNER = """
-import sys, traceback
-blocks = {blocks!r}
-for i, src in enumerate(blocks):
+import sys, time, traceback
+T0 = time.time()
+for page, i, src in {blocks!r}:
     try:
-        exec(compile(src, f"{page} python block {{i + 1}}", "exec"), {{"__name__": "__main__"}})
+        exec(compile(src, f"{{page}} python block {{i}}", "exec"), {{"__name__": "__main__"}})
     except Exception:
         traceback.print_exc()
-        sys.exit(f"{page}: python block {{i + 1}} failed")
+        sys.exit(f"{{page}}: python block {{i}} failed")
+    print(f"{{page}}: python block {{i}} ran", round(time.time() - T0, 1), flush=True)
 """
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if _blocks(p)])
-def test_python_blocks_run(page):
-    code = _RUNNER.format(blocks=_blocks(page), page=page)
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                          text=True, timeout=900)
+def test_python_blocks_run():
+    blocks = [(p, i + 1, b) for p in PAGES for i, b in enumerate(_blocks(p))]
+    # A block that sets JAX's device count must come before JAX starts its backend.
+    blocks.sort(key=lambda x: "jax_num_cpu_devices" not in x[2])
+    assert len(blocks) >= 10
+    proc = subprocess.run([sys.executable, "-c", _RUNNER.format(blocks=blocks)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=1200)
+    print(proc.stdout)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
 
 
