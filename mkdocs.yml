@@ -65,6 +65,7 @@ nav:
       - Speed: benchmarks/benchmark.md
       - Fuzzing: benchmarks/fuzz.md
       - Scaling: benchmarks/scaling.md
+      - Program size: benchmarks/program_size.md
   - Design notes: design.md
   - FAQ: faq.md
   - API reference:

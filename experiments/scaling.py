@@ -119,7 +119,10 @@ def _sweep(processes, sweep_args, out):
         meta = json.load(fh)
     with open(os.path.join(out, "trials.csv")) as fh:
         rows = list(csv.DictReader(fh))
-    return wall, meta["wall_time_s"], rows
+    t = meta["timings"].values()
+    compile_s = sum(x.get("compile_and_first_s") or 0.0 for x in t)
+    run_s = sum(x.get("run_s", 0.0) for x in t)
+    return wall, meta["wall_time_s"], rows, compile_s, run_s
 
 
 def main(argv=None):
@@ -130,8 +133,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--hopeless-points", type=int, default=100,
                     help="matches of the pair with no true match")
-    ap.add_argument("--sweep", default="--trials 512 --noise-levels 0.5 1 2 3 --methods "
-                                        "linear refined_geometric",
+    ap.add_argument("--sweep", default="--trials 256 --noise-levels 1 2 --methods "
+                                        "refined_geometric robust --outlier-fraction 0.3",
                     help="arguments of the noise sweep timed on 1 and 2 processes "
                          "(one string: --sweep='--trials 64 --noise-levels 1')")
     ap.add_argument("--no-processes", action="store_true")
@@ -153,20 +156,29 @@ def main(argv=None):
             for a, b in zip(r1, r2))
         diff = max(abs(float(a["rot_err_deg"]) - float(b["rot_err_deg"])) for a, b in zip(r1, r2))
         results["processes"] = dict(wall_s={p: runs[p][0] for p in runs},
-                                    sweep_s={p: runs[p][1] for p in runs}, rows=len(r1),
+                                    sweep_s={p: runs[p][1] for p in runs},
+                                    compile_s={p: runs[p][3] for p in runs},
+                                    later_levels_s={p: runs[p][4] for p in runs}, rows=len(r1),
                                     same_rows=same, max_rot_err_diff_deg=diff)
         sections.append(("One process against two", "\n".join([
             f"`python experiments/noise_sweep.py {' '.join(args.sweep)}` with one device per "
             f"process (`XLA_FLAGS=--xla_force_host_platform_device_count=1`); two processes "
             f"with `jax.distributed` on 127.0.0.1, each computing every second problem of "
             f"each level, process 0 gathering the shares and running PoseLib and the "
-            f"statistics. Wall: the whole command (start-up and compilation included); sweep: "
-            f"the sweep's own time from its `run.json` (compilation included).",
+            f"statistics. Wall: the whole command; sweep: the sweep's own time from its "
+            f"`run.json`, split into the first level (compilation and first call of each "
+            f"method) and the levels after it (compiled code only), as process 0 saw them.",
             "",
-            "| processes | wall (s) | sweep (s) | speed-up (sweep) |",
-            "|---|---|---|---|",
-            *[f"| {p} | {runs[p][0]:.1f} | {runs[p][1]:.1f} | {runs[1][1] / runs[p][1]:.2f}× |"
-              for p in runs],
+            "| processes | wall (s) | sweep (s) | first level: compile + run (s) | later levels (s) "
+            "| speed-up of the later levels |",
+            "|---|---|---|---|---|---|",
+            *[f"| {p} | {runs[p][0]:.1f} | {runs[p][1]:.1f} | {runs[p][3]:.1f} | "
+              f"{runs[p][4]:.2f} | {runs[1][4] / runs[p][4]:.2f}× |" for p in runs],
+            "",
+            "Compiling is the same work in every process: XLA:CPU compiles a program on "
+            "all the cores of its machine, so two processes on one 2-core machine compile "
+            "at half the speed each, and only the compiled work is shared out. With one "
+            "process per host the compilation is paid once per host, in parallel.",
             "",
             f"The {len(r1)} rows of `trials.csv`: {'the same methods, trials and result codes' if same else 'DIFFERENT'}; "
             f"largest difference of a rotation error {diff:.2g}° (the problems are "
