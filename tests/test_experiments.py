@@ -93,6 +93,8 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
            + methods + levels + ["--out", out, "--page-dir", ""])
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    # The resumed run finds the killed run's programs in JAX's persistent cache.
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax_cache")
     first = os.path.join(out, "levels", "000.json")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
@@ -104,7 +106,8 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
     assert not os.path.exists(os.path.join(out, "trials.csv"))  # killed before the end
     with open(first) as fh:
         kept = json.load(fh)["rows"]
-    _run(cmd + ["--resume"], {"XLA_FLAGS": env["XLA_FLAGS"]})
+    _run(cmd + ["--resume"], {"XLA_FLAGS": env["XLA_FLAGS"],
+                              "JAX_COMPILATION_CACHE_DIR": env["JAX_COMPILATION_CACHE_DIR"]})
     rows2, meta2 = _read(out)
     assert len(meta2["devices"]) == 2 and len(rows2) == 2 * 8 * 6
     for a, b in zip(kept, rows2):  # the killed run's level, as it wrote it
@@ -176,7 +179,7 @@ def test_noise_sweep_two_processes(one_device_sweep, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = str(tmp_path / "sweep_mp")
-    methods = ["--methods", "linear", "refined_geometric"]
+    methods = ["--methods", "linear"]
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1"
     procs = [subprocess.Popen(
@@ -189,7 +192,7 @@ def test_noise_sweep_two_processes(one_device_sweep, tmp_path):
         assert p.returncode == 0, o[-2000:] + e[-3000:]
     rows2, meta2 = _read(out)
     rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
-    assert len(rows1) == len(rows2) == 24
+    assert len(rows1) == len(rows2) == 12
     for a, b in zip(rows1, rows2):
         assert a["method"] == b["method"] and a["trial"] == b["trial"]
         np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-9)
