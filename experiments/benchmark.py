@@ -116,8 +116,8 @@ def stage_table(args):
     constrained starts it used (the PoseLib baseline reuses the float64 ones)."""
     rows, used = [], {}
     fns = {stage: jax.jit(batch(fn, args)) for stage, fn in _stage_fns().items()}
-    # The pipeline on one device too (issue 9's second throughput target), where
-    # there are several: at the largest batch only.
+    # The pipeline on one device too (the throughput of one core), where there are
+    # several: at the largest batch only.
     one = len(args.devs) > 1 and "pipeline" in args.stages
     if one:
         fns["pipeline, one device"] = jax.jit(batch(_stage_fns()["pipeline"], args,

@@ -27,7 +27,7 @@ def _blocks(page):
 
 
 # All blocks run in order in one fresh interpreter, each in its own namespace: blocks
-# that make the same call share its compilation, as in a reader's session.
+# that make the same call share its compilation, as in one program of a reader's.
 _RUNNER = """
 import sys, time, traceback
 T0 = time.time()
@@ -66,9 +66,10 @@ def test_readme_is_short_and_for_users():
 
 
 def test_no_diary_in_readme_docs_code_or_tests():
-    """No dated history, sessions or task numbers outside the benchmark pages (whose
-    stamps carry the date of their run)."""
-    files = PAGES + [os.path.relpath(p, ROOT) for pat in ("gem_jax/*.py", "tests/*.py")
+    """No dated history or task numbers outside the benchmark pages (whose stamps
+    carry the date of their run)."""
+    files = PAGES + [os.path.relpath(p, ROOT) for pat in ("gem_jax/*.py", "tests/*.py",
+                                                          "experiments/*.py")
                      for p in glob.glob(os.path.join(ROOT, pat))]
     words = re.compile(r"\bsessions?\b(?!\")|\b20\d\d-\d\d-\d\d\b|\b(issue|task) \d+",
                        re.I)
