@@ -20,7 +20,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402  (first: sets the host device count)
-from _report import parse, Capture, add_page_argument, atomic_write, printed_sections, write_page  # noqa: E402
+from _report import parse, Capture, versions, add_page_argument, atomic_write, printed_sections, write_page  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -355,17 +355,6 @@ def latency_and_compile(args):
         print(f"gem_jax latency / PoseLib refine: {best['latency_min_us'] / pl['latency_min_us']:.1f}x "
               f"(min), {best['latency_median_us'] / pl['latency_median_us']:.1f}x (median)")
     return dict(gem_jax=out, poselib=pl)
-
-
-def versions():
-    import importlib.metadata as md
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "poselib", "pycolmap"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
 
 
 def main(argv=None):

@@ -15,7 +15,6 @@ timings).
 import argparse
 import csv
 import io
-import importlib.metadata as md
 import json
 import os
 import platform
@@ -27,7 +26,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _report import parse, add_page_argument, atomic_write, page_paths, write_page  # noqa: E402
+from _report import parse, add_page_argument, atomic_write, page_paths, versions, write_page  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -68,16 +67,6 @@ def parse_args(argv=None):
 
     add_distributed_arguments(ap)
     return parse(ap, argv)
-
-
-def _versions():
-    out = {"python": platform.python_version()}
-    for p in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "poselib", "gem_jax"):
-        try:
-            out[p] = md.version(p)
-        except md.PackageNotFoundError:
-            pass
-    return out
 
 
 def t_scale(t_est, t_true):
@@ -313,7 +302,7 @@ def run(args):
     if have_poselib:
         n_pl = min(args.trials, args.poselib_trials or args.trials) * len(args.noise_levels)
         timings["poselib"]["solver_per_problem_us"] = timings["poselib"]["solver_s"] / n_pl * 1e6
-    meta = dict(config=vars(args), versions=_versions(),
+    meta = dict(config=vars(args), versions=versions(),
                 devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
                 platform=platform.platform(), wall_time_s=wall, timings=timings,
                 summary=table, files=["trials.csv", "summary.md"] + [os.path.basename(p) for p in pngs])
