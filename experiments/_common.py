@@ -198,14 +198,17 @@ def inlier_f1(found, truth):
     return 2 * np.sum(found & truth) / max(np.sum(found) + np.sum(truth), 1)
 
 
-def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
-    """PoseLib's ``estimate_generalized_relative_pose`` on pixel matches ``x1``, ``x2``
-    (N, 2) of cameras ``cam1``, ``cam2`` (N,) of one rig, grouped by camera pair.
-    ``cams_from_rig``: ``(R, t)`` per camera (``X_cam = R X_rig + t``); ``cameras``:
-    PoseLib camera dicts. Default options but ``max_epipolar_error = thr_px``. Returns
-    ``(R, t, inlier mask (N,), seconds of the call)``, or None where PoseLib's sampler
-    would loop forever (fewer than two non-empty pairs, or none with 5 matches:
-    verified with PoseLib 2.0.5)."""
+def code_names():
+    """``{code value: name}`` of :class:`gem_jax.RESULTS`."""
+    import gem_jax as gj
+
+    return {int(item._value): name for name, item in gj.RESULTS._name_to_item.items()}
+
+
+def _poselib_rig(x1, x2, cam1, cam2, cams_from_rig):
+    """PoseLib's camera extrinsics (``CameraPose`` per camera, ``X_cam = R X_rig + t``)
+    and the matches grouped by camera pair (``PairwiseMatches``), with the rows of
+    each group."""
     import poselib
 
     exts = []
@@ -220,6 +223,20 @@ def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
         m.cam_id1, m.cam_id2, m.x1, m.x2 = a, b, x1[sel], x2[sel]
         groups.append(m)
         index.append(sel)
+    return exts, groups, index
+
+
+def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
+    """PoseLib's ``estimate_generalized_relative_pose`` on pixel matches ``x1``, ``x2``
+    (N, 2) of cameras ``cam1``, ``cam2`` (N,) of one rig, grouped by camera pair.
+    ``cams_from_rig``: ``(R, t)`` per camera (``X_cam = R X_rig + t``); ``cameras``:
+    PoseLib camera dicts. Default options but ``max_epipolar_error = thr_px``. Returns
+    ``(R, t, inlier mask (N,), seconds of the call)``, or None where PoseLib's sampler
+    would loop forever (fewer than two non-empty pairs, or none with 5 matches:
+    verified with PoseLib 2.0.5)."""
+    import poselib
+
+    exts, groups, index = _poselib_rig(x1, x2, cam1, cam2, cams_from_rig)
     if len(groups) < 2 or max(len(s) for s in index) < 5:
         return None
     t0 = time.perf_counter()
@@ -230,6 +247,22 @@ def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
     for sel, flags in zip(index, info["inliers"]):
         inl[sel] = np.asarray(flags, bool)
     return np.asarray(pose.R), np.asarray(pose.t), inl, dt
+
+
+def poselib_refine_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, R0, t0):
+    """PoseLib's ``refine_generalized_relative_pose`` (least squares, at most 100
+    iterations) of pixel matches of one rig (as :func:`poselib_robust_pairs`) from
+    ``(R0, t0)``. Returns ``(R, t, None, seconds of the call)``."""
+    import poselib
+
+    exts, groups, _ = _poselib_rig(x1, x2, cam1, cam2, cams_from_rig)
+    init = poselib.CameraPose()
+    init.R, init.t = np.asarray(R0, np.float64), np.asarray(t0, np.float64)
+    t_start = time.perf_counter()
+    pose, _ = poselib.refine_generalized_relative_pose(
+        groups, init, exts, cameras, exts, cameras,
+        {"loss_type": "TRIVIAL", "max_iterations": 100})
+    return np.asarray(pose.R), np.asarray(pose.t), None, time.perf_counter() - t_start
 
 
 def pycolmap_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, options):

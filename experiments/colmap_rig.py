@@ -15,6 +15,7 @@ they are padded to one shape with weight 0 and solved in one batched call.
 """
 
 import argparse
+import collections
 import itertools
 import json
 import os
@@ -28,7 +29,8 @@ sys.path.insert(0, HERE)
 
 from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
 from _common import (  # noqa: E402
-    inlier_f1, poselib_robust_pairs, pycolmap_robust_pairs, use_all_cpu_cores,
+    code_names, inlier_f1, poselib_refine_pairs, poselib_robust_pairs,
+    pycolmap_robust_pairs, use_all_cpu_cores,
 )
 
 use_all_cpu_cores()
@@ -44,21 +46,40 @@ from gem_jax import sim  # noqa: E402
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--database", default=None, metavar="PATH",
+                    help="a COLMAP database (rigs, frames, cameras, matches) to read instead "
+                         "of the synthetic one; every frame pair with matches is estimated "
+                         "and the poses are written to --out/poses.json")
+    ap.add_argument("--reconstruction", default=None, metavar="DIR",
+                    help="with --database: a COLMAP sparse model of the same images whose "
+                         "frame poses and 3D points are the truth to compare with")
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--frames", type=int, default=10,
                     help="frames of the rig (all pairs used: 45 for 10 frames)")
     ap.add_argument("--points3D", type=int, default=400)
     ap.add_argument("--inlier-ratio", type=float, default=0.7, help="COLMAP's inlier_match_ratio")
     ap.add_argument("--noise-px", type=float, default=0.5, help="keypoint noise (std, px)")
+    ap.add_argument("--rig-translation-stddev", type=float, default=0.05,
+                    help="COLMAP's sensor_from_rig_translation_stddev (rig units)")
+    ap.add_argument("--rig-rotation-stddev-deg", type=float, default=5.0,
+                    help="COLMAP's sensor_from_rig_rotation_stddev (degrees)")
     ap.add_argument("--threshold-px", type=float, default=2.0)
+    ap.add_argument("--losses", nargs="+", default=[None], metavar="LOSS",
+                    help="the robust estimator's final loss(es) (squared, huber, cauchy, tls; "
+                         "default: its default); one gem_jax row each")
+    ap.add_argument("--loss-scale", type=float, default=None,
+                    help="their scale in thresholds (default: the estimator's)")
     ap.add_argument("--colmap-max-trials", type=int, default=500,
                     help="pycolmap's RANSAC trials (its default of at least 1000 6-point "
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
+    ap.add_argument("--poselib", type=int, default=1, help="1: run PoseLib; 0: do not")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "colmap_rig"))
     ap.add_argument("--resume", action="store_true",
                     help="keep the peers' results per frame pair that an earlier run with the "
                          "same arguments wrote to --out/peers.json (written pair by pair)")
+    ap.add_argument("--page-name", default="colmap_rig",
+                    help="the benchmark page's name (several rigs, several pages)")
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -69,51 +90,87 @@ def make_dataset(args):
     pycolmap.set_random_seed(args.seed)
     opt = pycolmap.SyntheticDatasetOptions(
         num_rigs=1, num_cameras_per_rig=args.cameras, num_frames_per_rig=args.frames,
-        num_points3D=args.points3D, inlier_match_ratio=args.inlier_ratio)
+        num_points3D=args.points3D, inlier_match_ratio=args.inlier_ratio,
+        sensor_from_rig_translation_stddev=args.rig_translation_stddev,
+        sensor_from_rig_rotation_stddev=args.rig_rotation_stddev_deg)
     db = pycolmap.Database.open(":memory:")
     rec = pycolmap.synthesize_dataset(opt, db)
     pycolmap.synthesize_noise(pycolmap.SyntheticNoiseOptions(point2D_stddev=args.noise_px), rec, db)
     return rec, db
 
 
-def rig_of(rec):
-    import pycolmap
+class Project:
+    """A COLMAP project's rigs, read from its database: one table of cameras over all
+    rigs (index ``k``), each with its ``cam_from_rig`` (``pycolmap.Rigid3d``, the
+    reference sensor's the identity), its camera centre and camera-to-rig rotation
+    (:func:`gem_jax.rig_camera`); the frames (their image ids) and images."""
 
-    rig = next(iter(rec.rigs.values()))
-    sensors = list(rig.sensor_ids())
-    index = {s.id: k for k, s in enumerate(sensors)}
-    cameras = [rec.cameras[s.id] for s in sensors]
-    cams_from_rig = [pycolmap.Rigid3d() if rig.is_ref_sensor(s) else rig.sensor_from_rig(s)
-                     for s in sensors]
-    centers, rotations = [], []
-    for T in cams_from_rig:
-        c, Rc = gj.rig_camera(jnp.asarray(T.rotation.matrix()), jnp.asarray(T.translation))
-        centers.append(np.asarray(c))
-        rotations.append(np.asarray(Rc))
-    return index, cameras, cams_from_rig, np.stack(centers), np.stack(rotations)
+    def __init__(self, db):
+        import pycolmap
+
+        self.index, self.cameras, self.cams_from_rig = {}, [], []
+        for rig in db.read_all_rigs():
+            for s in rig.sensor_ids():
+                if s.type != pycolmap.SensorType.CAMERA:
+                    continue
+                self.index[s.id] = len(self.cameras)
+                self.cameras.append(db.read_camera(s.id))
+                self.cams_from_rig.append(pycolmap.Rigid3d() if rig.is_ref_sensor(s)
+                                          else rig.sensor_from_rig(s))
+        c, Rc = zip(*(gj.rig_camera(jnp.asarray(T.rotation.matrix()), jnp.asarray(T.translation))
+                      for T in self.cams_from_rig))
+        self.centers, self.rotations = np.stack(c), np.stack(Rc)
+        self.frames = {f.frame_id: sorted(d.id for d in f.image_ids)
+                       for f in db.read_all_frames()}
+        self.images = {im.image_id: im for im in db.read_all_images()}
 
 
-def frame_pair(rec, db, index, f1, f2):
-    """All matches between the images of frames ``f1`` and ``f2``: pixels, camera
-    indices, true-inlier flags, and the true ``rig2_from_rig1``."""
-    P1, P2, C1, C2, INL = [], [], [], [], []
-    for a in [d.id for d in rec.frames[f1].image_ids]:
-        for b in [d.id for d in rec.frames[f2].image_ids]:
-            M = db.read_matches(a, b)
-            if len(M) == 0:
-                continue
-            ia, ib = rec.images[a], rec.images[b]
-            ka, kb = db.read_keypoints(a)[:, :2], db.read_keypoints(b)[:, :2]
-            P1.append(ka[M[:, 0]].astype(np.float64))
-            P2.append(kb[M[:, 1]].astype(np.float64))
-            INL.append(np.array([ia.points2D[i].has_point3D() and ib.points2D[j].has_point3D()
-                                 and ia.points2D[i].point3D_id == ib.points2D[j].point3D_id
-                                 for i, j in M]))
-            C1 += [index[ia.camera_id]] * len(M)
-            C2 += [index[ib.camera_id]] * len(M)
-    T = rec.frames[f2].rig_from_world * rec.frames[f1].rig_from_world.inverse()
-    return (np.concatenate(P1), np.concatenate(P2), np.array(C1), np.array(C2),
-            np.concatenate(INL), np.asarray(T.rotation.matrix()), np.asarray(T.translation))
+def frame_pairs(db, project, rec=None):
+    """Every pair of frames with matches between their images: per pair a dict of the
+    frame ids, the pixel matches ``x1``, ``x2`` (N, 2), the camera indices ``cam1``,
+    ``cam2`` (N,), the image pair and match index of each row (``image_pairs``: a list
+    of ``(image_id1, image_id2, rows)``). With a reconstruction ``rec`` of the same
+    images also the true-inlier flags (both keypoints observe the same 3D point) and
+    the true ``rig2_from_rig1 = rig_from_world(f2) · rig_from_world(f1)⁻¹``."""
+    keypoints = {}
+
+    def kp(i):
+        if i not in keypoints:
+            keypoints[i] = db.read_keypoints(i)[:, :2].astype(np.float64)
+        return keypoints[i]
+
+    out = []
+    for f1, f2 in itertools.combinations(sorted(project.frames), 2):
+        P1, P2, C1, C2, INL, groups, n = [], [], [], [], [], [], 0
+        for a in project.frames[f1]:
+            for b in project.frames[f2]:
+                if not db.exists_matches(a, b):
+                    continue
+                M = db.read_matches(a, b)
+                if len(M) == 0:
+                    continue
+                P1.append(kp(a)[M[:, 0]])
+                P2.append(kp(b)[M[:, 1]])
+                C1 += [project.index[project.images[a].camera_id]] * len(M)
+                C2 += [project.index[project.images[b].camera_id]] * len(M)
+                groups.append((a, b, np.arange(n, n + len(M))))
+                n += len(M)
+                if rec is not None:
+                    ia, ib = rec.images[a], rec.images[b]
+                    INL.append(np.array([
+                        ia.points2D[i].has_point3D() and ib.points2D[j].has_point3D()
+                        and ia.points2D[i].point3D_id == ib.points2D[j].point3D_id
+                        for i, j in M]))
+        if n == 0:
+            continue
+        pair = dict(frames=(f1, f2), x1=np.concatenate(P1), x2=np.concatenate(P2),
+                    cam1=np.array(C1), cam2=np.array(C2), image_pairs=groups)
+        if rec is not None:
+            T = rec.frames[f2].rig_from_world * rec.frames[f1].rig_from_world.inverse()
+            pair.update(inliers=np.concatenate(INL), R=np.asarray(T.rotation.matrix()),
+                        t=np.asarray(T.translation))
+        out.append(pair)
+    return out
 
 
 def bearings(cameras, cam, px):
@@ -125,62 +182,202 @@ def bearings(cameras, cam, px):
     return out
 
 
-def run_poselib(pair, cameras, cams_from_rig, thr_px):
-    cd = [{"model": c.model.name, "width": c.width, "height": c.height, "params": list(c.params)}
-          for c in cameras]
-    poses = [(T.rotation.matrix(), T.translation) for T in cams_from_rig]
-    return poselib_robust_pairs(*pair[:4], poses, cd, thr_px)
-
-
-def run_colmap(pair, cameras, cams_from_rig, thr_px, max_trials):
-    import pycolmap
-
-    opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0,
-                                  min_num_trials=min(100, max_trials), max_num_trials=max_trials)
-    return pycolmap_robust_pairs(*pair[:4], cams_from_rig, cameras, opts)
-
-
-def _errors(R, t, Rg, tg):
-    return (float(sim.rotation_error_deg(jnp.asarray(R), jnp.asarray(Rg))),
-            float(np.linalg.norm(t - tg)), float(np.linalg.norm(t - tg) / np.linalg.norm(tg)))
-
-
-def main(argv=None):
-    args = parse_args(argv)
-    rec, db = make_dataset(args)
-    index, cameras, cams_from_rig, centers, rotations = rig_of(rec)
-    focal = np.mean([c.mean_focal_length() for c in cameras])
-    thr = args.threshold_px / focal
-    frames = sorted(rec.frames)
-    pairs = [frame_pair(rec, db, index, a, b) for a, b in itertools.combinations(frames, 2)]
-    sizes = [len(p[0]) for p in pairs]
-    n = max(sizes)
-    print(f"{args.cameras} cameras, {len(frames)} frames, {len(pairs)} frame pairs, "
-          f"{min(sizes)}-{n} matches per pair, true inlier ratio "
-          f"{np.mean(np.concatenate([p[4] for p in pairs])):.3f}, "
-          f"cross-camera share {np.mean(np.concatenate([p[2] != p[3] for p in pairs])):.3f}, "
-          f"threshold {args.threshold_px} px = {thr:.3g} rad (mean focal {focal:.0f} px)")
-
+def batch_rays(project, pairs):
+    """The rays (lines and origins, rig frames) of every pair through each camera's
+    ``cam_ray_from_img``, padded with weight 0 to the largest pair: ``(L1, L2, O1, O2,
+    W)`` with a leading axis of pairs."""
+    n = max(len(p["x1"]) for p in pairs)
     L1, L2, O1, O2, W = (np.zeros((len(pairs), n, k)) for k in (6, 6, 3, 3, 1))
-    for i, (P1, P2, C1, C2, *_rest) in enumerate(pairs):
-        m = len(P1)
-        l1, o1 = gj.rays_from_rig(centers, rotations, jnp.asarray(C1), jnp.asarray(bearings(cameras, C1, P1)))
-        l2, o2 = gj.rays_from_rig(centers, rotations, jnp.asarray(C2), jnp.asarray(bearings(cameras, C2, P2)))
-        L1[i, :m], L2[i, :m], O1[i, :m], O2[i, :m], W[i, :m] = l1, l2, o1, o2, 1.0
+    for i, p in enumerate(pairs):
+        m = len(p["x1"])
+        for L, O, cam, x in ((L1, O1, p["cam1"], p["x1"]), (L2, O2, p["cam2"], p["x2"])):
+            l, o = gj.rays_from_rig(project.centers, project.rotations, jnp.asarray(cam),
+                                    jnp.asarray(bearings(project.cameras, cam, x)))
+            L[i, :m], O[i, :m] = l, o
+        W[i, :m] = 1.0
+    return L1, L2, O1, O2, W[..., 0]
+
+
+def estimate(rays, thr, loss=None, loss_scale=None):
+    """gem_jax's robust estimate of every pair in one batched call (``batch_size=1``,
+    all devices): ``(estimate, seconds per pair, compile seconds)``."""
+    kw = {} if loss is None else dict(loss=loss)
+    kw.update({} if loss_scale is None else dict(loss_scale=loss_scale))
     fn = jax.jit(gj.batched(lambda a, b, o1, o2, w: gj.estimate_relative_pose_robust(
-        a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False), batch_size=1))
-    a = tuple(jnp.asarray(x) for x in (L1, L2, O1, O2, W[..., 0]))
+        a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw), batch_size=1))
+    a = tuple(jnp.asarray(x) for x in rays)
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*a))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     est = jax.block_until_ready(fn(*a))
-    dt = (time.perf_counter() - t0) / len(pairs)
+    dt = (time.perf_counter() - t0) / len(rays[0])
+    return est, dt, first - dt * len(rays[0])
 
-    rows = {"gem_jax": [], "PoseLib": [], "pycolmap": []}
+
+def run_poselib(pair, project, thr_px):
+    return poselib_robust_pairs(pair["x1"], pair["x2"], pair["cam1"], pair["cam2"],
+                                _poses(project), _poselib_cameras(project), thr_px)
+
+
+def _poses(project):
+    return [(T.rotation.matrix(), T.translation) for T in project.cams_from_rig]
+
+
+def _poselib_cameras(project):
+    return [{"model": c.model.name, "width": c.width, "height": c.height,
+             "params": list(c.params)} for c in project.cameras]
+
+
+def run_colmap(pair, project, thr_px, max_trials):
+    import pycolmap
+
+    opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0,
+                                  min_num_trials=min(100, max_trials), max_num_trials=max_trials)
+    return pycolmap_robust_pairs(pair["x1"], pair["x2"], pair["cam1"], pair["cam2"],
+                                 project.cams_from_rig, project.cameras, opts)
+
+
+def _errors(R, t, Rg, tg, R_floor):
+    """Rotation error (deg), translation error and its ratio to ``‖t_true‖``, and the
+    angle to the floor's rotation (deg)."""
+    deg = lambda A, B: float(sim.rotation_error_deg(jnp.asarray(A), jnp.asarray(B)))
+    return (deg(R, Rg), float(np.linalg.norm(t - tg)),
+            float(np.linalg.norm(t - tg) / np.linalg.norm(tg)), deg(R, R_floor))
+
+
+def poses_json(pairs, est):
+    """The estimates in COLMAP's conventions: per frame pair ``rig2_from_rig1``
+    (``Rigid3d``: quaternion ``xyzw``, translation), the result code, whether the
+    metric scale is observed, and the inlier matches of each image pair (row indices
+    into ``Database.read_matches(image_id1, image_id2)``)."""
+    import pycolmap
+
+    names = code_names()
+    out = []
+    for i, p in enumerate(pairs):
+        code = int(est.result._value[i])
+        inl = np.asarray(est.inliers[i])[: len(p["x1"])]
+        row = dict(frame_id1=int(p["frames"][0]), frame_id2=int(p["frames"][1]),
+                   result=names.get(code, str(code)), num_inliers=int(inl.sum()))
+        if code == 0:
+            T = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(est.R[i])),
+                                 np.asarray(est.t[i]))
+            row.update(rig2_from_rig1=dict(rotation_xyzw=list(map(float, T.rotation.quat)),
+                                           translation=list(map(float, T.translation))),
+                       scale_observable=bool(est.scale_observable[i]))
+        row["inlier_matches"] = [
+            dict(image_id1=int(a), image_id2=int(b),
+                 rows=[int(k) for k in np.flatnonzero(inl[rows]).tolist()])
+            for a, b, rows in p["image_pairs"]]
+        out.append(row)
+    return out
+
+
+def refine_from_truth(rays, pairs, masks):
+    """:func:`gem_jax.refine` (least squares) of the correspondences ``masks`` (a list
+    of (N,) bool per pair) from the true pose, batched over the pairs. On the true
+    inliers: what a final refinement that knew the inliers reaches (the floor)."""
+    L1, L2, O1, O2, W = rays
+    Wm = W.copy()
+    for i, m in enumerate(masks):
+        Wm[i, :len(m)] = m
+    R0 = np.stack([p["R"] for p in pairs])
+    t0 = np.stack([p["t"] for p in pairs])
+    fn = _REFINE.setdefault("fn", jax.jit(gj.batched(lambda a, b, o1, o2, w, R, t: gj.refine(
+        a, b, R, t, w, origins1=o1, origins2=o2, throw=False))))
+    return jax.block_until_ready(fn(*(jnp.asarray(x) for x in (L1, L2, O1, O2, Wm, R0, t0))))
+
+
+_REFINE = {}
+FLOOR = "refine of the true inliers from the truth"
+
+
+def wrong_inside(rays, pairs, thr):
+    """Per pair: the wrong matches whose geometric error at the true pose is within
+    the threshold (those no inlier test can reject)."""
+    L1, L2, O1, O2, W = (jnp.asarray(x) for x in rays)
+
+    def errors(a, b, o1, o2, R, t):
+        return gj.geometric_residuals(R, t, a, b, *gj.pivots(a, b, (o1, o2)))
+
+    R = jnp.asarray(np.stack([p["R"] for p in pairs]))
+    t = jnp.asarray(np.stack([p["t"] for p in pairs]))
+    e = np.abs(np.asarray(jax.jit(jax.vmap(errors))(L1, L2, O1, O2, R, t)))
+    return [int(np.sum(~p["inliers"] & (e[i, :len(p["x1"])] < thr)))
+            for i, p in enumerate(pairs)]
+
+
+def main(argv=None):
+    import pycolmap
+
+    args = parse_args(argv)
+    if args.database is not None:
+        db = pycolmap.Database.open(args.database)
+        rec = None if args.reconstruction is None else pycolmap.Reconstruction(
+            args.reconstruction)
+    else:
+        rec, db = make_dataset(args)
+    project = Project(db)
+    pairs = frame_pairs(db, project, rec)
+    focal = np.mean([c.mean_focal_length() for c in project.cameras])
+    thr = args.threshold_px / focal
+    sizes = [len(p["x1"]) for p in pairs]
+    n = max(sizes)
+    cross = float(np.mean(np.concatenate([p["cam1"] != p["cam2"] for p in pairs])))
+    print(f"{len(project.cameras)} cameras, {len(project.frames)} frames, {len(pairs)} frame "
+          f"pairs with matches, {min(sizes)}-{n} matches per pair, cross-camera share "
+          f"{cross:.3f}, threshold {args.threshold_px} px = {thr:.3g} rad (mean focal "
+          f"{focal:.0f} px)")
+    rays = batch_rays(project, pairs)
+    rows, compile_s = {}, {}
+    if rec is not None:  # the floor, whose rotations the others are compared with
+        floor_est = refine_from_truth(rays, pairs, [p["inliers"] for p in pairs])
+        floor_R = np.asarray(floor_est.R)
+    for li, loss in enumerate(args.losses):
+        est, dt, compile_s[loss] = estimate(rays, thr, loss, args.loss_scale)
+        name = "gem_jax" if loss is None else f"gem_jax ({loss})"
+        if li == 0:
+            os.makedirs(args.out, exist_ok=True)
+            atomic_write(os.path.join(args.out, "poses.json"),
+                         json.dumps(poses_json(pairs, est), indent=1))
+            codes = collections.Counter(poses_json(pairs, est)[i]["result"]
+                                        for i in range(len(pairs)))
+            print(f"{name}: {dict(codes)}; {dt * 1e3:.1f} ms per pair, compile "
+                  f"{compile_s[loss]:.1f} s; wrote {os.path.join(args.out, 'poses.json')}")
+        if rec is None:
+            continue
+        rows[name] = []
+        for i, p in enumerate(pairs):
+            ok = int(est.result._value[i]) == 0
+            e = (_errors(np.asarray(est.R[i]), np.asarray(est.t[i]), p["R"], p["t"],
+                         floor_R[i]) if ok else (np.inf,) * 4)
+            rows[name].append((*e[:3], inlier_f1(np.asarray(est.inliers[i])[:len(p["x1"])],
+                                                 p["inliers"]), dt, e[3]))
+        if li == 0:
+            returned = [np.asarray(est.inliers[i])[:len(p["x1"])] for i, p in enumerate(pairs)]
+    if rec is None:
+        return
+    # The floor, and what the returned inliers give from the same start.
+    for name, ref in ((f"gem_jax {FLOOR}", floor_est),
+                      ("gem_jax refine of its returned inliers from the truth",
+                       refine_from_truth(rays, pairs, returned))):
+        rows[name] = []
+        for i, p in enumerate(pairs):
+            e = _errors(np.asarray(ref.R[i]), np.asarray(ref.t[i]), p["R"], p["t"], floor_R[i])
+            rows[name].append((*e[:3], float("nan"), float("nan"), e[3]))
+    inside = wrong_inside(rays, pairs, thr)
+    wrong_returned = [int(np.sum(m & ~p["inliers"])) for m, p in zip(returned, pairs)]
+    mechanism = (
+        f"Wrong matches within the threshold at the true pose, per pair: median "
+        f"{np.median(inside):.0f} (of {np.median([np.sum(~p['inliers']) for p in pairs]):.0f} "
+        f"wrong, {np.median([np.sum(p['inliers']) for p in pairs]):.0f} right); wrong "
+        f"matches among gem_jax's returned inliers: median {np.median(wrong_returned):.0f}.")
+    print(mechanism)
+
     # The peers' results, pair by pair, kept on disk as they come (--resume keeps them).
     run_key = {k: v for k, v in sorted(vars(args).items())
-               if k not in ("resume", "page_dir", "out", "argv")}
+               if k not in ("resume", "page_dir", "out", "argv", "losses", "loss_scale")}
     peers_file = os.path.join(args.out, "peers.json")
     peers = {}
     if args.resume and os.path.exists(peers_file):
@@ -188,40 +385,46 @@ def main(argv=None):
             saved = json.load(fh)
         if saved.get("key") == run_key:
             peers = {int(i): v for i, v in saved["pairs"].items()}
+    for name in ("PoseLib", "pycolmap", f"PoseLib {FLOOR}"):
+        rows.setdefault(name, [])
     for i, pair in enumerate(pairs):
-        gt, Rg, tg = pair[4], pair[5], pair[6]
-        m = len(pair[0])
-        ok = int(est.result._value[i]) == 0
-        R, t = np.asarray(est.R[i]), np.asarray(est.t[i])
-        e = _errors(R, t, Rg, tg) if ok else (np.inf, np.inf, np.inf)
-        rows["gem_jax"].append((*e, inlier_f1(np.asarray(est.inliers[i])[:m], gt), dt))
         if i in peers:
             for name, r in peers[i].items():
                 rows[name].append(tuple(r))
             continue
         done = {}
-        for name, fn_peer in (("PoseLib", lambda: run_poselib(pair, cameras, cams_from_rig, args.threshold_px)),
-                              ("pycolmap", lambda: run_colmap(pair, cameras, cams_from_rig,
-                                                              args.threshold_px, args.colmap_max_trials))):
-            if name == "pycolmap" and args.colmap_max_trials <= 0:
+        Rg, tg, gt = pair["R"], pair["t"], pair["inliers"]
+        for name, run, fn_peer in (
+                ("PoseLib", args.poselib,
+                 lambda: run_poselib(pair, project, args.threshold_px)),
+                ("pycolmap", args.colmap_max_trials > 0,
+                 lambda: run_colmap(pair, project, args.threshold_px, args.colmap_max_trials)),
+                (f"PoseLib {FLOOR}", args.poselib, lambda: poselib_refine_pairs(
+                    pair["x1"][gt], pair["x2"][gt], pair["cam1"][gt], pair["cam2"][gt],
+                    _poses(project), _poselib_cameras(project), Rg, tg))):
+            if not run:
                 continue
             try:
                 out = fn_peer()
             except ImportError:
                 continue
-            if out is None:
-                done[name] = (np.inf, np.inf, np.inf, 0.0, np.nan)
+            if out is None:  # no pose
+                done[name] = (np.inf, np.inf, np.inf, 0.0, np.nan, np.inf)
             else:
                 R, t, mask, sec = out
-                done[name] = (*map(float, _errors(R, t, Rg, tg)), float(inlier_f1(mask, gt)), sec)
+                f1 = float("nan") if mask is None else float(inlier_f1(mask, gt))
+                e = tuple(map(float, _errors(R, t, Rg, tg, floor_R[i])))
+                done[name] = (*e[:3], f1, sec, e[3])
             rows[name].append(done[name])
         peers[i] = done
         os.makedirs(args.out, exist_ok=True)
         atomic_write(peers_file, json.dumps(dict(key=run_key, pairs=peers)))
 
-    lines = ["| method | pairs | success (< 1°) | rot. median (deg) | rot. p90 (deg) | "
-             "t median (rig units) | t p90 | inlier F1 median | ms per pair |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    floor = np.median(np.array(rows[f"gem_jax {FLOOR}"], float)[:, 0])
+    lines = ["| method | pairs | success (< 1°) | rot. median (deg) | rot. median / floor | "
+             "from the floor, median (deg) | rot. p90 (deg) | t median (rig units) | t p90 | "
+             "inlier F1 median | ms per pair |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     summary = {}
     for name, rr in rows.items():
         if not rr:
@@ -230,37 +433,50 @@ def main(argv=None):
         summary[name] = dict(
             pairs=len(rr), success=float(np.mean(r[:, 0] < 1.0)),
             rot_median_deg=float(np.median(r[:, 0])), rot_p90_deg=float(np.percentile(r[:, 0], 90)),
+            to_floor=float(np.median(r[:, 0]) / floor),
+            from_floor_deg=float(np.median(r[:, 5])),
             t_median=float(np.median(r[:, 1])), t_p90=float(np.percentile(r[:, 1], 90)),
             f1_median=float(np.median(r[:, 3])), ms_per_pair=float(np.nanmean(r[:, 4]) * 1e3))
         s = summary[name]
         lines.append(f"| {name} | {s['pairs']} | {s['success']:.3f} | {s['rot_median_deg']:.4f} | "
-                     f"{s['rot_p90_deg']:.4f} | {s['t_median']:.4f} | {s['t_p90']:.4f} | "
-                     f"{s['f1_median']:.3f} | {s['ms_per_pair']:.1f} |")
-    table = "\n".join(lines)
+                     f"{s['to_floor']:.3f} | {s['from_floor_deg']:.4f} | "
+                     f"{s['rot_p90_deg']:.4f} | {s['t_median']:.4f} | "
+                     f"{s['t_p90']:.4f} | {s['f1_median']:.3f} | {s['ms_per_pair']:.1f} |")
+    table = "\n".join(lines).replace("nan |", "– |")
     print(table)
+    first = compile_s[args.losses[0]]
     print(f"gem_jax: one batched call over {len(pairs)} pairs padded to {n} matches; "
-          f"compile {first - dt * len(pairs):.1f} s")
+          f"compile {first:.1f} s")
     os.makedirs(args.out, exist_ok=True)
     atomic_write(os.path.join(args.out, "summary.md"), table + "\n")
     atomic_write(os.path.join(args.out, "run.json"), json.dumps(
-        dict(args=vars(args), sizes=sizes, summary=summary,
+        dict(args=vars(args), sizes=sizes, summary=summary, wrong_inside=inside,
              per_pair={k: [list(map(float, r)) for r in v] for k, v in rows.items()}), indent=1))
-    cross = float(np.mean(np.concatenate([p[2] != p[3] for p in pairs])))
-    inl = float(np.mean(np.concatenate([p[4] for p in pairs])))
+    inl = float(np.mean(np.concatenate([p["inliers"] for p in pairs])))
+    source = (f"the COLMAP database `{os.path.basename(args.database)}`"
+              if args.database is not None else
+              f"COLMAP's own synthetic multi-camera rig (`pycolmap.synthesize_dataset`): one "
+              f"rig of {args.cameras} SIMPLE_RADIAL cameras (with distortion; sensor_from_rig "
+              f"spread {args.rig_translation_stddev:g} units and "
+              f"{args.rig_rotation_stddev_deg:g}°), {args.frames} frames, {args.points3D} "
+              f"points, `inlier_match_ratio={args.inlier_ratio:g}`, {args.noise_px:g} px "
+              f"keypoint noise")
     intro = (
-        f"COLMAP's own synthetic multi-camera rig (`pycolmap.synthesize_dataset`): one rig "
-        f"of {args.cameras} SIMPLE_RADIAL cameras (with distortion), {len(frames)} frames, "
-        f"{args.points3D} points, `inlier_match_ratio={args.inlier_ratio:g}`, "
-        f"{args.noise_px:g} px keypoint noise; all {len(pairs)} pairs of frames, every "
+        f"From {source}: all {len(pairs)} pairs of frames, every "
         f"match between any camera of one frame and any camera of the other "
         f"({min(sizes)}–{n} matches per pair, {inl:.0%} right, {cross:.0%} cross-camera). "
         f"Rays through each camera's `cam_ray_from_img`; threshold {args.threshold_px:g} px "
         f"({thr:.3g} rad). gem_jax: one batched call over all pairs (padded with weight 0, "
-        f"with the rays' origins), compile {first - dt * len(pairs):.1f} s excluded; "
+        f"with the rays' origins), compile {first:.1f} s excluded; "
         f"PoseLib's `estimate_generalized_relative_pose` and pycolmap's (at most "
         f"{args.colmap_max_trials} RANSAC trials; no nonlinear refinement) per call on one "
-        f"core. Translations in the rig's units; success: rotation error < 1°.")
-    write_page("colmap_rig", "COLMAP rig", intro, [("Results", table)],
+        f"core. The floor: a least-squares refinement (gem_jax's `refine`, PoseLib's "
+        f"`refine_generalized_relative_pose`) of the true inliers started from the true "
+        f"pose; `from the floor`: the angle between a method's rotation and the floor's, "
+        f"pair by pair (how far wrong matches and missed inliers pull it). Translations in "
+        f"the rig's units; success: rotation error < 1°.")
+    write_page(args.page_name, f"COLMAP rig: {len(project.cameras)} cameras", intro,
+               [("Results", table), ("Wrong matches inside the threshold", mechanism)],
                dict(summary=summary, sizes=sizes, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
     try:

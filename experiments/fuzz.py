@@ -26,7 +26,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common as C  # noqa: E402,F401  (first: sets the host device count)
+import _common as C  # noqa: E402  (first: sets the host device count)
 from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
 
 import jax  # noqa: E402
@@ -40,11 +40,6 @@ import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def _code_names():
-    """Result code value -> name."""
-    return {int(item._value): name for name, item in gj.RESULTS._name_to_item.items()}
 
 
 def _shift(lines, origins, off, s):
@@ -147,7 +142,7 @@ def run_config(name, count, points, kw, extra, seed):
     direction_only = ok & ~np.asarray(est.scale_observable)
     max_steps = codes == gj.RESULTS.nonlinear_max_steps_reached._value
     pose_on_failure = ~ok & ~max_steps & finite
-    names = _code_names()
+    names = C.code_names()
     by_code = {names.get(int(c), str(c)): int(np.sum(codes == c)) for c in np.unique(codes) if c != 0}
     extra_fields = {}
     if "float32" in extra:  # the same problems in float64

@@ -142,17 +142,58 @@ def chart_transform(R, Gamma):
     return jnp.block([[Gamma, Z], [Z, R]])
 
 
-def geometric_normal_eq(data, Gamma):
+LOSSES = ("squared", "huber", "cauchy", "tls")
+
+
+def robust_loss(loss, r2, s2):
+    """``(ρ(r²), ρ'(r²))`` of a robust loss at the squared residuals ``r2`` with scale
+    ``s`` (``s2 = s²``, the residuals' unit), ``ρ(r²) ≈ r²`` for ``r ≪ s``:
+    ``"squared"`` ``r²``; ``"huber"`` ``r²`` up to ``s``, ``2 s |r| − s²`` beyond;
+    ``"cauchy"`` ``s² log(1 + r²/s²)``; ``"tls"`` (truncated least squares)
+    ``min(r², s²)``. PoseLib's and Ceres' losses of the same names, at the same
+    scale. ``ρ'`` is the weight of iteratively reweighted least squares: the gradient
+    of ``½ Σ w ρ(r²)`` is ``Σ w ρ' r ∂r``. (Its Hessian's own weight, ``ρ' + 2 r² ρ''``,
+    is negative in Cauchy's tail and zero in Huber's and the truncated one's: a start
+    with every residual beyond ``s`` would have no curvature at all. Ceres, too,
+    keeps ``ρ'`` where ``ρ'' < 0``.)"""
+    if loss == "squared":
+        return r2, jnp.ones_like(r2)
+    if loss == "huber":
+        far = r2 > s2
+        a = jnp.sqrt(jnp.where(far, r2, s2))  # |r| beyond s; a safe sqrt inside
+        s = jnp.sqrt(s2)
+        return jnp.where(far, 2 * s * a - s2, r2), jnp.where(far, s / a, 1.0)
+    if loss == "cauchy":
+        u = r2 / s2
+        return s2 * jnp.log1p(u), 1.0 / (1.0 + u)
+    if loss == "tls":
+        inside = r2 < s2
+        return jnp.where(inside, r2, s2), inside.astype(r2.dtype)
+    raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}.")
+
+
+def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
     """``(R, t) -> (cost, H, g)`` of the weighted Sampson cost in the chart at
-    ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))`` in tuple-vector form."""
+    ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))`` in tuple-vector form. With a
+    robust ``loss`` (:func:`robust_loss`, scale ``√s2`` in radians) the cost is
+    ``Σ w ρ(r²)`` and ``(H, g)`` the normal equations of iteratively reweighted
+    least squares, the weights ``w ρ'(r²)`` taken at ``(R, t)``: ``g`` is then the
+    exact gradient of half the cost, so that its fixed points are the robust cost's
+    stationary points."""
     d1, d2, p1, p2, sw = data
 
     def normal_eq(R, t):
         r, J = sampson(R, t, d1, d2, p1, p2, True)
-        M = jnp.stack([x * sw for x in J] + [r * sw])
-        MM = M @ M.T
         T = chart_transform(R, Gamma)
-        return MM[6, 6], T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
+        if loss == "squared":
+            M = jnp.stack([x * sw for x in J] + [r * sw])
+            MM = M @ M.T
+            return MM[6, 6], T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
+        rho, dr = robust_loss(loss, r * r, s2)
+        s = sw * jnp.sqrt(dr)
+        M = jnp.stack([x * s for x in J] + [r * s])
+        MM = M @ M.T
+        return jnp.sum(sw * sw * rho), T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
 
     return normal_eq
 
@@ -227,20 +268,22 @@ def residuals(cost, R, t, l1, l2, p1, p2):
     return geometric_residuals(R, t, l1, l2, p1, p2)
 
 
-def cost_in_chart(cost):
+def cost_in_chart(cost, loss="squared"):
     """The objective in the chart at ``(R, t)`` as a differentiable function of the
-    data ``theta = (l1, l2, w, gauge, p1, p2)``, for the implicit-function derivative
-    (:func:`gem_jax._lsq.at_solution`)."""
+    data ``theta = (l1, l2, w, gauge, p1, p2, s2)``, for the implicit-function
+    derivative (:func:`gem_jax._lsq.at_solution`): ``½ Σ w ρ(r²)`` with the robust
+    ``loss`` at scale ``√s2`` (:func:`robust_loss`), the exact objective, so that the
+    derivative is that of its minimizer (the reweighting's weights are not held)."""
 
     def fn(xi, R, t, Gamma, theta):
-        l1, l2, w, gauge, p1, p2 = theta
+        l1, l2, w, gauge, p1, p2, s2 = theta
         Rx, tx = pose_retract(R, t, Gamma, xi)
         if cost == "normalized":
             r = algebraic_residuals(Rx, tx, l1, l2)
             r = r * _rsqrt_pos(mean_baseline2(Rx, tx, baseline_moments(p1, p2, w)))
         else:
             r = residuals(cost, Rx, tx, l1, l2, p1, p2)
-        return 0.5 * jnp.sum(w * r * r) + 0.5 * gauge * xi[0] ** 2
+        return 0.5 * jnp.sum(w * robust_loss(loss, r * r, s2)[0]) + 0.5 * gauge * xi[0] ** 2
 
     return fn
 
@@ -295,10 +338,15 @@ def residual_fn(cost):
 
 
 COSTS = ("algebraic", "geometric")  # public; "normalized" is the constrained estimate's
-COST_IN_CHART = {c: cost_in_chart(c) for c in COSTS + ("normalized",)}
+COST_IN_CHART = {(c, "squared"): cost_in_chart(c) for c in COSTS + ("normalized",)}
+COST_IN_CHART.update({("geometric", l): cost_in_chart("geometric", l) for l in LOSSES[1:]})
 RESIDUALS = {c: residual_fn(c) for c in COSTS}
 
 
-def check_cost(cost):
+def check_cost(cost, loss="squared"):
     if cost not in COSTS:
         raise ValueError(f"`cost` must be 'algebraic' or 'geometric', got {cost!r}.")
+    if loss not in LOSSES:
+        raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}.")
+    if loss != "squared" and cost != "geometric":
+        raise ValueError(f"`loss={loss!r}` needs `cost='geometric'`, got {cost!r}.")

@@ -8,6 +8,7 @@ atol)``), which then works on the N residuals (the geometric cost's Jacobian fro
 closed-form JVP, :func:`gem_jax._costs.residual_fn`), a little more slowly.
 """
 
+import math
 from typing import Literal
 
 import jax
@@ -18,8 +19,9 @@ from jaxtyping import Array, Float
 from . import _vec as V
 from ._compile import filter_jit
 from ._costs import (
-    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, behind, check_cost,
-    check_origins, geometric_normal_eq, moment_form, pivots, residuals,
+    COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, behind,
+    check_cost, check_origins, geometric_normal_eq, moment_form, pivots, residuals,
+    robust_loss,
 )
 from ._errors import RESULTS, check_array, check_lines_pair, maybe_throw
 from ._gem import gem_matrix, translation_frame
@@ -33,6 +35,7 @@ from ._solution import (
 )
 
 Cost = Literal["algebraic", "geometric"]
+Loss = Literal["squared", "huber", "cauchy", "tls"]
 Solver = (Literal["gauss_newton", "levenberg_marquardt", "optimistix"]
           | optx.AbstractLeastSquaresSolver)
 
@@ -73,10 +76,13 @@ def _solve_optimistix(l1, l2, w, p1, p2, R0, t0, *, cost, solver, max_steps, cen
     return R, t, RESULTS.promote(sol.result), sol.stats["num_steps"], jnp.sum(r * r)
 
 
-def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origins=None):
+def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origins=None,
+          loss="squared", s2=None):
     """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value,
     normal): ``normal = (cost, H, Γ)``, the built-in solver's last Gauss-Newton matrix
-    of the geometric cost and its chart axes, else None.
+    of the geometric cost and its chart axes, else None. ``loss``, ``s2``: the robust
+    loss of the geometric cost and its squared scale (:func:`gem_jax._costs.robust_loss`;
+    built-in solvers only).
     ``P``: the :func:`gem_jax._costs.moment_form` of the lines, when the caller has
     it (algebraic cost);
     ``origins``: the rays' camera centres (geometric cost, see
@@ -93,7 +99,8 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     gauge = jnp.where(central, 1.0, 0.0).astype(dtype)
     if cost == "geometric":
         cols = (V.cols(sl1[:, :3]), V.cols(sl2[:, :3]), V.cols(sp1), V.cols(sp2))
-        normal_eq = geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0)
+        normal_eq = geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0, loss,
+                                        None if s2 is None else jax.lax.stop_gradient(s2))
     else:
         moments = baseline_moments(sp1, sp2, sw_) if cost == "normalized" else None
         P = None if P is None else jax.lax.stop_gradient(P)
@@ -106,10 +113,32 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
         # scale_diverged of 8 in tests/test_estimators.py).
         extrapolate=cost == "geometric",
     )
-    R, t = at_solution(COST_IN_CHART[cost], R, t, G0, (l1, l2, w, gauge, p1, p2))
+    s2_ = jnp.ones((), dtype) if loss == "squared" else s2
+    theta = (l1, l2, w, gauge, p1, p2, s2_)
+    if loss != "squared":
+        R, t = _newton_polish(COST_IN_CHART[cost, loss], R, t, G0, theta)
+    R, t = at_solution(COST_IN_CHART[cost, loss], R, t, G0, theta)
     res = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
     normal = (c, H, G0) if cost == "geometric" else None
     return _check_scale(R, t, res, steps, c) + (normal,)
+
+
+def _newton_polish(fn, R, t, Gamma, theta):
+    """One Newton step on the objective ``fn`` (:func:`gem_jax._costs.cost_in_chart`)
+    with its exact Hessian, taken where it is a small step (< 1e-6 in the chart). The
+    reweighted iterations of a robust loss converge only linearly, and stop within
+    ~1e-8 of the minimum at a point that jumps with the data as the step count
+    changes; from there one Newton step lands within rounding of it (measured: the
+    implicit-function derivative of a Cauchy refinement then matches central finite
+    differences to 1e-9 relative, against 5e-4 without), as least squares' Gauss-Newton
+    does by itself."""
+    theta = jax.lax.stop_gradient(theta)
+    xi0 = jnp.zeros(6, t.dtype)
+    g = jax.grad(fn)(xi0, R, t, Gamma, theta)
+    H = jax.hessian(fn)(xi0, R, t, Gamma, theta)
+    dxi = -spd_solve(H, g[:, None])[:, 0]
+    take = jnp.all(jnp.isfinite(dxi)) & (jnp.linalg.norm(dxi) < 1e-6)
+    return pose_retract(R, t, Gamma, jnp.where(take, dxi, 0.0))
 
 
 # In the conditioned coordinates the solvers work in (lines at unit RMS distance from
@@ -314,18 +343,34 @@ def refine(
     origins1: Float[Array, "n 3"] | None = None,
     origins2: Float[Array, "n 3"] | None = None,
     cost: Cost = "geometric",
+    loss: Loss = "squared",
+    loss_scale: float | Float[Array, ""] | None = None,
     solver: Solver = "gauss_newton",
     max_steps: int = 30,
     throw: bool = True,
 ) -> PoseEstimate:
     """Refine the pose ``(R0, t0)`` (``X2 = R X1 + t``) on the (σ+, Γ, Δ) manifold.
 
-    Minimizes ``Σ w_i r_i²`` over the gauge-free 6-dimensional chart
+    Minimizes ``Σ w_i ρ(r_i²)`` (``ρ(r²) = r²`` by default) over the gauge-free 6-dimensional chart
     (``t = t_k + Γ0 ξ_t``, ``R = R_k exp(ξ_R)``, see :func:`gem_jax.retract`),
     re-centred at each iterate. Costs: ``"algebraic"``, ``r_i = l2ᵀ 𝓔 l1`` in the input
     coordinates (iterations cost O(1) in N: the cost is ``xᵀ P x`` with the 18×18
     moment matrix ``P``); ``"geometric"``, the first-order bearing error of
     :func:`geometric_residuals` (radians; the recommended cost).
+
+    ``loss`` (geometric cost, built-in solvers): ``"squared"`` (default, least
+    squares), or a robust loss of scale ``s = loss_scale`` (radians, like the
+    residuals), so that wrong matches among the correspondences pull the pose less:
+    ``"huber"`` (``r²`` up to ``s``, ``2 s |r| − s²`` beyond), ``"cauchy"``
+    (``s² log(1 + r²/s²)``) or ``"tls"`` (truncated least squares, ``min(r², s²)``),
+    PoseLib's and Ceres' losses of those names. Solved by iteratively reweighted
+    Gauss-Newton: each step solves the same 6×6 normal equations with the weights
+    ``w ρ'(r²)`` of the current pose (O(N) per step, as for least squares), then one
+    Newton step with the exact Hessian of the robust cost (the reweighting converges
+    only linearly). ``cost`` in the result is then ``Σ w ρ(r²)``. Truncated least
+    squares needs a start within ``loss_scale`` of most correspondences: where fewer
+    than 6 end within it the result is ``RESULTS.too_few_inliers``. A traced
+    ``loss_scale`` that is not positive and finite gives ``RESULTS.bad_threshold``.
 
     ``origins1``, ``origins2`` (N, 3): the centre of each ray's camera in its rig frame
     (``gem_jax.rays_from_rig`` returns them). The geometric cost then pivots each ray
@@ -359,28 +404,51 @@ def refine(
     e.g. the twisted pair of a rig far from its scene (:func:`direction_only`).
 
     Differentiable: ``jax.grad``/``jax.jacfwd`` of the result with respect to the lines,
-    weights and origins use the implicit function theorem at the solution (exact
-    Hessian of the cost), meaningful when ``result`` is successful. The start gets no
+    weights, origins and ``loss_scale`` use the implicit function theorem at the
+    solution (exact Hessian of the cost, robust loss included), meaningful when ``result`` is successful. The start gets no
     gradient. For central data (scale unobservable) the change of ``‖t‖`` along
     ``t̂0`` is pinned, so ``‖t‖`` stays close to ``‖t0‖``. Needs ``N ≥ 6``.
     """
     l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1,
                                                origins2, min_count=6)
-    check_cost(cost)
-    _is_builtin(solver)
+    check_cost(cost, loss)
     dtype = l1.dtype
+    s2 = None
+    if loss != "squared":
+        if not _is_builtin(solver):
+            raise ValueError(f"`loss={loss!r}` needs a built-in `solver` ('gauss_newton' or "
+                             f"'levenberg_marquardt'), got {solver!r}.")
+        s2, scale_ok = check_loss_scale(loss_scale, dtype)
+        code = RESULTS.where(ok & ~scale_ok, RESULTS.bad_threshold, code)
+        ok = ok & scale_ok
+    _is_builtin(solver)
     R0 = check_array(R0, "R0", (3, 3)).astype(dtype)
     t0 = check_array(t0, "t0", (3,)).astype(dtype)
     start_ok = jnp.all(jnp.isfinite(R0)) & jnp.all(jnp.isfinite(t0))
     code = RESULTS.where(ok & ~start_ok, RESULTS.nonfinite_input, code)
     ok = ok & start_ok
     out = refine_core(l1, l2, w, ok, code, is_central(l1, l2), R0, t0, cost=cost,
-                      solver=solver, max_steps=max_steps, origins=origins)
+                      solver=solver, max_steps=max_steps, origins=origins, loss=loss, s2=s2)
     return maybe_throw(out, out.result, throw)
 
 
+def check_loss_scale(loss_scale, dtype):
+    """``(s², ok)`` of a robust loss's scale (radians): ``ValueError`` where it is
+    missing or a non-positive Python number; ``ok`` False where a traced one is not
+    positive and finite (``s²`` is then 1)."""
+    if loss_scale is None:
+        raise ValueError("`loss_scale` (radians) is needed with a robust `loss`.")
+    if isinstance(loss_scale, (int, float)) and not (
+            math.isfinite(loss_scale) and loss_scale > 0):
+        raise ValueError(f"`loss_scale` must be a positive number of radians, got "
+                         f"{loss_scale!r}.")
+    s = check_array(loss_scale, "loss_scale", ()).astype(dtype)
+    scale_ok = jnp.isfinite(s) & (s > 0)
+    return jnp.where(scale_ok, s, 1.0) ** 2, scale_ok
+
+
 def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps,
-                origins=None, cond=None, keep_direction=True):
+                origins=None, cond=None, keep_direction=True, loss="squared", s2=None):
     """:func:`refine` on prepared input; not thrown. The cost is minimized in the
     conditioned coordinates ``cond`` (:func:`gem_jax._linear.condition` of the lines
     unless given), so that the iterations and their convergence tests do not depend
@@ -388,7 +456,8 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     is the same there, the algebraic one is ``k`` times larger per residual.
     ``keep_direction``: where the metric scale is not determined (a runaway, or a
     pose that the rays' cheirality contradicts) the rotation and the unit direction
-    of ``t`` are returned, with ``scale_observable`` False (:func:`direction_only`)."""
+    of ``t`` are returned, with ``scale_observable`` False (:func:`direction_only`).
+    ``loss``, ``s2``: the robust loss of the geometric cost (:func:`solve`)."""
     dtype = l1.dtype
     R0 = jnp.where(ok, R0, jnp.eye(3, dtype=dtype))
     t0 = jnp.where(ok, t0, 0.0)
@@ -398,9 +467,13 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
     cl1, cl2 = cond.lines(l1), cond.lines(l2)
     R, tc, res, steps, c, normal = solve(
         cl1, cl2, w, Rc, tc, cost=cost, solver=solver,
-        max_steps=max_steps, central=central, origins=corigins,
+        max_steps=max_steps, central=central, origins=corigins, loss=loss, s2=s2,
     )
     _, t = cond.pose_from_conditioned(R, tc)
+    if loss == "tls":  # fewer than 6 residuals within the scale: nothing is fitted
+        r = residuals(cost, R, tc, cl1, cl2, *pivots(cl1, cl2, corigins))
+        inside = jnp.sum((w > 0) & (r * r < s2))
+        res = RESULTS.where(inside < 6, RESULTS.too_few_inliers, res)
     observable = ~central
     if keep_direction:
         # The direction of the translation of the lines' meeting point (the
@@ -415,7 +488,8 @@ def refine_core(l1, l2, w, ok, code, central, R0, t0, *, cost, solver, max_steps
         # Its cost, evaluated where solve evaluated its own (the same pivots).
         r = residuals(cost, R, cond.pose_to_conditioned(R, t)[1], cl1, cl2,
                       *pivots(cl1, cl2, corigins))
-        c = jnp.where(flagged, jax.lax.stop_gradient(jnp.sum(w * r * r)), c)
+        rho = robust_loss(loss, r * r, s2)[0]
+        c = jnp.where(flagged, jax.lax.stop_gradient(jnp.sum(w * rho)), c)
         observable = observable & ~flagged
     c = c / cond.k**2 if cost == "algebraic" else c
     code = RESULTS.where(ok, res, code)

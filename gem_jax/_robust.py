@@ -25,14 +25,14 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from . import _vec as V
 from ._compile import filter_jit
-from ._costs import behind, geometric_normal_eq, pivots, sampson
+from ._costs import behind, check_cost, geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
 from ._fivept import ROOTS
 from ._fivept import essentials as five_point_essentials
 from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
-from ._refine import check_input, refine_core, scale_ran_off, scale_spread
+from ._refine import Loss, check_input, refine_core, scale_ran_off, scale_spread
 from ._rest import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation, polar
 from ._small import cofactor3
 from ._so3 import skew
@@ -242,8 +242,8 @@ def _good_chance(inl, gid, size, eligible, n_valid, central, scales):
 
 
 def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confidence,
-            max_samples, min_samples, chunk, scales, min_inliers, preview=24, finalists=4,
-            explore=0.2):
+            max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
+            preview=24, finalists=4, explore=0.2):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
     best pose by MSAC score, its inlier count, the samples drawn and whether any
     camera pair had five correspondences.
@@ -278,7 +278,12 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     for a right pose drawing from its best pair reaches the bound in the fewest
     samples; drawing only from there gets stuck on a wrong pose's favourite pair at 70 %
     outliers, the cube is the compromise (measured: ``docs/design.md``, "The robust
-    sampler")."""
+    sampler"). While no pose has ``min_inlier_ratio`` of the correspondences as
+    inliers, the same bound is also taken for a hypothetical pose that has that share
+    of every camera pair's: once it is met, a pose with at least that share would
+    have been found (were its inliers spread like the matches), and the search ends
+    (COLMAP's ``min_inlier_ratio``; a pair of frames with no true match ends there
+    instead of at ``max_samples``)."""
     dtype = l1.dtype
     n = l1.shape[0]
     valid = w > 0
@@ -293,6 +298,10 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
     score_all = jax.vmap(_scores, (0, 0, None, None, None, None))
     n_valid_f = n_valid.astype(dtype)
+    ratio = jnp.asarray(min_inlier_ratio, dtype)
+    hopeless_chance = _good_chance(jnp.where(vs, ratio, 0.0), gid, size, eligible, n_valid_f,
+                                   central, scales)
+    hopeless_log = jnp.log1p(-jnp.minimum(hopeless_chance, 1.0 - 1e-9))
 
     def body(s):
         # Only a pose with at least `min_inliers` inliers steers the sampling.
@@ -354,7 +363,10 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
         chance = _good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
                               central, scales)
         miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))
-        done = ((miss <= log1m) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
+        # No pose with `min_inlier_ratio` of the matches would have been missed.
+        none = (jnp.sum(drawn * hopeless_log) <= log1m) & (
+            jnp.sum(inliers) < ratio * n_valid_f)
+        done = (((miss <= log1m) | none) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
         return _Search(k, key, R, t, score, inliers, chance, drawn, done)
 
     # The initial state as a function of the data (a select on it), so that under
@@ -478,7 +490,10 @@ def estimate_relative_pose_robust(
     chunk: int = 32,
     scales: int = 4,
     min_inliers: int = 12,
+    min_inlier_ratio: float = 0.25,
     max_steps: int = 30,
+    loss: Loss = "squared",
+    loss_scale: float = 0.5,
     throw: bool = True,
 ) -> RobustPoseEstimate:
     """Relative pose ``X2 = R X1 + t`` from correspondences of which some are wrong.
@@ -542,6 +557,19 @@ def estimate_relative_pose_robust(
     without a vmap, so that a chunk without a new best pose skips its local
     optimization (under ``jax.vmap`` both branches of a ``lax.cond`` run).
 
+    ``min_inlier_ratio`` (default 0.25, COLMAP's two-view default): the smallest share
+    of the matches (weight > 0) that a pose must explain. While no pose does, the
+    sampling also stops once a pose with that share of every camera pair's matches
+    would have been found with ``confidence`` (with hundreds of matches per camera
+    pair that is ~15,000 samples instead of ``max_samples``), and a pose with fewer
+    inliers is ``RESULTS.too_few_inliers``: a pair of frames that share no scene
+    (exhaustive matching) is rejected, where a dozen chance inliers among a thousand
+    wrong matches would otherwise pass ``min_inliers``. 0 turns both off.
+
+    ``loss``, ``loss_scale``: the final refinement's loss (:func:`refine`'s: ``"squared"``
+    by default, ``"cauchy"``, ``"huber"`` or ``"tls"``) and its scale in thresholds
+    (default 0.5, PoseLib's).
+
     ``key``: the PRNG key of the sampler (default ``jax.random.key(0)``): the result is
     deterministic for a given key. Result codes: those of :func:`refine`, and
     ``RESULTS.too_few_inliers`` when no camera pair has five correspondences or the
@@ -556,13 +584,14 @@ def estimate_relative_pose_robust(
     # An array, so that a new threshold value does not compile anew.
     return _robust(lines1, lines2, weights, jnp.asarray(threshold), origins1, origins2, key,
                    confidence=confidence, max_samples=max_samples, min_samples=min_samples,
-                   chunk=chunk, scales=scales, min_inliers=min_inliers, max_steps=max_steps,
-                   throw=throw)
+                   chunk=chunk, scales=scales, min_inliers=min_inliers,
+                   min_inlier_ratio=min_inlier_ratio, max_steps=max_steps, loss=loss, loss_scale=loss_scale, throw=throw)
 
 
 @filter_jit
 def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, confidence,
-            max_samples, min_samples, chunk, scales, min_inliers, max_steps, throw):
+            max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
+            max_steps, loss, loss_scale, throw):
     for name, v, lo in (("max_samples", max_samples, 1), ("min_samples", min_samples, 0),
                         ("chunk", chunk, 1), ("scales", scales, 1),
                         ("min_inliers", min_inliers, SAMPLE + 1)):
@@ -570,6 +599,14 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
             raise ValueError(f"`{name}` must be an int ≥ {lo}, got {v!r}.")
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"`confidence` must be in (0, 1), got {confidence!r}.")
+    check_cost("geometric", loss)
+    if not (isinstance(min_inlier_ratio, (int, float)) and 0.0 <= min_inlier_ratio < 1.0):
+        raise ValueError(f"`min_inlier_ratio` must be a number in [0, 1), got "
+                         f"{min_inlier_ratio!r}.")
+    if not (isinstance(loss_scale, (int, float)) and np.isfinite(loss_scale)
+            and loss_scale > 0):
+        raise ValueError(f"`loss_scale` must be a positive number (of thresholds), got "
+                         f"{loss_scale!r}.")
     l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1, origins2,
                                                min_count=SAMPLE + 1)
     dtype = l1.dtype
@@ -603,10 +640,14 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     Rw, tw, count, samples, sampleable = _ransac(
         wl1, wl2, wp1, wp2, sw, wcols, c2, parallax, key, central, floor,
         confidence=confidence, max_samples=max_samples, min_samples=min_samples,
-        chunk=chunk, scales=scales, min_inliers=min_inliers)
+        chunk=chunk, scales=scales, min_inliers=min_inliers,
+        min_inlier_ratio=min_inlier_ratio)
     Rw, tw, lo_score, inl = _local_optimization(Rw, tw, wcols, sw, c2, parallax, rounds=3,
                                                 steps=10)
-    enough = sampleable & (jnp.sum(inl) >= min_inliers)
+    # A pose must explain `min_inliers` and `min_inlier_ratio` of the matches: a pose
+    # of a pair with no true match collects a dozen chance inliers among thousands.
+    least = jnp.maximum(min_inliers, min_inlier_ratio * jnp.sum(sw > 0))
+    enough = sampleable & (jnp.sum(inl) >= least)
     cond = condition(l1, l2, w * inl)
     Rw, tw, open_scale = _open_scale(Rw, tw, lo_score, condition(wl1, wl2, sw * inl), wl1,
                                      wl2, sw * inl, worigins, wcols, sw, c2, parallax,
@@ -623,7 +664,8 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     R, t = wf.pose_from_conditioned(Rw, tw)
     ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
                       cost="geometric", solver="gauss_newton", max_steps=max_steps,
-                      origins=origins, cond=cond, keep_direction=False)
+                      origins=origins, cond=cond, keep_direction=False, loss=loss,
+                      s2=(loss_scale * jax.lax.stop_gradient(jnp.sqrt(c2))) ** 2)
     # A refinement that does not converge (out of steps, or its scale running off
     # along a flat valley) leaves the LO-RANSAC pose standing: the better of it and the
     # last iterate by the MSAC score, with a success code and ``refined`` False. Where
@@ -652,7 +694,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     inl = ok & (sw > 0) & (e2f < c2)
     # The returned pose must itself have `min_inliers` inliers: in float32 at 70 %
     # outliers a refinement converged 157° away with one inlier left, a success code.
-    enough = enough & (jnp.sum(inl) >= min_inliers)
+    enough = enough & (jnp.sum(inl) >= least)
     code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, code)
     # No pose explains the data, or refinement failed: NaN, never a plausible pose.
     none = ~enough | no_estimate(code)

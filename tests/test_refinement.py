@@ -301,3 +301,87 @@ def test_rig_at_rest_with_origins():
           - vg(p.lines1 - h * d1, p.lines2 - h * d2, *o)[0][0]) / (2 * h)
     np.testing.assert_allclose(float(jnp.sum(g1 * d1) + jnp.sum(g2 * d2)), float(fd),
                                rtol=1e-6)
+
+
+def test_robust_losses_weights_are_their_derivatives():
+    """``ρ'(r²)`` (the reweighting) is the derivative of ``ρ``, ``ρ ≈ r²`` near zero,
+    and ``ρ`` bounds the pull of a large residual (all but least squares)."""
+    from gem_jax._costs import LOSSES, robust_loss
+
+    s2 = 0.7**2
+    r2 = jnp.array([1e-6, 0.1, 0.45, 0.5, 2.0, 30.0])
+    for loss in LOSSES:
+        rho, w = robust_loss(loss, r2, s2)
+        drho = jax.vmap(jax.grad(lambda x: robust_loss(loss, x, s2)[0]))(r2)
+        np.testing.assert_allclose(w, drho, rtol=1e-12, err_msg=loss)
+        np.testing.assert_allclose(rho[0], r2[0], rtol=1e-5, err_msg=loss)
+        assert (float(w[-1]) < 0.2) == (loss != "squared"), loss
+
+
+def _planted(seed=5, num_points=60, px=1.8):
+    """A 1 px problem whose first ``3`` frame-2 bearings are replaced by wrong ones at
+    ``px`` pixels (of 800) of geometric error from the true pose: inside a 2 px inlier
+    threshold, so no inlier test can reject them."""
+    p = sim.make_problem(jax.random.key(seed), num_points=num_points, noise_px=1.0)
+    L2 = p.lines2
+    for i in range(3):
+        d, c = L2[i, :3], p.origins2[i]
+        u = jnp.cross(d, jnp.array([0.3, -0.5, 0.8]))
+        u = u / jnp.linalg.norm(u)
+
+        def residual(a):
+            dd = (d + a * u) / jnp.linalg.norm(d + a * u)
+            l2 = jnp.concatenate([dd, jnp.cross(c, dd)])[None]
+            return gj.geometric_residuals(p.R, p.t, p.lines1[i:i + 1], l2,
+                                          *gj.pivots(p.lines1[i:i + 1], l2,
+                                                     (p.origins1[i:i + 1], c[None])))[0]
+
+        a = (px / 800 - residual(0.0)) / jax.grad(residual)(0.0)
+        dd = (d + a * u) / jnp.linalg.norm(d + a * u)
+        assert abs(float(residual(a)) * 800) < 2.0
+        L2 = L2.at[i].set(jnp.concatenate([dd, jnp.cross(c, dd)]))
+    return p, L2
+
+
+def test_robust_loss_ignores_wrong_matches_inside_the_threshold():
+    """Three wrong matches within 2 px move the least-squares refinement; truncated
+    least squares at 1 px ignores them (the pose of the clean set) and Cauchy's loss
+    at 1 px moves less far (measured 0.55 of the least-squares move: the planted
+    errors' weight is 0.24, the right matches' own weights, 0.4-1, scale it up)."""
+    p, L2 = _planted()
+    o = dict(origins1=p.origins1, origins2=p.origins2)
+    f = jax.jit(lambda l2, w, loss: gj.refine(p.lines1, l2, p.R, p.t, w, loss=loss,
+                                              loss_scale=1 / 800, throw=False, **o),
+                static_argnums=2)
+    clean = jnp.ones(L2.shape[0]).at[:3].set(0.0)
+    move = {}
+    for loss in ("squared", "tls", "cauchy"):
+        on_all, on_clean = f(L2, jnp.ones(L2.shape[0]), loss), f(p.lines2, clean, loss)
+        assert int(on_all.result._value) == 0 and int(on_clean.result._value) == 0
+        move[loss] = float(gj.rotation_angle(on_all.R @ on_clean.R.T))
+    assert move["squared"] > 1e-5  # about 0.01° at 1.8 px
+    assert move["tls"] < 1e-9 * max(1.0, move["squared"] * 1e4)
+    assert move["cauchy"] < 0.75 * move["squared"]
+
+
+def _loss_refined_cauchy(x, R0, t0):
+    est = gj.refine(*x, R0, t0, loss="cauchy", loss_scale=1 / 800, throw=False)
+    return jnp.sum(est.R * jnp.arange(9.0).reshape(3, 3)) + jnp.sum(est.t**2)
+
+
+def test_gradients_through_a_robust_refinement_match_finite_differences():
+    """The implicit-function derivative of the robust minimizer (exact Hessian of the
+    robust cost) against central finite differences."""
+    p, start = _near_truth(4, num_points=20)
+    _check_against_fd(_value_grad_jvp(_loss_refined_cauchy), (p.lines1, p.lines2), 1,
+                      start.R, start.t)
+
+
+def test_robust_loss_arguments():
+    p, _ = _near_truth(4, num_points=20)
+    for kw, name in ((dict(loss="cauchy"), "loss_scale"), (dict(loss="l1", loss_scale=1.0), "loss"),
+                     (dict(loss="cauchy", loss_scale=-1.0), "loss_scale"),
+                     (dict(loss="huber", loss_scale=1.0, cost="algebraic"), "loss"),
+                     (dict(loss="tls", loss_scale=1.0, solver="optimistix"), "solver")):
+        with pytest.raises(ValueError, match=f"`{name}"):
+            gj.refine(p.lines1, p.lines2, p.R, p.t, **kw)
