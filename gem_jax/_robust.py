@@ -560,8 +560,9 @@ def estimate_relative_pose_robust(
     ``min_inlier_ratio`` (default 0.25, COLMAP's two-view default): the smallest share
     of the matches (weight > 0) that a pose must explain. While no pose does, the
     sampling also stops once a pose with that share of every camera pair's matches
-    would have been found with ``confidence`` (with hundreds of matches per camera
-    pair that is ~15,000 samples instead of ``max_samples``), and a pose with fewer
+    would have been found with ``confidence`` (measured: 14,848 samples instead of
+    ``max_samples`` for 1,000 wrong matches over 16 camera pairs; 63,200 for 100 over
+    4 pairs of 25), and a pose with fewer
     inliers is ``RESULTS.too_few_inliers``: a pair of frames that share no scene
     (exhaustive matching) is rejected, where a dozen chance inliers among a thousand
     wrong matches would otherwise pass ``min_inliers``. 0 turns both off.

@@ -198,3 +198,40 @@ def test_noise_sweep_two_processes(one_device_sweep, tmp_path):
         np.testing.assert_allclose(float(a["rot_err_deg"]), float(b["rot_err_deg"]), rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(float(a["t_err"]), float(b["t_err"]), rtol=1e-6, atol=1e-9)
         assert a["result"] == b["result"]
+
+
+def test_colmap_database_to_poses(tmp_path):
+    """A COLMAP database written by ``pycolmap.synthesize_dataset`` (a rig of two
+    cameras with distortion, wrong matches, cross-camera pairs) and its reconstruction
+    as the truth: every frame pair gets a pose in COLMAP's conventions, near the truth,
+    with the inlier matches of each image pair."""
+    pycolmap = pytest.importorskip("pycolmap")
+    import colmap_rig
+
+    pycolmap.set_random_seed(0)
+    opt = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=2,
+                                           num_frames_per_rig=3, num_points3D=80,
+                                           inlier_match_ratio=0.7)
+    db_path, model = str(tmp_path / "database.db"), tmp_path / "sparse"
+    db = pycolmap.Database.open(db_path)
+    rec = pycolmap.synthesize_dataset(opt, db)
+    pycolmap.synthesize_noise(pycolmap.SyntheticNoiseOptions(point2D_stddev=0.5), rec, db)
+    db.close()
+    model.mkdir()
+    rec.write(str(model))
+    out = tmp_path / "out"
+    colmap_rig.main(["--database", db_path, "--reconstruction", str(model), "--out", str(out),
+                     "--page-dir", "", "--poselib", "0", "--colmap-max-trials", "0"])
+    poses = json.loads((out / "poses.json").read_text())
+    assert len(poses) == 3 and all(p["result"] == "successful" for p in poses)
+    for p in poses:
+        f1, f2 = rec.frames[p["frame_id1"]], rec.frames[p["frame_id2"]]
+        truth = f2.rig_from_world * f1.rig_from_world.inverse()
+        T = p["rig2_from_rig1"]
+        est = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(T["rotation_xyzw"])),
+                               np.asarray(T["translation"]))
+        err = (truth * est.inverse()).rotation.angle()
+        assert np.degrees(err) < 0.5
+        assert sum(len(g["rows"]) for g in p["inlier_matches"]) == p["num_inliers"] > 50
+    summary = json.loads((out / "run.json").read_text())["summary"]
+    assert summary["gem_jax"]["success"] == 1.0

@@ -381,3 +381,18 @@ def test_robust_float32_vmapped_and_its_gradient():
     assert _rot_err(est, probs).max() < 0.5
     assert np.all(np.isfinite(np.asarray(g)))
     assert np.all(np.abs(np.asarray(g)).reshape(2, -1).max(1) > 0)
+
+
+def test_a_frame_pair_with_no_true_match_is_rejected_early():
+    """1000 wrong matches over 16 camera pairs (frames that share no scene): a pose
+    collects more than ``min_inliers`` chance inliers, below ``min_inlier_ratio``, so
+    the result is a failure code; and the search ends at the ratio's bound, long before
+    ``max_samples``."""
+    p = sim.make_problem(jax.random.key(0), num_points=1000, noise_px=1.0, fov_deg=120.0,
+                         outlier_fraction=1.0, mode="cross_camera")
+    est = gj.estimate_relative_pose_robust(p.lines1, p.lines2, threshold=2.0 / 800,
+                                           origins1=p.origins1, origins2=p.origins2,
+                                           throw=False)
+    assert int(est.result._value) == gj.RESULTS.too_few_inliers._value
+    assert np.all(np.isnan(np.asarray(est.R))) and not np.any(est.inliers)
+    assert int(est.samples) < 65536 // 2
