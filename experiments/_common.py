@@ -88,6 +88,34 @@ def init_distributed(args):
                                    process_id=args.process_id)
 
 
+def on_processes(f, *arrays):
+    """``f(*arrays)`` on a batch (leading axis) computed in shares by the processes of
+    ``jax.distributed`` (round-robin, :func:`gem_jax.process_indices`) and gathered on
+    process 0 (:func:`gem_jax.gather_to_process_zero`): the whole result there as NumPy
+    arrays, None on the others. With one process, ``f(*arrays)`` itself."""
+    if jax.process_count() == 1:
+        return f(*arrays)
+    n = arrays[0].shape[0]
+    idx = gj.process_indices(n)
+    share = jax.block_until_ready(f(*(jnp.asarray(x)[idx] for x in arrays)))
+    return gj.gather_to_process_zero(share, n)
+
+
+def agree(flag):
+    """Process 0's ``flag`` (bool) on every process, e.g. whether a unit of work is on
+    disk from an earlier run (``--resume``): all processes then skip it together."""
+    if jax.process_count() == 1:
+        return flag
+    return gj.broadcast_from_process_zero(b"1" if flag else b"0") == b"1"
+
+
+def outputs_written():
+    """Call on every process once process 0 has written the outputs: the others wait
+    for it here (so that no process leaves ``jax.distributed`` early)."""
+    if jax.process_count() > 1:
+        gj.broadcast_from_process_zero(b"written" if jax.process_index() == 0 else None)
+
+
 def batch_sharding():
     """A 1-D mesh over this process's devices; the batch axis is split across it."""
     mesh = Mesh(np.array(jax.local_devices()), ("batch",))

@@ -29,8 +29,9 @@ sys.path.insert(0, HERE)
 
 from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
 from _common import (  # noqa: E402
-    code_names, inlier_f1, poselib_refine_pairs, poselib_robust_pairs,
-    pycolmap_robust_pairs, use_all_cpu_cores,
+    add_distributed_arguments, code_names, init_distributed, inlier_f1, on_processes,
+    outputs_written, poselib_refine_pairs, poselib_robust_pairs, pycolmap_robust_pairs,
+    use_all_cpu_cores,
 )
 
 use_all_cpu_cores()
@@ -80,6 +81,7 @@ def parse_args(argv=None):
                          "same arguments wrote to --out/peers.json (written pair by pair)")
     ap.add_argument("--page-name", default="colmap_rig",
                     help="the benchmark page's name (several rigs, several pages)")
+    add_distributed_arguments(ap)
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -200,17 +202,19 @@ def batch_rays(project, pairs):
 
 def estimate(rays, thr, loss=None, loss_scale=None):
     """gem_jax's robust estimate of every pair in one batched call (``batch_size=1``,
-    all devices): ``(estimate, seconds per pair, compile seconds)``."""
+    all devices; with several processes each computes its share, gathered on process
+    0): ``(estimate, seconds per pair, compile seconds)``, the estimate None on the
+    other processes."""
     kw = {} if loss is None else dict(loss=loss)
     kw.update({} if loss_scale is None else dict(loss_scale=loss_scale))
     fn = jax.jit(gj.batched(lambda a, b, o1, o2, w: gj.estimate_relative_pose_robust(
         a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw), batch_size=1))
     a = tuple(jnp.asarray(x) for x in rays)
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*a))
+    jax.block_until_ready(on_processes(fn, *a))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    est = jax.block_until_ready(fn(*a))
+    est = jax.block_until_ready(on_processes(fn, *a))
     dt = (time.perf_counter() - t0) / len(rays[0])
     return est, dt, first - dt * len(rays[0])
 
@@ -312,6 +316,8 @@ def main(argv=None):
     import pycolmap
 
     args = parse_args(argv)
+    init_distributed(args)
+    lead = jax.process_index() == 0  # with several processes, process 0 writes
     if args.database is not None:
         db = pycolmap.Database.open(args.database)
         rec = None if args.reconstruction is None else pycolmap.Reconstruction(
@@ -331,12 +337,14 @@ def main(argv=None):
           f"{focal:.0f} px)")
     rays = batch_rays(project, pairs)
     rows, compile_s = {}, {}
-    if rec is not None:  # the floor, whose rotations the others are compared with
+    if rec is not None and lead:  # the floor, whose rotations the others are compared with
         floor_est = refine_from_truth(rays, pairs, [p["inliers"] for p in pairs])
         floor_R = np.asarray(floor_est.R)
     for li, loss in enumerate(args.losses):
         est, dt, compile_s[loss] = estimate(rays, thr, loss, args.loss_scale)
         name = "gem_jax" if loss is None else f"gem_jax ({loss})"
+        if not lead:
+            continue
         if li == 0:
             os.makedirs(args.out, exist_ok=True)
             atomic_write(os.path.join(args.out, "poses.json"),
@@ -356,7 +364,8 @@ def main(argv=None):
                                                  p["inliers"]), dt, e[3]))
         if li == 0:
             returned = [np.asarray(est.inliers[i])[:len(p["x1"])] for i, p in enumerate(pairs)]
-    if rec is None:
+    if rec is None or not lead:
+        outputs_written()
         return
     # The floor, and what the returned inliers give from the same start.
     for name, ref in ((f"gem_jax {FLOOR}", floor_est),
@@ -377,7 +386,8 @@ def main(argv=None):
 
     # The peers' results, pair by pair, kept on disk as they come (--resume keeps them).
     run_key = {k: v for k, v in sorted(vars(args).items())
-               if k not in ("resume", "page_dir", "out", "argv", "losses", "loss_scale")}
+               if k not in ("resume", "page_dir", "out", "argv", "losses", "loss_scale",
+                            "coordinator", "num_processes", "process_id", "page_name")}
     peers_file = os.path.join(args.out, "peers.json")
     peers = {}
     if args.resume and os.path.exists(peers_file):
@@ -479,6 +489,7 @@ def main(argv=None):
                [("Results", table), ("Wrong matches inside the threshold", mechanism)],
                dict(summary=summary, sizes=sizes, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
+    outputs_written()
     try:
         import matplotlib
 

@@ -47,7 +47,8 @@ def _shift(lines, origins, off, s):
     return (jnp.concatenate([d, s * (m + jnp.cross(off, d))], -1), s * (origins + off))
 
 
-# name: (number of problems at --scale 1, points, make_problem kwargs, extra)
+# name: (number of problems at --scale 1, points, make_problem kwargs, extra); NumPy
+# arrays, so that importing this module starts no JAX backend (jax.distributed first).
 # extra: "noise_free" (accuracy must be exact), a corruption, "offset", "float32".
 CONFIGS = [
     ("default_1px", 16384, 100, dict(noise_px=1.0, fov_deg=120.0), ()),
@@ -57,9 +58,9 @@ CONFIGS = [
     ("n1000_1px", 2048, 1000, dict(noise_px=1.0, fov_deg=120.0), ()),
     ("noise_10px", 8192, 100, dict(noise_px=10.0, fov_deg=120.0), ()),
     ("cross_camera_1px", 8192, 100, dict(noise_px=1.0, mode="cross_camera"), ()),
-    ("zero_translation_1px", 8192, 100, dict(noise_px=1.0, translation=jnp.zeros(3)), ()),
+    ("zero_translation_1px", 8192, 100, dict(noise_px=1.0, translation=np.zeros(3)), ()),
     ("huge_translation_noise_free", 4096, 100,
-     dict(translation=jnp.array([600.0, -480.0, 640.0])), ("noise_free",)),
+     dict(translation=np.array([600.0, -480.0, 640.0])), ("noise_free",)),
     ("large_rotation_1px", 8192, 100, dict(noise_px=1.0, max_rotation=float(np.pi)), ()),
     ("distant_points_1px", 4096, 100, dict(noise_px=1.0, depth_range=(200.0, 400.0)), ()),
     ("nearly_central_1px", 4096, 100, dict(noise_px=1.0, offset=1e-3), ()),
@@ -78,10 +79,10 @@ CONFIGS = [
     # (the twisted pair); at the end of the list, so that the others keep their seeds.
     ("far_translation_30pts_mixed_1px", 4096, 30,
      dict(noise_px=1.0, noise="gaussian", fov_deg=120.0, mode="mixed", max_rotation=1.0,
-          translation=jnp.array([60.0, -48.0, 64.0])), ()),
+          translation=np.array([60.0, -48.0, 64.0])), ()),
     ("far_translation_30pts_1px", 4096, 30,
      dict(noise_px=1.0, noise="gaussian", fov_deg=120.0, max_rotation=1.0,
-          translation=jnp.array([60.0, -48.0, 64.0])), ()),
+          translation=np.array([60.0, -48.0, 64.0])), ()),
 ]
 
 
@@ -118,11 +119,15 @@ def run_config(name, count, points, kw, extra, seed):
         a, b, origins1=c, origins2=d, throw=False), batch_size=32))
     t0 = time.perf_counter()
     try:
-        est = jax.block_until_ready(fn(l1.astype(dtype), l2.astype(dtype), o1.astype(dtype),
-                                       o2.astype(dtype)))
+        est = jax.block_until_ready(C.on_processes(
+            fn, l1.astype(dtype), l2.astype(dtype), o1.astype(dtype), o2.astype(dtype)))
     except Exception as e:  # a crash: counted, reported, not fatal
         return dict(config=name, problems=count, crashes=count, error=repr(e)[:200])
     wall = time.perf_counter() - t0
+    # float32: the same problems in float64 too (every process computes its share)
+    e64 = C.on_processes(fn, l1, l2, o1, o2) if "float32" in extra else None
+    if est is None:  # not process 0: its shares are with process 0
+        return None
     R = np.asarray(est.R, np.float64)
     t = np.asarray(est.t, np.float64)
     codes = np.asarray(est.result._value)
@@ -146,7 +151,6 @@ def run_config(name, count, points, kw, extra, seed):
     by_code = {names.get(int(c), str(c)): int(np.sum(codes == c)) for c in np.unique(codes) if c != 0}
     extra_fields = {}
     if "float32" in extra:  # the same problems in float64
-        e64 = fn(l1, l2, o1, o2)
         ok64 = np.asarray(e64.result._value) == 0
         rot64 = np.asarray(jax.vmap(sim.rotation_error_deg)(e64.R, probs.R))
         extra_fields = dict(
@@ -177,8 +181,11 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true",
                     help="keep the configurations that an earlier run with the same --scale "
                          "and --seed wrote to <--json>.d/ (each is written as it finishes)")
+    C.add_distributed_arguments(ap)
     add_page_argument(ap)
     args = parse(ap, argv)
+    C.init_distributed(args)
+    lead = jax.process_index() == 0  # with several processes, process 0 writes
     rows = []
     for i, (name, count, points, kw, extra) in enumerate(CONFIGS):
         if args.configs and name not in args.configs:
@@ -187,16 +194,24 @@ def main(argv=None):
         key = dict(name=name, n=n, seed=args.seed)
         path = _config_path(args, i)
         saved = None
-        if args.resume and os.path.exists(path):
+        if lead and args.resume and os.path.exists(path):
             with open(path) as fh:
                 saved = json.load(fh)
-        if saved is not None and saved.get("key") == key:
+            saved = saved if saved.get("key") == key else None
+        if C.agree(saved is not None):  # every process skips what process 0 has
+            if not lead:
+                continue
             r = saved["row"]
         else:
             r = run_config(name, n, points, kw, extra, args.seed + i)
+            if not lead:
+                continue
             atomic_write(path, json.dumps(dict(key=key, row=r)))
         rows.append(r)
         print(json.dumps(r), flush=True)
+    if not lead:
+        C.outputs_written()
+        return
     lines = ["| configuration | problems | crashes | silent failures | failures with a pose "
              "| failure codes | successes > 5° off | t direction > 5° off | scale unobservable "
              "| median rot. (deg) |",
@@ -229,6 +244,7 @@ def main(argv=None):
     write_page("fuzz", "Fuzzing", intro, [("Results", table + "\n\n" + " ".join(notes))],
                dict(rows=rows, total=total, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
+    C.outputs_written()
 
 
 if __name__ == "__main__":

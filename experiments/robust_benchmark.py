@@ -27,8 +27,9 @@ sys.path.insert(0, HERE)
 
 from _report import parse, add_page_argument, atomic_write, versions, write_page  # noqa: E402
 from _common import (  # noqa: E402
-    camera_bearings, inlier_f1, poselib_available, poselib_robust_pairs, pycolmap_robust_pairs,
-    use_all_cpu_cores,
+    add_distributed_arguments, agree, camera_bearings, init_distributed, inlier_f1,
+    on_processes, outputs_written, poselib_available, poselib_robust_pairs,
+    pycolmap_robust_pairs, use_all_cpu_cores,
 )
 
 use_all_cpu_cores()
@@ -68,6 +69,7 @@ def parse_args(argv=None):
     ap.add_argument("--resume", action="store_true",
                     help="keep the outlier levels that an earlier run with the same arguments "
                          "wrote to <--out>.d/ (each level is written there as it finishes)")
+    add_distributed_arguments(ap)
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -132,6 +134,8 @@ def _row(name, frac, rerr, terr, f1, times, n_total, tdir=()):
 
 def main(argv=None):
     args = parse_args(argv)
+    init_distributed(args)
+    lead = jax.process_index() == 0  # with several processes, process 0 writes
     dtype = jnp.dtype(args.dtype)
     if dtype == jnp.float64:
         jax.config.update("jax_enable_x64", True)
@@ -150,16 +154,20 @@ def main(argv=None):
           + ("" if args.straight is None else f", straight motion of {args.straight} m")
           + (f", rotation {args.rotation_rad} rad" if args.rotation_rad else ""))
     run_key = {k: v for k, v in sorted(vars(args).items())
-               if k not in ("resume", "page_dir", "out", "argv")}
+               if k not in ("resume", "page_dir", "out", "argv", "coordinator",
+                            "num_processes", "process_id")}
     for li, frac in enumerate(args.fractions):
         level_file = os.path.join(args.out + ".d", f"{li:03d}.json")
-        if args.resume and os.path.exists(level_file):
+        saved = None
+        if lead and args.resume and os.path.exists(level_file):
             with open(level_file) as fh:
                 saved = json.load(fh)
-            if saved.get("key") == run_key:
+            saved = saved if saved.get("key") == run_key else None
+        if agree(saved is not None):  # every process skips what process 0 has
+            if lead:
                 rows += saved["rows"]
                 print(f"  {frac:4.2f}: kept from {level_file}", flush=True)
-                continue
+            continue
         first_row = len(rows)
         keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
         probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
@@ -168,11 +176,13 @@ def main(argv=None):
         skeys = jax.random.split(jax.random.key(args.seed + 1), args.trials)
         a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
         t0 = time.perf_counter()
-        jax.block_until_ready(est_fn(*a))
+        jax.block_until_ready(on_processes(est_fn, *a))
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        est = jax.block_until_ready(est_fn(*a))
+        est = jax.block_until_ready(on_processes(est_fn, *a))
         dt = (time.perf_counter() - t0) / args.trials
+        if not lead:
+            continue
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         te = np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))
         td = np.asarray([_direction_deg(a, b) for a, b in zip(np.asarray(est.t), np.asarray(probs.t))])
@@ -231,6 +241,9 @@ def main(argv=None):
            f"{r['t_dir_median_deg']:.3f} | "
            f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |"
            for r in rows])
+    if not lead:
+        outputs_written()
+        return
     print("\n" + table)
     atomic_write(args.out, json.dumps(dict(args=vars(args), versions=versions(),
                                            devices=str(jax.devices()), rows=rows), indent=1))
@@ -255,6 +268,7 @@ def main(argv=None):
     write_page("robust_benchmark", "Robust estimation", intro, [("Results", table)],
                dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
+    outputs_written()
 
 
 if __name__ == "__main__":
