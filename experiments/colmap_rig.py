@@ -28,6 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
+from robust_benchmark import loss_name  # noqa: E402
 from _common import (  # noqa: E402
     add_distributed_arguments, code_names, init_distributed, inlier_f1, on_processes,
     outputs_written, poselib_refine_pairs, poselib_robust_pairs, pycolmap_robust_pairs,
@@ -342,7 +343,7 @@ def main(argv=None):
         floor_R = np.asarray(floor_est.R)
     for li, loss in enumerate(args.losses):
         est, dt, compile_s[loss] = estimate(rays, thr, loss, args.loss_scale)
-        name = "gem_jax" if loss is None else f"gem_jax ({loss})"
+        name = loss_name(loss)
         if not lead:
             continue
         if li == 0:

@@ -15,6 +15,7 @@ call, one core.
 """
 
 import argparse
+import inspect
 import json
 import os
 import sys
@@ -63,6 +64,12 @@ def parse_args(argv=None):
                     help="with --straight: a rotation of this angle about a random axis "
                          "instead of none (nearly straight motion, between the regimes)")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--losses", nargs="+", default=[None], metavar="LOSS",
+                    help="the robust estimator's final loss(es) (squared, huber, cauchy, tls; "
+                         "default: its default); the first gets the peers' comparison, the "
+                         "others a row of their own")
+    ap.add_argument("--loss-scale", type=float, default=None,
+                    help="their scale in thresholds (default: the estimator's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
                                                   "robust_benchmark.json"))
@@ -118,7 +125,7 @@ def _direction_deg(t, t_true):
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def _row(name, frac, rerr, terr, f1, times, n_total, tdir=()):
+def _row(name, frac, rerr, terr, f1, times, n_total, tdir=(), from_floor=()):
     rerr, terr, tdir = np.asarray(rerr), np.asarray(terr), np.asarray(tdir)
     ok = rerr < 1.0
     return dict(method=name, outliers=frac, problems=n_total, solved=int(len(rerr)),
@@ -129,7 +136,19 @@ def _row(name, frac, rerr, terr, f1, times, n_total, tdir=()):
                 t_dir_median_deg=float(np.median(tdir)) if len(tdir) else float("nan"),
                 f1_median=float(np.median(f1)) if len(f1) else float("nan"),
                 f1_mean=float(np.mean(f1)) if len(f1) else float("nan"),
+                from_floor_median_deg=(float(np.median(from_floor)) if len(from_floor)
+                                       else float("nan")),
                 ms_per_problem=float(np.mean(times) * 1e3))
+
+
+FLOOR = "gem_jax refine of the true inliers from the truth"
+
+
+def loss_name(loss):
+    """The row of gem_jax with the robust estimator's final ``loss``: plain "gem_jax" for
+    its default."""
+    default = inspect.signature(gj.estimate_relative_pose_robust).parameters["loss"].default
+    return "gem_jax" if loss in (None, default) else f"gem_jax ({loss})"
 
 
 def main(argv=None):
@@ -140,8 +159,19 @@ def main(argv=None):
     if dtype == jnp.float64:
         jax.config.update("jax_enable_x64", True)
     thr = args.threshold_px / FOCAL
-    est_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
-        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False), batch_size=1))
+
+    def robust_fn(loss):
+        kw = {} if loss is None else dict(loss=loss)
+        kw.update({} if args.loss_scale is None else dict(loss_scale=args.loss_scale))
+        return jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
+            a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw),
+            batch_size=1))
+
+    est_fns = {loss: robust_fn(loss) for loss in args.losses}
+    # The floor: least squares on the true inliers from the true pose.
+    floor_fn = jax.jit(gj.batched(lambda a, b, o1, o2, w, R, t: gj.refine(
+        a, b, R, t, w, origins1=o1, origins2=o2, throw=False)))
+    angle = jax.jit(jax.vmap(sim.rotation_error_deg))
     have_poselib = poselib_available()
     try:
         import pycolmap  # noqa: F401
@@ -175,14 +205,32 @@ def main(argv=None):
             outlier_fraction=frac, mode=args.mode, dtype=dtype, **_motion(k, args, dtype))))(keys)
         skeys = jax.random.split(jax.random.key(args.seed + 1), args.trials)
         a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
-        t0 = time.perf_counter()
-        jax.block_until_ready(on_processes(est_fn, *a))
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        est = jax.block_until_ready(on_processes(est_fn, *a))
-        dt = (time.perf_counter() - t0) / args.trials
+        ests = {}
+        for loss, est_fn in est_fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(on_processes(est_fn, *a))
+            first = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            ests[loss] = (jax.block_until_ready(on_processes(est_fn, *a)),
+                          (time.perf_counter() - t0) / args.trials, first)
         if not lead:
             continue
+        floor = floor_fn(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
+                         probs.inliers.astype(dtype), probs.R, probs.t)
+        gt = np.asarray(probs.inliers)
+        rows.append(_row(FLOOR, frac, np.asarray(angle(floor.R, probs.R)),
+                         np.asarray(jnp.linalg.norm(floor.t - probs.t, axis=1)), [], [np.nan],
+                         args.trials, from_floor=np.zeros(args.trials)))
+        for loss in list(ests)[1:]:  # the other losses: gem_jax's figures only
+            est, dt, _ = ests[loss]
+            solved = np.asarray(est.result._value) == 0
+            re = np.asarray(angle(est.R, probs.R))
+            rows.append(_row(loss_name(loss), frac, re[solved],
+                             np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))[solved],
+                             [inlier_f1(np.asarray(est.inliers)[i], gt[i])
+                              for i in range(args.trials)], [dt], args.trials,
+                             from_floor=np.asarray(angle(est.R, floor.R))[solved]))
+        est, dt, first = ests[args.losses[0]]
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         te = np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))
         td = np.asarray([_direction_deg(a, b) for a, b in zip(np.asarray(est.t), np.asarray(probs.t))])
@@ -190,8 +238,10 @@ def main(argv=None):
         inl = np.asarray(est.inliers)
         solved = np.asarray(est.result._value) == 0
         f1 = [inlier_f1(inl[i], gt[i]) for i in range(args.trials)]
-        rows.append(_row("gem_jax", frac, re[solved], te[solved], np.asarray(f1), [dt],
-                         args.trials, td[solved]))
+        ff = np.asarray(angle(est.R, floor.R))
+        name = loss_name(args.losses[0])
+        rows.append(_row(name, frac, re[solved], te[solved], np.asarray(f1), [dt],
+                         args.trials, td[solved], ff[solved]))
         rows[-1]["first_call_s"] = first  # includes the compilation on the first level
         rows[-1]["codes_not_successful"] = int(np.sum(~solved))
         rows[-1]["success_any_code"] = float(np.mean(re < 1.0))
@@ -202,14 +252,15 @@ def main(argv=None):
         probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
         sub = slice(0, args.peer_trials)
         if args.peer_trials > 0:
-            rows.append(_row(f"gem_jax (first {args.peer_trials})", frac, re[sub][solved[sub]],
-                             te[sub][solved[sub]], np.asarray(f1)[sub], [dt], args.peer_trials,
-                             td[sub][solved[sub]]))
+            rows.append(_row(f"{name} (first {args.peer_trials})", frac,
+                             re[sub][solved[sub]], te[sub][solved[sub]], np.asarray(f1)[sub],
+                             [dt], args.peer_trials, td[sub][solved[sub]],
+                             ff[sub][solved[sub]]))
         for name, fn, n_peer, have in (("PoseLib", poselib_robust, args.peer_trials, have_poselib),
                                        ("pycolmap", colmap_robust, args.colmap_trials, have_colmap)):
             if not have or n_peer <= 0:
                 continue
-            rr, tt, tdp, ff, times = [], [], [], [], []
+            rr, tt, tdp, ffp, fl, times = [], [], [], [], [], []
             for i, pb in enumerate(probs_np[:n_peer]):
                 out = fn(pb, args.threshold_px)
                 if out is None:
@@ -218,9 +269,10 @@ def main(argv=None):
                 rr.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
                 tt.append(float(np.linalg.norm(t - np.asarray(probs.t[i]))))
                 tdp.append(_direction_deg(t, np.asarray(probs.t[i])))
-                ff.append(inlier_f1(pinl, gt[i]))
+                ffp.append(inlier_f1(pinl, gt[i]))
+                fl.append(float(sim.rotation_error_deg(jnp.asarray(R), floor.R[i])))
                 times.append(sec)
-            rows.append(_row(name, frac, rr, tt, np.asarray(ff), times, n_peer, tdp))
+            rows.append(_row(name, frac, rr, tt, np.asarray(ffp), times, n_peer, tdp, fl))
         atomic_write(level_file, json.dumps(dict(key=run_key, rows=rows[first_row:])))
         for r in rows[-4:]:
             if r["outliers"] == frac:
@@ -232,15 +284,19 @@ def main(argv=None):
                          f"counting their poses: {r['success_any_code']:.3f}), mean samples "
                          f"{r['mean_samples']:.0f}, scale observable "
                          f"{r['scale_observable']:.3f}" if "mean_samples" in r else ""), flush=True)
+    floors = {r["outliers"]: r["rot_median_deg"] for r in rows if r["method"] == FLOOR}
     table = "\n".join(
-        ["| outliers | method | success | rot. median (deg) | rot. p90 (deg) | t median (m) "
-         "| t direction median (deg) | inlier F1 median / mean | ms per problem |",
-         "|---|---|---|---|---|---|---|---|---|"]
+        ["| outliers | method | success | rot. median (deg) | rot. median / floor | from the "
+         "floor, median (deg) | rot. p90 (deg) | t median (m) | t direction median (deg) | "
+         "inlier F1 median / mean | ms per problem |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
         + [f"| {r['outliers']:.0%} | {r['method']} | {r['success']:.3f} | "
-           f"{r['rot_median_deg']:.4f} | {r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
+           f"{r['rot_median_deg']:.4f} | {r['rot_median_deg'] / floors[r['outliers']]:.3f} | "
+           f"{r.get('from_floor_median_deg', float('nan')):.4f} | "
+           f"{r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
            f"{r['t_dir_median_deg']:.3f} | "
            f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |"
-           for r in rows])
+           for r in rows]).replace("nan / –", "–").replace("nan |", "– |")
     if not lead:
         outputs_written()
         return
@@ -264,7 +320,10 @@ def main(argv=None):
         f"statistic), and gem_jax's figures on PoseLib's problems too. Success: rotation "
         f"error < 1° and a successful result code. Time: gem_jax per problem from one "
         f"batched call over all problems (`batch_size=1`, all devices), the peers per call "
-        f"on one core. `t direction`: the angle between the estimated and the true `t`.")
+        f"on one core. `t direction`: the angle between the estimated and the true `t`. "
+        f"The floor: gem_jax's least-squares `refine` of the true inliers started from the "
+        f"true pose; `from the floor`: the angle between a method's rotation and the "
+        f"floor's, problem by problem.")
     write_page("robust_benchmark", "Robust estimation", intro, [("Results", table)],
                dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
