@@ -38,9 +38,9 @@ import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
 import gem_jax as gj
 import robust_benchmark as RB
-stage, n, frac, repeats = {stage!r}, {n}, {frac}, {repeats}
+stage, n, frac, repeats, mode = {stage!r}, {n}, {frac}, {repeats}, {mode!r}
 p = gj.sim.make_problem(jax.random.key(0), num_points=n, noise_px=1.0, fov_deg=120.0,
-                        outlier_fraction=frac)
+                        outlier_fraction=frac, mode=mode)
 thr = 2.0 / 800.0
 if stage == "pipeline":
     f = lambda: gj.estimate_relative_pose(p.lines1, p.lines2, origins1=p.origins1,
@@ -55,7 +55,8 @@ for _ in range(repeats):
     t0 = time.perf_counter(); est = jax.block_until_ready(f()); ts.append(time.perf_counter() - t0)
 out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=min(ts) * 1e3,
            code=int(est.result._value), rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
-           samples=int(getattr(est, "samples", 0)))
+           samples=int(getattr(est, "samples", 0)),
+           camera_pairs=len(set(zip(np.asarray(p.cam1).tolist(), np.asarray(p.cam2).tolist()))))
 out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if C.poselib_available():
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
@@ -76,8 +77,8 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def _measure(stage, n, frac, repeats):
-    code = _ONE.format(here=HERE, stage=stage, n=n, frac=frac, repeats=repeats)
+def _measure(stage, n, frac, repeats, mode="locally_central"):
+    code = _ONE.format(here=HERE, stage=stage, n=n, frac=frac, repeats=repeats, mode=mode)
     env = dict(os.environ)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env=env, timeout=3600)
@@ -131,8 +132,9 @@ def main(argv=None):
     ap.add_argument("--outliers", type=float, default=0.3,
                     help="wrong matches of the robust estimator's problems")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--hopeless-points", type=int, default=100,
-                    help="matches of the pair with no true match")
+    ap.add_argument("--hopeless", nargs="+", default=["100:locally_central", "1000:cross_camera"],
+                    metavar="N:MODE",
+                    help="pairs with no true match: matches and gem_jax.sim's mode")
     ap.add_argument("--sweep", default="--trials 256 --noise-levels 1 2 --methods "
                                         "refined_geometric robust --outlier-fraction 0.3",
                     help="arguments of the noise sweep timed on 1 and 2 processes "
@@ -211,19 +213,23 @@ def main(argv=None):
         "cannot represent) and `estimate_generalized_relative_pose` on the same problem, "
         "one core.", "", *lines])))
 
-    hope = _measure("robust", args.hopeless_points, 1.0, args.repeats)
+    hope = []
+    for spec in args.hopeless:
+        n, mode = spec.split(":")
+        hope.append(dict(_measure("robust", int(n), 1.0, args.repeats, mode), mode=mode))
     results["hopeless"] = hope
-    pl = hope.get("poselib_best_ms")
+    ms = lambda v: "—" if v is None else f"{v:.1f}"  # noqa: E731
     sections.append(("A pair with no true match", "\n".join([
-        f"{args.hopeless_points} matches, every one wrong (`outlier_fraction=1`): what "
-        "exhaustive matching gives for two frames that share no scene. gem_jax samples to "
-        "its cap (`max_samples`) and returns a failure code; PoseLib runs its RANSAC to its "
-        "own iteration cap and returns a pose.", "",
-        "| | gem_jax | PoseLib |", "|---|---|---|",
-        f"| time per pair (ms) | {hope['best_ms']:.1f} | {'—' if pl is None else f'{pl:.1f}'} |",
-        f"| result | code {hope['code']} ({'failure' if hope['code'] else 'success'}), "
-        f"{hope['samples']} samples | a pose |",
-    ])))
+        "Every match wrong (`outlier_fraction=1`): what exhaustive matching gives for two "
+        "frames that share no scene. gem_jax stops at the bound of `min_inlier_ratio` (or "
+        "at `max_samples` where a camera pair has too few matches for that bound) and "
+        "returns a failure code; PoseLib runs its RANSAC to its own iteration cap and "
+        "returns a pose.", "",
+        "| matches | camera pairs | gem_jax (ms) | gem_jax result | samples | PoseLib (ms) |",
+        "|---|---|---|---|---|---|"] + [
+        f"| {h['n']} | {h['camera_pairs']} ({h['mode'].replace('_', ' ')}) "
+        f"| {h['best_ms']:.1f} | code {h['code']} ({'failure' if h['code'] else 'success'}) "
+        f"| {h['samples']} | {ms(h.get('poselib_best_ms'))} |" for h in hope])))
     for h, body in sections:
         print(f"\n## {h}\n\n{body}")
     intro = ("How the cost grows with the work: more processes, more correspondences, and "

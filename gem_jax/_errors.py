@@ -27,7 +27,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
     - ``too_few_inliers`` (robust estimator): no camera pair has the five
       correspondences a sample needs, or the best pose explains fewer than
-      ``min_inliers`` or ``min_inlier_ratio`` of them; (:func:`refine` with
+      ``min_inliers``, or no more than chance does (as many as among rearranged
+      wrong matches: frames that share no scene); (:func:`refine` with
       ``loss="tls"``) fewer than 6 correspondences end within ``loss_scale``.
     - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
     - ``scale_diverged``: the iterations ran off along the scale of ``t`` (more than
@@ -54,7 +55,7 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
     nonfinite_estimate = "The estimate is not finite."
     too_few_inliers = (
         "Too few inliers: no camera pair has five correspondences, or the best pose "
-        "found explains fewer than `min_inliers` (or `min_inlier_ratio`) of them (are "
+        "found explains fewer than `min_inliers` of them, or no more than chance (are "
         "the matches, threshold or origins right? frames that share no scene?)."
     )
     bad_threshold = "The inlier threshold must be a positive, finite number of radians."

@@ -199,6 +199,21 @@ def _errors2(R, t, cols, parallax):
     return jnp.where(behind(R, t, *cols, parallax), jnp.inf, r2)
 
 
+def _chance_inliers(R, t, cols, o1, o2, valid, c2, rest, d1, d2):
+    """How many wrong matches of the same rays the pose ``(R, t)`` calls inliers: each
+    frame-1 ray paired with the frame-2 ray half its camera pair away (in the order of
+    :func:`_groups`), by the Sampson error, or at ``rest`` by the crossing angle of the
+    bearings ``d1``, ``d2`` (:func:`gem_jax._rest.crossing_errors2`). What a pose
+    explains by chance, for the test that it explains the real matches better."""
+    order, start, size, _, _ = _groups(o1, o2, valid)
+    pos = jnp.arange(order.shape[0])
+    src, dst = order, order[start + (pos - start + size // 2) % jnp.maximum(size, 1)]
+    a, b = _gather(cols, src), _gather(cols, dst)
+    r2 = jnp.where(rest, crossing_errors2(R, d1[src], d2[dst]),
+                   _errors2(R, t, (a[0], b[1], a[2], b[3]), None))
+    return jnp.sum(valid[src] & valid[dst] & (src != dst) & (r2 < c2))
+
+
 def _scores(R, t, cols, w, c2, parallax):
     """MSAC score ``Σ w min(r², c²)`` and inlier mask of one pose."""
     r2 = _errors2(R, t, cols, parallax)
@@ -530,7 +545,8 @@ def estimate_relative_pose_robust(
     set, ``Π (1 − P_pair)^samples_pair``, is below ``1 − confidence`` (at least
     ``min_samples``, at most ``max_samples``, 65536 by default: what 70 % outliers
     need, where 16384 left 6 % of the problems unsolved; a problem with no pose to
-    find runs to it, 6.6 s on a 2-core CPU; PoseLib's cap is 100,000). The best pose
+    find stops at the bound of ``min_inlier_ratio`` below or runs to it; PoseLib's cap is
+    100,000). The best pose
     then gets three rounds of Gauss-Newton on its inliers (kept when the score
     drops), and the result is :func:`refine` (geometric cost) on the final inliers,
     which are recomputed at the refined pose. With origins, a correspondence whose
@@ -558,14 +574,18 @@ def estimate_relative_pose_robust(
     optimization (under ``jax.vmap`` both branches of a ``lax.cond`` run).
 
     ``min_inlier_ratio`` (default 0.25, COLMAP's two-view default): the smallest share
-    of the matches (weight > 0) that a pose must explain. While no pose does, the
-    sampling also stops once a pose with that share of every camera pair's matches
-    would have been found with ``confidence`` (measured: 14,848 samples instead of
-    ``max_samples`` for 1,000 wrong matches over 16 camera pairs; 63,200 for 100 over
-    4 pairs of 25), and a pose with fewer
-    inliers is ``RESULTS.too_few_inliers``: a pair of frames that share no scene
-    (exhaustive matching) is rejected, where a dozen chance inliers among a thousand
-    wrong matches would otherwise pass ``min_inliers``. 0 turns both off.
+    of the matches (weight > 0) the search plans for. While no pose explains that
+    share, the sampling also stops once a pose with that share of every camera pair's
+    matches would have been found with ``confidence`` (measured: 14,848 samples
+    instead of ``max_samples`` for 1,000 wrong matches over 16 camera pairs; 63,200
+    for 100 over 4 pairs of 25); 0 turns it off. A pose found with fewer is kept.
+
+    The returned pose must explain ``min_inliers`` and more than twice as many
+    correspondences, plus ``min_inliers``, as it calls inliers among wrong matches of the
+    same rays (each frame-1 ray paired with another frame-2 ray of its camera pair);
+    otherwise ``RESULTS.too_few_inliers``: the best pose of two frames that share no
+    scene collects a dozen chance inliers among a thousand wrong matches, as many as
+    among rearranged ones.
 
     ``loss``, ``loss_scale``: the final refinement's loss (:func:`refine`'s: ``"squared"``
     by default, ``"cauchy"``, ``"huber"`` or ``"tls"``) and its scale in thresholds
@@ -645,10 +665,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
         min_inlier_ratio=min_inlier_ratio)
     Rw, tw, lo_score, inl = _local_optimization(Rw, tw, wcols, sw, c2, parallax, rounds=3,
                                                 steps=10)
-    # A pose must explain `min_inliers` and `min_inlier_ratio` of the matches: a pose
-    # of a pair with no true match collects a dozen chance inliers among thousands.
-    least = jnp.maximum(min_inliers, min_inlier_ratio * jnp.sum(sw > 0))
-    enough = sampleable & (jnp.sum(inl) >= least)
+    enough = sampleable & (jnp.sum(inl) >= min_inliers)
     cond = condition(l1, l2, w * inl)
     Rw, tw, open_scale = _open_scale(Rw, tw, lo_score, condition(wl1, wl2, sw * inl), wl1,
                                      wl2, sw * inl, worigins, wcols, sw, c2, parallax,
@@ -693,9 +710,14 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     code = RESULTS.where(ok & rest, RESULTS.successful, code)
     stalled = stalled & ~rest
     inl = ok & (sw > 0) & (e2f < c2)
-    # The returned pose must itself have `min_inliers` inliers: in float32 at 70 %
-    # outliers a refinement converged 157° away with one inlier left, a success code.
-    enough = enough & (jnp.sum(inl) >= least)
+    # The returned pose must itself have `min_inliers` inliers (in float32 at 70 %
+    # outliers a refinement converged 157° away with one inlier left, a success code),
+    # and more than twice those it finds among wrong matches of the same rays: the
+    # best pose of a pair with no true match collects a dozen chance inliers among a
+    # thousand wrong matches, as many as it finds among rearranged ones.
+    chance = _chance_inliers(*wf.pose_to_conditioned(*jax.lax.stop_gradient((Rf, tf))),
+                             wcols, wp1, wp2, sw > 0, c2, rest, sl1[:, :3], sl2[:, :3])
+    enough = enough & (jnp.sum(inl) >= min_inliers + 2 * chance)
     code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, code)
     # No pose explains the data, or refinement failed: NaN, never a plausible pose.
     none = ~enough | no_estimate(code)

@@ -384,10 +384,10 @@ def test_robust_float32_vmapped_and_its_gradient():
 
 
 def test_a_frame_pair_with_no_true_match_is_rejected_early():
-    """1000 wrong matches over 16 camera pairs (frames that share no scene): a pose
-    collects more than ``min_inliers`` chance inliers, below ``min_inlier_ratio``, so
-    the result is a failure code; and the search ends at the ratio's bound, long before
-    ``max_samples``."""
+    """1000 wrong matches over 16 camera pairs (frames that share no scene): the best
+    pose collects more than ``min_inliers`` chance inliers, no more than chance, so the
+    result is a failure code; and the search ends at ``min_inlier_ratio``'s bound, long
+    before ``max_samples``."""
     p = sim.make_problem(jax.random.key(0), num_points=1000, noise_px=1.0, fov_deg=120.0,
                          outlier_fraction=1.0, mode="cross_camera")
     est = gj.estimate_relative_pose_robust(p.lines1, p.lines2, threshold=2.0 / 800,
