@@ -61,7 +61,8 @@ nav:
       - Overview: benchmarks/index.md
       - Noise sweep: benchmarks/noise_sweep.md
       - Robust estimation: benchmarks/robust_benchmark.md
-      - COLMAP rig: benchmarks/colmap_rig.md
+      - "COLMAP rig: 4 cameras": benchmarks/colmap_rig.md
+      - "COLMAP rig: 2 cameras": benchmarks/colmap_rig_2cams.md
       - Speed: benchmarks/benchmark.md
       - Fuzzing: benchmarks/fuzz.md
       - Scaling: benchmarks/scaling.md

@@ -56,9 +56,9 @@ def parse_args(argv=None):
                     help="with --database: a COLMAP sparse model of the same images whose "
                          "frame poses and 3D points are the truth to compare with")
     ap.add_argument("--cameras", type=int, default=4)
-    ap.add_argument("--frames", type=int, default=10,
-                    help="frames of the rig (all pairs used: 45 for 10 frames)")
-    ap.add_argument("--points3D", type=int, default=400)
+    ap.add_argument("--frames", type=int, default=15,
+                    help="frames of the rig (all pairs used: 105 for 15 frames)")
+    ap.add_argument("--points3D", type=int, default=200)
     ap.add_argument("--inlier-ratio", type=float, default=0.7, help="COLMAP's inlier_match_ratio")
     ap.add_argument("--noise-px", type=float, default=0.5, help="keypoint noise (std, px)")
     ap.add_argument("--rig-translation-stddev", type=float, default=0.05,
@@ -71,7 +71,7 @@ def parse_args(argv=None):
                          "default: its default); one gem_jax row each")
     ap.add_argument("--loss-scale", type=float, default=None,
                     help="their scale in thresholds (default: the estimator's)")
-    ap.add_argument("--colmap-max-trials", type=int, default=500,
+    ap.add_argument("--colmap-max-trials", type=int, default=200,
                     help="pycolmap's RANSAC trials (its default of at least 1000 6-point "
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
     ap.add_argument("--poselib", type=int, default=1, help="1: run PoseLib; 0: do not")
