@@ -577,7 +577,7 @@ def estimate_relative_pose_robust(
     of the matches (weight > 0) the search plans for. While no pose explains that
     share, the sampling also stops once a pose with that share of every camera pair's
     matches would have been found with ``confidence`` (measured: 14,848 samples
-    instead of ``max_samples`` for 1,000 wrong matches over 16 camera pairs; 63,200
+    instead of ``max_samples`` for 1,000 wrong matches over 12 camera pairs; 63,200
     for 100 over 4 pairs of 25); 0 turns it off. A pose found with fewer is kept.
 
     The returned pose must explain ``min_inliers`` and more than twice as many

@@ -384,7 +384,7 @@ def test_robust_float32_vmapped_and_its_gradient():
 
 
 def test_a_frame_pair_with_no_true_match_is_rejected_early():
-    """1000 wrong matches over 16 camera pairs (frames that share no scene): the best
+    """1000 wrong matches over 12 camera pairs (frames that share no scene): the best
     pose collects more than ``min_inliers`` chance inliers, no more than chance, so the
     result is a failure code; and the search ends at ``min_inlier_ratio``'s bound, long
     before ``max_samples``."""
