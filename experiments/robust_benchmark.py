@@ -296,7 +296,7 @@ def main(argv=None):
            f"{r['rot_p90_deg']:.4f} | {r['t_median']:.4f} | "
            f"{r['t_dir_median_deg']:.3f} | "
            f"{r['f1_median']:.3f} / {r['f1_mean']:.3f} | {r['ms_per_problem']:.3f} |"
-           for r in rows]).replace("nan / –", "–").replace("nan |", "– |")
+           for r in rows]).replace("nan |", "– |").replace("nan / –", "–")
     if not lead:
         outputs_written()
         return
