@@ -2,6 +2,7 @@
 and the PoseLib peer (optional)."""
 
 import functools
+import inspect
 import os
 import time
 
@@ -224,6 +225,20 @@ def camera_bearings(probs):
 def inlier_f1(found, truth):
     """F1 score of an inlier mask against the true inliers."""
     return 2 * np.sum(found & truth) / max(np.sum(found) + np.sum(truth), 1)
+
+
+def loss_kwargs(loss, loss_scale):
+    """The robust estimator's keyword arguments for its final ``loss`` and
+    ``loss_scale`` (in thresholds); None leaves its default."""
+    kw = {} if loss is None else dict(loss=loss)
+    return kw if loss_scale is None else dict(kw, loss_scale=loss_scale)
+
+
+def loss_name(loss):
+    """The row of gem_jax with the robust estimator's final ``loss``: plain "gem_jax" for
+    its default."""
+    default = inspect.signature(gj.estimate_relative_pose_robust).parameters["loss"].default
+    return "gem_jax" if loss in (None, default) else f"gem_jax ({loss})"
 
 
 def code_names():

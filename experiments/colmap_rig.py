@@ -28,9 +28,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
-from robust_benchmark import loss_name  # noqa: E402
 from _common import (  # noqa: E402
-    add_distributed_arguments, code_names, init_distributed, inlier_f1, on_processes,
+    add_distributed_arguments, code_names, init_distributed, inlier_f1, loss_kwargs,
+    loss_name, on_processes,
     outputs_written, poselib_refine_pairs, poselib_robust_pairs, pycolmap_robust_pairs,
     use_all_cpu_cores,
 )
@@ -206,8 +206,7 @@ def estimate(rays, thr, loss=None, loss_scale=None):
     all devices; with several processes each computes its share, gathered on process
     0): ``(estimate, seconds per pair, compile seconds)``, the estimate None on the
     other processes."""
-    kw = {} if loss is None else dict(loss=loss)
-    kw.update({} if loss_scale is None else dict(loss_scale=loss_scale))
+    kw = loss_kwargs(loss, loss_scale)
     fn = jax.jit(gj.batched(lambda a, b, o1, o2, w: gj.estimate_relative_pose_robust(
         a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw), batch_size=1))
     a = tuple(jnp.asarray(x) for x in rays)

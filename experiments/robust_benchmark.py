@@ -15,7 +15,6 @@ call, one core.
 """
 
 import argparse
-import inspect
 import json
 import os
 import sys
@@ -29,7 +28,7 @@ sys.path.insert(0, HERE)
 from _report import parse, add_page_argument, atomic_write, versions, write_page  # noqa: E402
 from _common import (  # noqa: E402
     add_distributed_arguments, agree, camera_bearings, init_distributed, inlier_f1,
-    on_processes, outputs_written, poselib_available, poselib_robust_pairs,
+    loss_kwargs, loss_name, on_processes, outputs_written, poselib_available, poselib_robust_pairs,
     pycolmap_robust_pairs, use_all_cpu_cores,
 )
 
@@ -144,13 +143,6 @@ def _row(name, frac, rerr, terr, f1, times, n_total, tdir=(), from_floor=()):
 FLOOR = "gem_jax refine of the true inliers from the truth"
 
 
-def loss_name(loss):
-    """The row of gem_jax with the robust estimator's final ``loss``: plain "gem_jax" for
-    its default."""
-    default = inspect.signature(gj.estimate_relative_pose_robust).parameters["loss"].default
-    return "gem_jax" if loss in (None, default) else f"gem_jax ({loss})"
-
-
 def main(argv=None):
     args = parse_args(argv)
     init_distributed(args)
@@ -161,8 +153,7 @@ def main(argv=None):
     thr = args.threshold_px / FOCAL
 
     def robust_fn(loss):
-        kw = {} if loss is None else dict(loss=loss)
-        kw.update({} if args.loss_scale is None else dict(loss_scale=args.loss_scale))
+        kw = loss_kwargs(loss, args.loss_scale)
         return jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
             a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw),
             batch_size=1))

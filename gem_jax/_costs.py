@@ -184,16 +184,14 @@ def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
 
     def normal_eq(R, t):
         r, J = sampson(R, t, d1, d2, p1, p2, True)
-        T = chart_transform(R, Gamma)
-        if loss == "squared":
-            M = jnp.stack([x * sw for x in J] + [r * sw])
-            MM = M @ M.T
-            return MM[6, 6], T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
-        rho, dr = robust_loss(loss, r * r, s2)
-        s = sw * jnp.sqrt(dr)
+        s, cost = sw, None
+        if loss != "squared":
+            rho, dr = robust_loss(loss, r * r, s2)
+            s, cost = sw * jnp.sqrt(dr), jnp.sum(sw * sw * rho)
         M = jnp.stack([x * s for x in J] + [r * s])
         MM = M @ M.T
-        return jnp.sum(sw * sw * rho), T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
+        T = chart_transform(R, Gamma)
+        return (MM[6, 6] if cost is None else cost), T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
 
     return normal_eq
 

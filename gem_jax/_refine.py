@@ -130,8 +130,8 @@ def _newton_polish(fn, R, t, Gamma, theta):
     ~1e-8 of the minimum at a point that jumps with the data as the step count
     changes; from there one Newton step lands within rounding of it (measured: the
     implicit-function derivative of a Cauchy refinement then matches central finite
-    differences to 1e-9 relative, against 5e-4 without), as least squares' Gauss-Newton
-    does by itself."""
+    differences to 4e-10 relative at a step of 1e-7, against 5e-4 without), as least
+    squares' Gauss-Newton does by itself."""
     theta = jax.lax.stop_gradient(theta)
     xi0 = jnp.zeros(6, t.dtype)
     g = jax.grad(fn)(xi0, R, t, Gamma, theta)
@@ -351,7 +351,8 @@ def refine(
 ) -> PoseEstimate:
     """Refine the pose ``(R0, t0)`` (``X2 = R X1 + t``) on the (σ+, Γ, Δ) manifold.
 
-    Minimizes ``Σ w_i ρ(r_i²)`` (``ρ(r²) = r²`` by default) over the gauge-free 6-dimensional chart
+    Minimizes ``Σ w_i ρ(r_i²)`` (``ρ(r²) = r²`` by default) over the gauge-free
+    6-dimensional chart
     (``t = t_k + Γ0 ξ_t``, ``R = R_k exp(ξ_R)``, see :func:`gem_jax.retract`),
     re-centred at each iterate. Costs: ``"algebraic"``, ``r_i = l2ᵀ 𝓔 l1`` in the input
     coordinates (iterations cost O(1) in N: the cost is ``xᵀ P x`` with the 18×18
@@ -405,23 +406,23 @@ def refine(
 
     Differentiable: ``jax.grad``/``jax.jacfwd`` of the result with respect to the lines,
     weights, origins and ``loss_scale`` use the implicit function theorem at the
-    solution (exact Hessian of the cost, robust loss included), meaningful when ``result`` is successful. The start gets no
-    gradient. For central data (scale unobservable) the change of ``‖t‖`` along
+    solution (exact Hessian of the cost, robust loss included), meaningful when
+    ``result`` is successful. The start gets no gradient. For central data (scale unobservable) the change of ``‖t‖`` along
     ``t̂0`` is pinned, so ``‖t‖`` stays close to ``‖t0‖``. Needs ``N ≥ 6``.
     """
     l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1,
                                                origins2, min_count=6)
     check_cost(cost, loss)
+    builtin = _is_builtin(solver)
     dtype = l1.dtype
     s2 = None
     if loss != "squared":
-        if not _is_builtin(solver):
+        if not builtin:
             raise ValueError(f"`loss={loss!r}` needs a built-in `solver` ('gauss_newton' or "
                              f"'levenberg_marquardt'), got {solver!r}.")
         s2, scale_ok = check_loss_scale(loss_scale, dtype)
         code = RESULTS.where(ok & ~scale_ok, RESULTS.bad_threshold, code)
         ok = ok & scale_ok
-    _is_builtin(solver)
     R0 = check_array(R0, "R0", (3, 3)).astype(dtype)
     t0 = check_array(t0, "t0", (3,)).astype(dtype)
     start_ok = jnp.all(jnp.isfinite(R0)) & jnp.all(jnp.isfinite(t0))

@@ -199,13 +199,13 @@ def _errors2(R, t, cols, parallax):
     return jnp.where(behind(R, t, *cols, parallax), jnp.inf, r2)
 
 
-def _chance_inliers(R, t, cols, o1, o2, valid, c2, rest, d1, d2):
+def _chance_inliers(R, t, cols, groups, valid, c2, rest, d1, d2):
     """How many wrong matches of the same rays the pose ``(R, t)`` calls inliers: each
     frame-1 ray paired with the frame-2 ray half its camera pair away (in the order of
-    :func:`_groups`), by the Sampson error, or at ``rest`` by the crossing angle of the
+    :func:`_groups`: ``groups = (order, start, size)``), by the Sampson error, or at ``rest`` by the crossing angle of the
     bearings ``d1``, ``d2`` (:func:`gem_jax._rest.crossing_errors2`). What a pose
     explains by chance, for the test that it explains the real matches better."""
-    order, start, size, _, _ = _groups(o1, o2, valid)
+    order, start, size = groups
     pos = jnp.arange(order.shape[0])
     src, dst = order, order[start + (pos - start + size // 2) % jnp.maximum(size, 1)]
     a, b = _gather(cols, src), _gather(cols, dst)
@@ -260,8 +260,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
             max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
             preview=24, finalists=4, explore=0.2):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples; returns the
-    best pose by MSAC score, its inlier count, the samples drawn and whether any
-    camera pair had five correspondences.
+    best pose by MSAC score, its inlier count, the samples drawn, whether any
+    camera pair had five correspondences, and the camera pairs ``(order, start,
+    size)`` of :func:`_groups`.
 
     Per chunk, the hypotheses (``scales`` per real five-point root, at most
     ``ROOT_BUDGET`` roots per sample over the chunk) are first scored on ``preview``
@@ -395,7 +396,7 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
                  jnp.asarray(False))
     s0 = jax.tree_util.tree_map(lambda x: jnp.where(n_valid >= 0, x, x), s0)
     s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
-    return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable
+    return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable, (order, start, size)
 
 
 def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=(), gauge=0.0):
@@ -606,7 +607,8 @@ def estimate_relative_pose_robust(
     return _robust(lines1, lines2, weights, jnp.asarray(threshold), origins1, origins2, key,
                    confidence=confidence, max_samples=max_samples, min_samples=min_samples,
                    chunk=chunk, scales=scales, min_inliers=min_inliers,
-                   min_inlier_ratio=min_inlier_ratio, max_steps=max_steps, loss=loss, loss_scale=loss_scale, throw=throw)
+                   min_inlier_ratio=min_inlier_ratio, max_steps=max_steps, loss=loss,
+                   loss_scale=loss_scale, throw=throw)
 
 
 @filter_jit
@@ -658,7 +660,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # A millionth of the lines' RMS distance from their meeting point (about the rig's
     # size): the shortest baseline of a hypothesis.
     floor = jnp.asarray(1e-6, dtype)
-    Rw, tw, count, samples, sampleable = _ransac(
+    Rw, tw, count, samples, sampleable, groups = _ransac(
         wl1, wl2, wp1, wp2, sw, wcols, c2, parallax, key, central, floor,
         confidence=confidence, max_samples=max_samples, min_samples=min_samples,
         chunk=chunk, scales=scales, min_inliers=min_inliers,
@@ -683,7 +685,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     ref = refine_core(l1, l2, w * inl, ok, code, central | open_scale, R, t,
                       cost="geometric", solver="gauss_newton", max_steps=max_steps,
                       origins=origins, cond=cond, keep_direction=False, loss=loss,
-                      s2=(loss_scale * jax.lax.stop_gradient(jnp.sqrt(c2))) ** 2)
+                      s2=loss_scale**2 * jax.lax.stop_gradient(c2))
     # A refinement that does not converge (out of steps, or its scale running off
     # along a flat valley) leaves the LO-RANSAC pose standing: the better of it and the
     # last iterate by the MSAC score, with a success code and ``refined`` False. Where
@@ -716,7 +718,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # best pose of a pair with no true match collects a dozen chance inliers among a
     # thousand wrong matches, as many as it finds among rearranged ones.
     chance = _chance_inliers(*wf.pose_to_conditioned(*jax.lax.stop_gradient((Rf, tf))),
-                             wcols, wp1, wp2, sw > 0, c2, rest, sl1[:, :3], sl2[:, :3])
+                             wcols, groups, sw > 0, c2, rest, sl1[:, :3], sl2[:, :3])
     enough = enough & (jnp.sum(inl) >= min_inliers + 2 * chance)
     code = RESULTS.where(ok & ~enough, RESULTS.too_few_inliers, code)
     # No pose explains the data, or refinement failed: NaN, never a plausible pose.
