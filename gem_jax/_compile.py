@@ -28,12 +28,31 @@ import jaxlib
 
 def _has_fusion_emitters_option(version: str) -> bool:
     """Whether jaxlib ``version`` still has ``xla_cpu_use_fusion_emitters``."""
-    return tuple(int(x) for x in re.findall(r"\d+", version)[:3]) < (0, 11, 1)
+    return _version(version) < (0, 11, 1)
+
+
+def _version(version: str) -> tuple:
+    return tuple(int(x) for x in re.findall(r"\d+", version)[:3])
+
+
+def _has_kernel_options(version: str) -> bool:
+    """Whether jaxlib ``version`` is one where the options of :data:`_KERNEL_OPTIONS`
+    were checked to exist (0.10.2; an unknown one is an error)."""
+    return (0, 10, 2) <= _version(version) < (0, 11, 1)
 
 
 _OPTION = _has_fusion_emitters_option(jaxlib.__version__)
+# The small dots of the estimators (3×3 .. 18×18, and under ``vmap`` batches of them)
+# as XLA's own loops, single-threaded, instead of YNNPACK library calls
+# (``xla_cpu_experimental_ynn_fusion_type``: none) and Eigen's thread pool
+# (``xla_cpu_multi_thread_eigen``): on one problem 25 fewer kernels, and on two cores
+# 13 % less time per problem at a batch of 4096 (docs/design.md).
+_KERNEL_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _OPTION else {}
 XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false" if _OPTION else ""
+if _has_kernel_options(jaxlib.__version__):
+    COMPILER_OPTIONS.update(_KERNEL_OPTIONS)
+    XLA_FLAGS += " --xla_cpu_experimental_ynn_fusion_type= --xla_cpu_multi_thread_eigen=false"
 
 
 def filter_jit(fn):

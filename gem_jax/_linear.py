@@ -22,12 +22,15 @@ def lines_center(lines: Float[Array, "n 6"], w: Float[Array, " n"] | None = None
     The RMS distance is 0 exactly when all lines pass through one point (central)."""
     d, m = V.cols(lines[:, :3]), V.cols(lines[:, 3:])
     w = jnp.ones(lines.shape[:1], lines.dtype) if w is None else w
-    S = jnp.stack([jnp.stack([jnp.sum(w * d[i] * d[j]) for j in range(3)]) for i in range(3)])
-    A = jnp.eye(3, dtype=lines.dtype) * jnp.sum(w) - S
-    b = jnp.stack([jnp.sum(w * x) for x in V.cross(d, m)])
-    p = solve3(A, b)
+    # One pass over the lines for all the moments (one reduction, one kernel).
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    cols = [jnp.ones_like(w)] + [d[i] * d[j] for i, j in pairs] + list(V.cross(d, m))
+    sums = jnp.sum(w[:, None] * jnp.stack(cols, 1), 0)
+    sw, dd, b = sums[0], sums[1:7], sums[7:]
+    S = jnp.stack([dd[jnp.array([0, 1, 2])], dd[jnp.array([1, 3, 4])], dd[jnp.array([2, 4, 5])]])
+    p = solve3(jnp.eye(3, dtype=lines.dtype) * sw - S, b)
     r = V.add(V.cross(d, V.const(p)), m)
-    return p, jnp.sqrt(jnp.sum(w * V.dot(r, r)) / jnp.sum(w))
+    return p, jnp.sqrt(jnp.sum(w * V.dot(r, r)) / sw)
 
 
 def is_central(lines1, lines2):

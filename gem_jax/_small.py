@@ -36,21 +36,25 @@ def solve3(A, b):
 
 
 def gauss_jordan(M, pivot=True):
-    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination, unrolled
-    (elementwise under ``jax.vmap``). ``pivot``: partial pivoting; without it (the
-    cheaper form) ``M[:, :m]`` must be symmetric positive definite, for which
-    elimination in order is stable (it is Cholesky's)."""
+    """``M[:, :m]⁻¹ M[:, m:]`` for ``M`` (m, n) by Gauss-Jordan elimination
+    (elementwise under ``jax.vmap``), its m steps rolled into one loop: one compiled
+    step instead of m (the unrolled steps were the largest share of the estimators'
+    kernels, at no gain in speed: ``docs/design.md``). ``pivot``: partial pivoting;
+    without it (the cheaper form) ``M[:, :m]`` must be symmetric positive definite,
+    for which elimination in order is stable (it is Cholesky's)."""
     m = M.shape[0]
     rows = jnp.arange(m)
-    for k in range(m):
+
+    def step(k, M):
         if pivot:
-            p = k + jnp.argmax(jnp.abs(M[k:, k]))
+            p = jnp.argmax(jnp.where(rows >= k, jnp.abs(M[:, k]), -1.0))
             perm = jnp.where(rows == k, p, jnp.where(rows == p, k, rows))
             M = M[perm]
-        piv = M[k] / M[k, k]
-        M = M - M[:, k:k + 1] * piv[None, :]
-        M = M.at[k].set(piv)
-    return M[:, m:]
+        # Row k ← row k / pivot, every other row i ← row i − M[i, k] (row k / pivot).
+        piv = M[k][None, :] / M[k, k]
+        return jnp.where(rows[:, None] == k, piv, M - M[:, k][:, None] * piv)
+
+    return jax.lax.fori_loop(0, m, step, M)[:, m:]
 
 
 def spd_solve(A, B):
@@ -169,8 +173,14 @@ def eigh(A, sweeps=None):
     D, V = jax.lax.fori_loop(0, sweeps * (m - 1), body, (A, jnp.eye(m, dtype=dtype)))
     w = jnp.diagonal(D)[:n]
     V = V[:n, :n]
-    order = jnp.argsort(w)
-    return w[order], V[:, order]
+    # Ascending order without a sort (a sort keeps XLA:CPU from compiling the
+    # loop around it as one kernel): the rank of w[i] is the number of entries
+    # before it, ties broken by index; then a one-hot permutation.
+    i, j = jnp.arange(n)[:, None], jnp.arange(n)[None, :]
+    rank = jnp.sum((w[None, :] < w[:, None]) | ((w[None, :] == w[:, None]) & (j < i)), 1)
+    onehot = rank[:, None] == jnp.arange(n)[None, :]  # [i, r]
+    return (jnp.sum(jnp.where(onehot, w[:, None], 0.0), 0),
+            jnp.sum(jnp.where(onehot[None], V[:, :, None], 0.0), 1))
 
 
 def _orthonormalize(X):
