@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _vec as V
-from ._small import gauss_jordan
+from ._small import gauss_jordan, orthonormalize
 
 _LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
 _QUAD = sorted({tuple(a + b for a, b in zip(p, q)) for p in _LIN for q in _LIN})
@@ -45,25 +45,20 @@ ROOTS = 10
 
 def null_basis(A, k):
     """``k`` orthonormal vectors (k, n) spanning the null space of ``A`` (m, n),
-    ``m + k = n``: twice-repeated modified Gram-Schmidt on the rows, then pivoted
-    Gram-Schmidt on the columns of the null-space projector. Elementwise arithmetic
-    only, so cheap for many small systems under ``jax.vmap``."""
-    Q = []
-    for i in range(A.shape[0]):
-        v = A[i]
-        for _ in range(2):
-            for q in Q:
-                v = v - (q @ v) * q
-        Q.append(v / jnp.linalg.norm(v))
-    Q = jnp.stack(Q)
-    P = jnp.eye(A.shape[1], dtype=A.dtype) - Q.T @ Q
-    out = []
-    for _ in range(k):
+    ``m + k = n``: Gram-Schmidt on the rows (:func:`gem_jax._small.orthonormalize`),
+    then pivoted Gram-Schmidt on the columns of the null-space projector, each a loop
+    of one compiled step. Elementwise arithmetic only, so cheap for many small
+    systems under ``jax.vmap``."""
+    Q = orthonormalize(A.T)
+    P = jnp.eye(A.shape[1], dtype=A.dtype) - Q @ Q.T
+
+    def column(i, PN):
+        P, N = PN
         j = jnp.argmax(jnp.sum(P * P, 0))
         n = P[:, j] / jnp.linalg.norm(P[:, j])
-        out.append(n)
-        P = P - jnp.outer(n, n @ P)
-    return jnp.stack(out)
+        return P - jnp.outer(n, n @ P), N.at[i].set(n)
+
+    return jax.lax.fori_loop(0, k, column, (P, jnp.zeros((k, A.shape[1]), A.dtype)))[1]
 
 
 def _polymul(a, b):

@@ -30,11 +30,12 @@ def polar(M, steps, scaled=False):
     orthogonal). Its derivative is that of the exact factor (:func:`_polar_jvp`), not
     of the unrolled steps, whose linearization made the gradient of the robust
     estimator compile 3.7 times longer (``docs/gradients.md``)."""
-    for _ in range(steps):
+    def step(_, M):
         if scaled:
             M = M / jnp.cbrt(det3(M))
-        M = 0.5 * (M + cofactor3(M) / det3(M))
-    return M
+        return 0.5 * (M + cofactor3(M) / det3(M))
+
+    return jax.lax.fori_loop(0, steps, step, M)
 
 
 @polar.defjvp

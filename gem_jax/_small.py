@@ -183,18 +183,21 @@ def eigh(A, sweeps=None):
             jnp.sum(jnp.where(onehot[None], V[:, :, None], 0.0), 1))
 
 
-def _orthonormalize(X):
-    """Orthonormal columns spanning those of ``X`` (n, k): modified Gram-Schmidt,
-    twice ("twice is enough")."""
+def orthonormalize(X):
+    """Orthonormal columns spanning those of ``X`` (n, k): Gram-Schmidt, each column
+    projected out of the previous ones twice ("twice is enough"), one loop over the
+    columns."""
     tiny = jnp.finfo(X.dtype).tiny
-    out = []
-    for j in range(X.shape[1]):
-        v = X[:, j]
+    k = X.shape[1]
+
+    def column(j, Q):
+        Qj = jnp.where(jnp.arange(k)[None, :] < j, Q, 0.0)  # the columns done
+        v = Q[:, j]
         for _ in range(2):
-            for q in out:
-                v = v - q * (q @ v)
-        out.append(v / jnp.maximum(jnp.linalg.norm(v), tiny))
-    return jnp.stack(out, 1)
+            v = v - Qj @ (Qj.T @ v)
+        return Q.at[:, j].set(v / jnp.maximum(jnp.sqrt(v @ v), tiny))
+
+    return jax.lax.fori_loop(0, k, column, X)
 
 
 def _start(n, k):
@@ -238,7 +241,7 @@ def smallest_eigh(A, k, iters=3, factor=None):
         step = lambda X: _solve_upper(Fs, _solve_upper(Fs, X, transpose=True))
     X = jnp.asarray(_start(n, k), dtype)
     for _ in range(iters):
-        X = _orthonormalize(step(X))
+        X = orthonormalize(step(X))
     if factor is None:
         w, U = eigh(X.T @ A @ X)
     else:
