@@ -61,43 +61,46 @@ def null_basis(A, k):
     return jax.lax.fori_loop(0, k, column, (P, jnp.zeros((k, A.shape[1]), A.dtype)))[1]
 
 
-def _polymul(a, b):
-    """Product of polynomials given by ascending coefficients."""
-    T = np.zeros((a.shape[0], b.shape[0], a.shape[0] + b.shape[0] - 1))
-    for i, j in itertools.product(range(a.shape[0]), range(b.shape[0])):
-        T[i, j, i + j] = 1.0
-    return jnp.einsum("i,j,ijk->k", a, b, jnp.asarray(T, a.dtype))
+def _bz_index():
+    """Flat indices into ``G`` (10, 10), with 100 for zero, of the coefficients
+    (ascending in ``z``, five each) of ``B(z)``'s entries: row ``i`` is
+    ``⟨e⟩ − z⟨f⟩``, ``⟨g⟩ − z⟨h⟩``, ``⟨i⟩ − z⟨j⟩``, its columns multiply ``x``,
+    ``y`` and 1 (the tail of an eliminated row: columns 2..0, 5..3 and 9..6)."""
+    parts = ([2, 1, 0], [5, 4, 3], [9, 8, 7, 6])
+    plus, minus = np.full((3, 3, 5), 100), np.full((3, 3, 5), 100)
+    for i, (r0, r1) in enumerate(((4, 5), (6, 7), (8, 9))):
+        for j, cols in enumerate(parts):
+            plus[i, j, :len(cols)] = [10 * r0 + c for c in cols]
+            minus[i, j, 1:len(cols) + 1] = [10 * r1 + c for c in cols]
+    return plus, minus
 
 
-def _pad(p, n):
-    return jnp.concatenate([p, jnp.zeros((n - p.shape[0],), p.dtype)])
-
-
-def _shift(p, n):  # z · p
-    return _pad(jnp.concatenate([jnp.zeros((1,), p.dtype), p]), n)
-
-
-def _row_parts(a):
-    """The tail of an eliminated row as polynomials in z multiplying x, y and 1."""
-    return a[jnp.array([2, 1, 0])], a[jnp.array([5, 4, 3])], a[jnp.array([9, 8, 7, 6])]
+_BZ_PLUS, _BZ_MINUS = _bz_index()
+# Products of polynomials of five coefficients: (a * b)_k = Σ a_i b_j T[i, j, k].
+_MUL5 = np.zeros((5, 5, 9))
+for _i, _j in itertools.product(range(5), range(5)):
+    _MUL5[_i, _j, _i + _j] = 1.0
+_MUL59 = np.zeros((5, 9, 13))
+for _i, _j in itertools.product(range(5), range(9)):
+    _MUL59[_i, _j, _i + _j] = 1.0
 
 
 def _bz(G):
-    """``B(z)`` as ascending coefficients: ``(3, 3)`` entries of degree 3, 3, 4."""
-    rows = []
-    for r0, r1 in ((4, 5), (6, 7), (8, 9)):  # ⟨e⟩ − z⟨f⟩, ⟨g⟩ − z⟨h⟩, ⟨i⟩ − z⟨j⟩
-        a, b = _row_parts(G[r0]), _row_parts(G[r1])
-        rows.append((_pad(a[0], 4) - _shift(b[0], 4), _pad(a[1], 4) - _shift(b[1], 4),
-                     _pad(a[2], 5) - _shift(b[2], 5)))
-    return rows
+    """``B(z)`` (3, 3, 5): ascending coefficients of its entries (degree 3, 3, 4 in
+    the columns), a fixed selection of the eliminated rows ``G`` (one gather)."""
+    g = jnp.concatenate([G.reshape(-1), jnp.zeros((1,), G.dtype)])
+    return g[_BZ_PLUS] - g[_BZ_MINUS]
 
 
 def _det_poly(B):
-    (kx, ky, k1), (lx, ly, l1), (mx, my, m1) = B
-    t1 = _polymul(kx, _polymul(ly, m1) - _polymul(l1, my))
-    t2 = _polymul(ky, _polymul(lx, m1) - _polymul(l1, mx))
-    t3 = _polymul(k1, _pad(_polymul(lx, my) - _polymul(ly, mx), 7))
-    return t1 - t2 + t3  # 11 coefficients
+    """``det B(z)``, degree 10 (11 ascending coefficients), by the first row's
+    cofactors: the six products of the second and third rows' entries at once, then
+    the three of the first row's with their minors."""
+    i1, i2 = np.array([1, 2, 2, 0, 0, 1]), np.array([2, 1, 0, 2, 1, 0])
+    P = jnp.einsum("si,sj,ijk->sk", B[1, i1], B[2, i2], jnp.asarray(_MUL5, B.dtype))
+    minors = P[0::2] - P[1::2]  # (ly m1 − l1 my, l1 mx − lx m1, lx my − ly mx)
+    T = jnp.einsum("si,sj,ijk->sk", B[0], minors, jnp.asarray(_MUL59, B.dtype))
+    return jnp.sum(T, 0)[:11]
 
 
 def _polyval(p, z):
@@ -172,7 +175,7 @@ def essentials(d1, d2):
 
     # (x, y, 1) ∝ the null vector of B(z): the largest cross product of two rows,
     # for all ten roots at once (selects, not gathers: cheaper under vmap).
-    Bz = [[_polyval(p, z)[0] for p in row] for row in B]  # 3 × 3 of (10,)
+    Bz = B @ (z[None, :] ** np.arange(5)[:, None])  # (3, 3, 10): one product
     xs = [V.cross(Bz[0], Bz[1]), V.cross(Bz[0], Bz[2]), V.cross(Bz[1], Bz[2])]
     n2 = [sum(c * c for c in x) for x in xs]
     pick1 = n2[1] > n2[0]
