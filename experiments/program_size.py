@@ -1,25 +1,38 @@
 """The structure of the compiled programs: per public estimator, on one problem, the
 number of fusions (kernels) and HLO instructions of the optimized program, the trace,
-lower and XLA compile times, and the latency of a call; and which source lines
-of gem_jax produce the most operations (from the lowered program's debug locations).
+lower and XLA compile times, and the latency of a call; which source lines of gem_jax
+produce the most operations (from the lowered program's debug locations); and the
+batched pipeline's compile time at 4096 problems. With ``--before REV`` the same
+measurements of the library at commit ``REV``, in the same process (its package
+imported beside this one), the latencies timed round-robin with this commit's.
 
-    python experiments/program_size.py                 # writes docs/benchmarks/program_size.md
+    python experiments/program_size.py --before bce3e16   # writes docs/benchmarks/program_size.md
     python experiments/program_size.py --points 50 --calls 50
 
 The counts are deterministic for a given JAX version and options; the times are this
-machine's. Compiled with ``gem_jax.COMPILER_OPTIONS`` (as the estimators are when
-called directly).
+machine's. Each version is compiled with its own ``COMPILER_OPTIONS`` (as its
+estimators are when called directly).
 """
 
 import argparse
 import collections
+import importlib
 import os
 import re
+import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+# Every core a device (for the batched rows) and no other XLA option from the
+# environment, so that each version compiles with its own options only.
+_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={_cores}").strip()
+os.environ["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"  # _common adds none
 
 from _report import add_page_argument, parse, write_page  # noqa: E402
 
@@ -27,29 +40,43 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import gem_jax as gj  # noqa: E402
+import _common as C  # noqa: E402
 
 _FUSION = re.compile(r"= .*? fusion\(.*kind=(kLoop|kInput|kOutput|kCustom)")
 
 _INSTR = re.compile(r"^\s+(ROOT )?%[\w.\-]+ = ", re.M)
 
 
-def estimators(p, thr):
+def estimators(p, thr, g=gj):
+    """The public estimators of the library ``g`` on the problem ``p``."""
     o1, o2 = p.origins1, p.origins2
     return {
-        "linear_17pt": (lambda a, b: gj.linear_17pt(a, b, throw=False), (p.lines1, p.lines2)),
-        "constrained_17pt": (lambda a, b: gj.constrained_17pt(a, b, throw=False),
+        "linear_17pt": (lambda a, b: g.linear_17pt(a, b, throw=False), (p.lines1, p.lines2)),
+        "constrained_17pt": (lambda a, b: g.constrained_17pt(a, b, throw=False),
                              (p.lines1, p.lines2)),
-        "refine": (lambda a, b, R, t: gj.refine(a, b, R, t, origins1=o1, origins2=o2,
-                                                throw=False), (p.lines1, p.lines2, p.R, p.t)),
-        "estimate_relative_pose": (lambda a, b: gj.estimate_relative_pose(
+        "refine": (lambda a, b, R, t: g.refine(a, b, R, t, origins1=o1, origins2=o2,
+                                               throw=False), (p.lines1, p.lines2, p.R, p.t)),
+        "estimate_relative_pose": (lambda a, b: g.estimate_relative_pose(
             a, b, origins1=o1, origins2=o2, throw=False), (p.lines1, p.lines2)),
-        "estimate_relative_pose_robust": (lambda a, b, k: gj.estimate_relative_pose_robust(
+        "estimate_relative_pose_robust": (lambda a, b, k: g.estimate_relative_pose_robust(
             a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False),
             (p.lines1, p.lines2, jax.random.key(1))),
     }
+
+
+def library_at(rev):
+    """The package ``gem_jax`` at commit ``rev``, imported as ``gem_jax_before``."""
+    tmp = tempfile.mkdtemp(prefix="gem_jax_before")
+    archive = subprocess.run(["git", "archive", rev, "gem_jax"], cwd=os.path.dirname(HERE),
+                             capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+    os.rename(os.path.join(tmp, "gem_jax"), os.path.join(tmp, "gem_jax_before"))
+    sys.path.insert(0, tmp)
+    return importlib.import_module("gem_jax_before")
 
 
 _LOC_DEF = re.compile(r"^(#loc\d*) = loc\((.*)\)$", re.M)
@@ -57,7 +84,7 @@ _LOC_TOKEN = re.compile(r'"([^"]+\.py)":(\d+)|(#loc\d+)')
 _OP_LOC = re.compile(r"^\s*(?:%\S+ = )?\"?(stablehlo|chlo)\.(\w+).*loc\((#loc\d+)\)\s*$", re.M)
 
 
-def ops_per_source_line(lowered):
+def ops_per_source_line(lowered, package="gem_jax"):
     """StableHLO operations (before XLA fuses them) per innermost gem_jax source line of
     their location (``file:line``), from the lowered module's debug locations."""
     text = lowered.as_text(debug_info=True)
@@ -75,32 +102,82 @@ def ops_per_source_line(lowered):
 
     count = collections.Counter()
     for _, _, alias in _OP_LOC.findall(text):
-        own = [(f, n) for f, n in frames(alias) if f"{os.sep}gem_jax{os.sep}" in f]
+        own = [(f, n) for f, n in frames(alias) if f"{os.sep}{package}{os.sep}" in f]
         if own:
             count[f"{os.path.basename(own[0][0])}:{own[0][1]}"] += 1
     return count
 
 
-def measure(name, fn, args, calls):
-    f = jax.jit(fn, compiler_options=gj.COMPILER_OPTIONS)
+def compile_one(version, g, name, fn, args):
+    """Trace, lower and compile ``fn`` (caches cleared first); the counts."""
+    jax.clear_caches()
+    f = jax.jit(fn, compiler_options=g.COMPILER_OPTIONS)
     t0 = time.perf_counter()
     lowered = f.trace(*args).lower()
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
     text = compiled.as_text()
-    jax.block_until_ready(compiled(*args))
-    ts = []
-    for _ in range(calls):
-        t3 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        ts.append(time.perf_counter() - t3)
     kinds = collections.Counter(m.group(1) for m in _FUSION.finditer(text))
-    lines = ops_per_source_line(lowered)
-    return dict(estimator=name, fusions=sum(kinds.values()), fusion_kinds=dict(kinds),
-                instructions=len(_INSTR.findall(text)), trace_lower_s=t1 - t0,
-                compile_s=t2 - t1, latency_min_us=min(ts) * 1e6,
-                latency_median_us=float(np.median(ts)) * 1e6, top_lines=lines.most_common(12))
+    lines = ops_per_source_line(lowered, g.__name__)
+    jax.block_until_ready(compiled(*args))
+    return dict(version=version, estimator=name, fusions=sum(kinds.values()),
+                fusion_kinds=dict(kinds), instructions=len(_INSTR.findall(text)),
+                trace_lower_s=t1 - t0, compile_s=t2 - t1, top_lines=lines.most_common(12),
+                _call=(compiled, args))
+
+
+def time_round_robin(rows, calls, rounds=8):
+    """Latency of every compiled program, ``calls`` calls in ``rounds`` turns each,
+    the programs taking turns (so that a slow spell of the machine hits them all)."""
+    times = [[] for _ in rows]
+    per = max(calls // rounds, 1)
+    for _ in range(rounds):
+        for r, ts in zip(rows, times):
+            compiled, args = r["_call"]
+            for _ in range(per):
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(*args))
+                ts.append(time.perf_counter() - t0)
+    for r, ts in zip(rows, times):
+        r["latency_min_us"] = min(ts) * 1e6
+        r["latency_median_us"] = float(np.median(ts)) * 1e6
+        del r["_call"]
+
+
+def batched_compile(version, g, dtype, n, points):
+    """``jax.jit(g.batched(estimate_relative_pose))`` at ``n`` problems: trace, compile
+    and the first call (s), then the best of three calls per problem (µs)."""
+    jax.clear_caches()
+    keys = jax.random.split(jax.random.key(2), n)
+    P = jax.jit(jax.vmap(lambda k: gj.sim.make_problem(k, num_points=points, noise_px=1.0,
+                                                       fov_deg=120.0)))(keys)
+    args = jax.block_until_ready(tuple(x.astype(dtype) for x in (
+        P.lines1, P.lines2, P.origins1, P.origins2)))
+    f = jax.jit(g.batched(lambda a, b, c, d: g.estimate_relative_pose(
+        a, b, origins1=c, origins2=d, throw=False)), compiler_options=g.COMPILER_OPTIONS)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        runs.append(time.perf_counter() - t0)
+    return dict(version=version, dtype=jnp.dtype(dtype).name, problems=n,
+                compile_and_first_s=first, per_problem_us=min(runs) / n * 1e6)
+
+
+def poselib_latency(p, calls):
+    """PoseLib's ``refine_generalized_relative_pose`` on the same problem from the
+    constrained estimate (the pipeline's last stage): best and median of ``calls``."""
+    if not C.poselib_available():
+        return None
+    host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
+    con = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
+    ts = [C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2]
+          for _ in range(calls)]
+    return dict(latency_min_us=min(ts) * 1e6, latency_median_us=float(np.median(ts)) * 1e6)
 
 
 def main(argv=None):
@@ -108,42 +185,77 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--outliers", type=float, default=0.25,
                     help="wrong matches of the robust estimator's problem")
-    ap.add_argument("--calls", type=int, default=200, help="calls timed per estimator")
+    ap.add_argument("--calls", type=int, default=400, help="calls timed per estimator")
+    ap.add_argument("--before", default=None,
+                    help="a git revision to measure beside this commit, in the same process")
+    ap.add_argument("--batch", type=int, default=4096,
+                    help="problems of the batched pipeline's compile row (0: none)")
     add_page_argument(ap)
     args = parse(ap, argv)
     p = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
                             fov_deg=120.0, outlier_fraction=args.outliers)
+    versions = [("this commit", gj)]
+    if args.before:
+        versions.insert(0, (f"before ({args.before})", library_at(args.before)))
     rows = []
-    for name, (fn, a) in estimators(p, 2.0 / 800.0).items():
-        rows.append(measure(name, fn, a, args.calls))
-        r = rows[-1]
-        print(f"{name}: {r['fusions']} fusions, {r['instructions']} instructions, "
-              f"trace+lower {r['trace_lower_s']:.2f} s, compile {r['compile_s']:.2f} s, "
-              f"latency {r['latency_min_us']:.0f} µs", flush=True)
+    for name in estimators(p, 0.0):
+        for version, g in versions:
+            fn, a = estimators(p, 2.0 / 800.0, g)[name]
+            rows.append(compile_one(version, g, name, fn, a))
+            r = rows[-1]
+            print(f"{version}: {name}: {r['fusions']} fusions, {r['instructions']} "
+                  f"instructions, trace+lower {r['trace_lower_s']:.2f} s, compile "
+                  f"{r['compile_s']:.2f} s", flush=True)
+    time_round_robin(rows, args.calls)
+    peer = poselib_latency(p, args.calls)
+    batched = []
+    if args.batch:
+        for dtype in (jnp.float64, jnp.float32):
+            for version, g in versions:
+                batched.append(batched_compile(version, g, dtype, args.batch, args.points))
+                print(batched[-1], flush=True)
     table = "\n".join(
-        ["| estimator | fusions | HLO instructions | trace + lower (s) | XLA compile (s) "
-         "| latency min (µs) | latency median (µs) |", "|---|---|---|---|---|---|---|"]
-        + [f"| `{r['estimator']}` | {r['fusions']} | {r['instructions']} | "
+        ["| estimator | version | fusions | HLO instructions | trace + lower (s) | XLA "
+         "compile (s) | latency min (µs) | latency median (µs) |",
+         "|---|---|---|---|---|---|---|---|"]
+        + [f"| `{r['estimator']}` | {r['version']} | {r['fusions']} | {r['instructions']} | "
            f"{r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | {r['latency_min_us']:.0f} | "
-           f"{r['latency_median_us']:.0f} |" for r in rows])
+           f"{r['latency_median_us']:.0f} |" for r in rows]
+        + ([f"| PoseLib `refine_generalized_relative_pose` (same problem, constrained "
+            f"start) | | | | | | {peer['latency_min_us']:.0f} | "
+            f"{peer['latency_median_us']:.0f} |"] if peer else []))
+    btable = "\n".join(
+        ["| dtype | version | problems | compile + first call (s) | per problem (µs) |",
+         "|---|---|---|---|---|"]
+        + [f"| {b['dtype']} | {b['version']} | {b['problems']} | "
+           f"{b['compile_and_first_s']:.2f} | {b['per_problem_us']:.1f} |" for b in batched])
     tops = []
     for r in rows:
-        tops.append(f"**`{r['estimator']}`**: " + ", ".join(
+        tops.append(f"**`{r['estimator']}`**, {r['version']}: " + ", ".join(
             f"`{src}` {n}" for src, n in r["top_lines"]))
     intro = (f"One problem of {args.points} correspondences (float64; the robust estimator's "
              f"with {args.outliers:.0%} wrong matches), each public estimator through "
-             f"`jax.jit(..., compiler_options=gem_jax.COMPILER_OPTIONS)`. Fusions: the "
-             f"`kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO (each "
-             f"one kernel); instructions: every instruction of the optimized HLO module. "
-             f"Latency over {args.calls} calls of the compiled program.")
+             f"`jax.jit(..., compiler_options=COMPILER_OPTIONS)` of its version. Fusions: "
+             f"the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO "
+             f"(each one kernel, once per loop iteration where inside a loop); "
+             f"instructions: every instruction of the optimized HLO module. Trace and "
+             f"lower after `jax.clear_caches()`. Latency over {args.calls} calls of the "
+             f"compiled program, the programs taking turns.")
     print(table)
-    write_page("program_size", "Program size", intro,
-               [("Programs", table),
-                ("Source lines with the most operations", "StableHLO operations of the lowered "
-                 "program (before XLA fuses them into kernels) counted by the innermost "
-                 "line of gem_jax in their location: where the program's size comes "
-                 "from.\n\n" + "\n\n".join(tops))],
-               dict(rows=rows, config={k: v for k, v in vars(args).items() if k != "argv"}),
+    print(btable)
+    sections = [("Programs", table)]
+    if batched:
+        sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
+                         f"on {args.batch} problems over {len(jax.devices())} CPU devices "
+                         f"(`batch_size=32`): the first call (trace, compile, run) and the "
+                         f"best of three calls after it.\n\n" + btable))
+    sections.append(("Source lines with the most operations", "StableHLO operations of "
+                     "the lowered program (before XLA fuses them into kernels) counted by "
+                     "the innermost line of the library in their location: where the "
+                     "program's size comes from.\n\n" + "\n\n".join(tops)))
+    write_page("program_size", "Program size", intro, sections,
+               dict(rows=rows, batched=batched, poselib=peer,
+                    config={k: v for k, v in vars(args).items() if k != "argv"}),
                page_dir=args.page_dir, argv=[__file__, *args.argv])
 
 

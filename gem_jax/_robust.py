@@ -234,7 +234,11 @@ class _Search(eqx.Module):
 
 
 def _gather(cols, idx):
-    return jax.tree_util.tree_map(lambda x: x[idx], cols)
+    """The rows ``idx`` of every (N,) column of the pytree ``cols``: one gather of
+    the stacked columns (a gather per column was a kernel each)."""
+    leaves, tree = jax.tree_util.tree_flatten(cols)
+    taken = jnp.stack(leaves)[:, idx]
+    return jax.tree_util.tree_unflatten(tree, list(taken))
 
 
 def _good_chance(inl, gid, size, eligible, n_valid, central, scales):
