@@ -55,19 +55,28 @@ def behind(R, t, d1, d2, p1, p2, min_parallax):
 
 
 def sampson(R, t, d1, d2, p1, p2, jacobian):
-    """Sampson residuals (tuple-vector inputs, see :mod:`gem_jax._vec`) and, if asked,
-    their derivatives with respect to ``(δt, ω)`` with ``t → t + δt`` and
-    ``R → exp([ω]×) R`` (world-frame rotation), as six (N,) arrays.
+    """Sampson residuals (N,) and, if asked, their derivatives (N, 6) with respect to
+    ``(δt, ω)`` with ``t → t + δt`` and ``R → exp([ω]×) R`` (world-frame rotation);
+    the directions and pivots ``d1``, ``d2``, ``p1``, ``p2`` as (N, 3) arrays or as
+    tuple-vectors (:mod:`gem_jax._vec`).
 
     With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
     constraint is ``num = q · (a × d2)`` (coplanarity), and because ``a · (d2 × q)``
     and ``d2 · (q × a)`` both equal ``num`` the Sampson denominator collapses to
     ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
+
+    Computed on (N, 3) arrays, ``R`` applied as a product: measured 2× faster than
+    the same arithmetic on tuple-vectors, on one problem and vmapped over 32, with
+    :data:`gem_jax.COMPILER_OPTIONS` (``docs/design.md``).
     """
-    a, u, q = _pivot_baseline(R, t, d1, p1, p2)
-    c = V.cross(a, d2)
-    num, qd, qa = V.dot(q, c), V.dot(q, d2), V.dot(q, a)
-    den2 = 2 * V.dot(q, q) - qd * qd - qa * qa - 2 * num * num
+    d1, d2, p1, p2 = (jnp.stack(x, -1) if isinstance(x, tuple) else x
+                      for x in (d1, d2, p1, p2))
+    a, u = d1 @ R.T, p1 @ R.T
+    q = t + u - p2
+    c = jnp.cross(a, d2)
+    dot = lambda x, y: jnp.sum(x * y, -1)
+    num, qd, qa = dot(q, c), dot(q, d2), dot(q, a)
+    den2 = 2 * dot(q, q) - qd * qd - qa * qa - 2 * num * num
     # A pair whose pivot baseline vanishes (q = 0: a locally central pair at zero
     # motion) constrains nothing and its residual is 0/0: the floor ε makes it 0
     # with a finite derivative, and leaves every baseline above ~√ε (the estimators
@@ -78,11 +87,11 @@ def sampson(R, t, d1, d2, p1, p2, jacobian):
         return r
     # dr = dnum / den − num d(den²) / (2 den³)
     h = 0.5 * num * inv**3
-    g_t = V.add(V.scale(inv + 4 * num * h, c), V.scale(-4 * h, q),
-                V.scale(2 * qd * h, d2), V.scale(2 * qa * h, a))
-    k = V.add(V.scale(inv + 4 * num * h, V.cross(d2, q)), V.scale(2 * qa * h, q))
-    g_w = V.add(V.cross(u, g_t), V.cross(a, k))
-    return r, g_t + g_w
+    col = lambda x: x[:, None]
+    g_t = col(inv + 4 * num * h) * c - col(4 * h) * q + col(2 * qd * h) * d2 + col(2 * qa * h) * a
+    k = col(inv + 4 * num * h) * jnp.cross(d2, q) + col(2 * qa * h) * q
+    g_w = jnp.cross(u, g_t) + jnp.cross(a, k)
+    return r, jnp.concatenate([g_t, g_w], -1)
 
 
 def geometric_residuals(
@@ -102,8 +111,7 @@ def geometric_residuals(
     first order. Closed form (see :func:`sampson`); at 1 px of an 800 px camera it is
     within a fraction of a percent of the exact angular error.
     """
-    return sampson(R, t, V.cols(lines1[:, :3]), V.cols(lines2[:, :3]), V.cols(p1),
-                   V.cols(p2), False)
+    return sampson(R, t, lines1[:, :3], lines2[:, :3], p1, p2, False)
 
 
 def check_origins(origins1, origins2, n):
@@ -188,8 +196,8 @@ def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
         if loss != "squared":
             rho, dr = robust_loss(loss, r * r, s2)
             s, cost = sw * jnp.sqrt(dr), jnp.sum(sw * sw * rho)
-        M = jnp.stack([x * s for x in J] + [r * s])
-        MM = M @ M.T
+        M = jnp.concatenate([J, r[:, None]], -1) * s[:, None]  # (N, 7)
+        MM = M.T @ M
         T = chart_transform(R, Gamma)
         return (MM[6, 6] if cost is None else cost), T.T @ MM[:6, :6] @ T, T.T @ MM[:6, 6]
 
@@ -316,11 +324,10 @@ def residual_fn(cost):
             r, J = fn(xi, args), None
         else:
             (R, t), (dR, dt) = jax.jvp(lambda x: pose_retract(R0, t0, G0, x), (xi,), (dxi,))
-            r, J = sampson(R, t, V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1),
-                           V.cols(p2), True)
+            r, J = sampson(R, t, l1[:, :3], l2[:, :3], p1, p2, True)
             r = jnp.concatenate([sw * r, gauge * xi[:1]])
             omega = vee(dR @ R.T)  # R → exp([ω]×) R, the frame of sampson's derivatives
-            dr = sum(j * d for j, d in zip(J, (dt[0], dt[1], dt[2], *omega)))
+            dr = J @ jnp.concatenate([dt, omega])
             J = jnp.concatenate([sw * dr, gauge * dxi[:1]])
         if not all(zero(x) for x in jax.tree_util.tree_leaves(
                 dargs, is_leaf=zero)):

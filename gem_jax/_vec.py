@@ -1,8 +1,11 @@
 """3-vectors stored as tuples of three arrays (one per coordinate, shape (N,)).
 
-Per-correspondence arithmetic written this way stays elementwise under ``jax.vmap``:
-XLA fuses it into a few loops, where ``(N, 3) @ (3, 3)`` products become thousands of
-tiny batched matrix products (measured 2-4× slower per problem on CPU)."""
+Per-correspondence arithmetic written this way stays elementwise under ``jax.vmap``.
+With XLA:CPU's YNNPACK and Eigen dots, ``(N, 3) @ (3, 3)`` products became thousands of
+tiny library calls under ``vmap`` (measured 2-4× slower per problem); with
+:data:`gem_jax.COMPILER_OPTIONS` (XLA's own loops for dots) the Sampson normal
+equations on (N, 3) arrays measured 2× faster than these tuples, so that hot path
+(:func:`gem_jax._costs.sampson`) uses arrays."""
 
 import jax.numpy as jnp
 

@@ -106,7 +106,7 @@ def test_sampson_closed_form_and_jacobian():
             return _sampson(gj.so3_exp(x[3:]) @ R, t + x[:3], *cols, False)
 
         out = {"residuals": (gj.geometric_residuals(R, t, l1, l2, p1, p2), direct),
-               "jacobian": (jnp.stack(J, -1), jax.jacfwd(r_of)(jnp.zeros(6)))}
+               "jacobian": (J, jax.jacfwd(r_of)(jnp.zeros(6)))}
         # The optimistix path's residuals in the chart at (R, t), away from its centre
         # (where the derivative of exp is not the identity): the closed-form JVP
         # equals autodiff of the same function, and so do the derivatives of its
