@@ -58,7 +58,7 @@ from ._so3 import (
     vee as vee,
 )
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 from ._linear import linear_17pt as linear_17pt
 from ._costs import (
     algebraic_residuals as algebraic_residuals,
