@@ -23,7 +23,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       inf; the returned pose is NaN.
     - ``degenerate_lines``: a line has a (near) zero-length direction.
     - ``rank_deficient``: the correspondences do not determine the pose (too many
-      lines are degenerate, or the linear system has too large a null space).
+      lines are degenerate, or the linear system has too large a null space, or two
+      poses fit them exactly).
     - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
     - ``too_few_inliers`` (robust estimator): no camera pair has the five
       correspondences a sample needs, or the best pose explains fewer than

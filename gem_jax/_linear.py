@@ -10,7 +10,7 @@ from ._compile import filter_jit
 from ._errors import RESULTS, check_lines_pair, maybe_throw
 from ._small import det3, eigh, factored, qr_r, smallest_eigh, solve3, spd_solve
 from . import _vec as V
-from ._so3 import frame_from_direction, safe_normalize, skew
+from ._so3 import frame_from_direction, rotation_angle, safe_normalize, skew
 from ._solution import PoseEstimate, nan_if, no_estimate, prepare_lines
 
 
@@ -162,6 +162,13 @@ def _depth_votes(R, t, lines1, lines2):
     return jnp.stack([jnp.sum((lam1 > 0) & (lam2 > 0)), jnp.sum((lam1 < 0) & (lam2 < 0))])
 
 
+# A candidate's algebraic cost at most this share of trace P fits exactly (rounding:
+# ~1e-16 on noise-free problems; 1 px of noise gives ~1e-6); two such rotations more
+# than this many radians apart are two poses.
+_EXACT = 1e3 * float(np.finfo(np.float64).eps)
+_DISTINCT = 1e-4
+
+
 def _real_cubic_roots(c):
     """Three real candidates for the roots of ``c0 + c1 x + c2 x² + c3 x³``
     (trigonometric / Cardano; a repeated candidate where only one root is real)."""
@@ -220,9 +227,13 @@ def linear_17pt(
     unobservable: ``t`` is the unit direction from ``E``, chosen with its rotation by
     positive depths, and ``scale_observable`` is False. ``result`` is
     ``rank_deficient`` when the reduced system has three or more null directions
-    (two or more for central data), and for axial rigs with locally central
+    (two or more for central data), for axial rigs with locally central
     correspondences (rank 14: the linear system cannot determine the pose; use a
-    minimal solver or another start, then :func:`refine`).
+    minimal solver or another start, then :func:`refine`), and where two candidate
+    poses with different rotations both fit to rounding (locally central rays all but
+    one of which come from two cameras: a turn about the line through their centres
+    fits them too; ``docs/reliability.md``). A camera's locally central rays give at
+    most 8 independent rows, so the system needs ``Σ_k min(n_k, 8) ≥ 16``.
     """
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
@@ -283,6 +294,13 @@ def linear_core(l1, l2, w, ok, code, central):
     ts, res = jax.vmap(translation_given_rotation, (0, None))(Rs, P)
     i = jnp.argmin(jnp.where(jnp.isfinite(res), res, jnp.inf))
     R_nc, t_nc = Rs[i], ts[i]
+    # Two different rotations that both fit to rounding: the data admit both poses
+    # exactly (locally central rays of which all but one come from two cameras: a
+    # turn about the line through those two centres keeps both in place, zero
+    # baselines, and the one other ray fixes its angle; docs/reliability.md).
+    exact = res <= _EXACT * jnp.trace(P)
+    turn = jax.vmap(lambda Rj: rotation_angle(Rj.T @ R_nc))(Rs)
+    ambiguous = two_dim & exact[i] & jnp.any(exact & (turn > _DISTINCT))
     # Central: four (R, ±t̂) from the least eigenvector, chosen by positive depths.
     cands_R = jnp.stack([Ra[0], Ra[0], Rb[0], Rb[0]])
     cands_t = jnp.stack([tdirs[0], -tdirs[0], tdirs[0], -tdirs[0]])
@@ -333,8 +351,7 @@ def linear_core(l1, l2, w, ok, code, central):
     rank_def = jnp.where(central, null_dim(sw[1], s_scale, tol), null_nc) | (
         s_scale <= tol * jnp.trace(P)) | (
         sw[0] < -1e3 * eps * s_scale) | (
-        ~central & is_axial(c1l) & pairs_meet(c1l, c2l)
-    )
+        ~central & is_axial(c1l) & pairs_meet(c1l, c2l)) | (~central & ambiguous)
     code = RESULTS.where(ok & rank_def, RESULTS.rank_deficient, code)
     finite_out = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite_out, RESULTS.nonfinite_estimate, code)

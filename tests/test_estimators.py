@@ -252,6 +252,58 @@ def test_rank_deficient_axial_locally_central_is_reported():
         assert np.all(codes(est) == gj.RESULTS.rank_deficient._value)
 
 
+def _two_camera_problem(rng, counts):
+    """Noise-free locally central rays, ``counts`` of them per camera (cameras 0.5 m
+    from the rig's centre in random directions, points all around at 4-8 m)."""
+    R = np.asarray(gj.so3_exp(jnp.asarray(rng.normal(size=3) * 0.2)))
+    t = rng.normal(size=3)
+    cams = rng.normal(size=(len(counts), 3))
+    cams = 0.5 * cams / np.linalg.norm(cams, axis=1, keepdims=True)
+    c = np.repeat(cams, counts, 0)
+    X = rng.normal(size=(len(c), 3))
+    X = X / np.linalg.norm(X, axis=1, keepdims=True) * rng.uniform(4, 8, (len(c), 1))
+    unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
+    d1, d2 = unit(X - c), unit(X @ R.T + t - c)
+    line = lambda d: np.concatenate([d, np.cross(c, d)], 1)
+    return line(d1), line(d2), c, R, t, cams
+
+
+def test_all_but_one_ray_on_two_cameras_admit_two_poses_and_are_reported():
+    """17 locally central rays, 8 + 8 from two cameras and one from a third: a turn
+    about the line through the first two centres keeps both in place (zero baselines,
+    their 16 constraints hold whatever the angle), and the one other ray fixes the
+    angle: a second pose that fits every constraint exactly. The linear estimate
+    then returns ``rank_deficient``; with 8 + 7 + 2 rays the pose is determined."""
+    rng = np.random.default_rng(5)
+    ambiguous, determined = [], []
+    for _ in range(4):
+        l1, l2, c, R, t, cams = _two_camera_problem(rng, [8, 8, 1])
+        u = (cams[1] - cams[0]) / np.linalg.norm(cams[1] - cams[0])
+
+        def pose(th):
+            Rt = np.asarray(gj.so3_exp(jnp.asarray(th * u)))
+            return Rt, cams[0] - Rt @ cams[0]
+
+        f = lambda th: float(gj.algebraic_residuals(*pose(th), l1[-1:], l2[-1:])[0])
+        grid = np.linspace(0.05, 2 * np.pi - 0.05, 400)
+        vals = np.array([f(th) for th in grid])
+        k = np.nonzero(np.sign(vals[:-1]) != np.sign(vals[1:]))[0][0]
+        lo, hi = grid[k], grid[k + 1]
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if np.sign(f(mid)) != np.sign(f(lo)) else (mid, hi)
+        Rw, tw = pose(lo)
+        assert np.abs(np.asarray(gj.algebraic_residuals(Rw, tw, l1, l2))).max() < 1e-12
+        assert np.degrees(float(gj.rotation_angle(Rw.T @ R))) > 1.0
+        ambiguous.append((l1, l2, c))
+        determined.append(_two_camera_problem(rng, [8, 7, 2])[:3])
+    run = jax.jit(jax.vmap(lambda a, b, o: gj.estimate_relative_pose(
+        a, b, origins1=o, origins2=o, method="linear", throw=False)))
+    stack = lambda ps: [jnp.asarray(np.stack(x)) for x in zip(*ps)]
+    assert np.all(codes(run(*stack(ambiguous))) == gj.RESULTS.rank_deficient._value)
+    assert np.all(codes(run(*stack(determined))) == 0)
+
+
 def test_rank_deficient_identical_frame1_rows_is_reported():
     """Every frame-1 line the same (rank 6): the reduced 9×9 system is rounding noise
     (trace 1e-13 of the whole), whose own spectrum can pass the rank tests relative to
