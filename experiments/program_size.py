@@ -51,9 +51,11 @@ _FUSION = re.compile(r"= .*? fusion\(.*kind=(kLoop|kInput|kOutput|kCustom)")
 _INSTR = re.compile(r"^\s+(ROOT )?%[\w.\-]+ = ", re.M)
 
 
-def estimators(p, thr, g=gj):
-    """The public estimators of the library ``g`` on the problem ``p``."""
+def estimators(p, thr, g=gj, q=None):
+    """The public estimators of the library ``g`` on the problem ``p`` (the robust
+    one on ``q``, default ``p``)."""
     o1, o2 = p.origins1, p.origins2
+    q = p if q is None else q
     return {
         "linear_17pt": (lambda a, b: g.linear_17pt(a, b, throw=False), (p.lines1, p.lines2)),
         "constrained_17pt": (lambda a, b: g.constrained_17pt(a, b, throw=False),
@@ -63,8 +65,8 @@ def estimators(p, thr, g=gj):
         "estimate_relative_pose": (lambda a, b: g.estimate_relative_pose(
             a, b, origins1=o1, origins2=o2, throw=False), (p.lines1, p.lines2)),
         "estimate_relative_pose_robust": (lambda a, b, k: g.estimate_relative_pose_robust(
-            a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False),
-            (p.lines1, p.lines2, jax.random.key(1))),
+            a, b, threshold=thr, origins1=q.origins1, origins2=q.origins2, key=k,
+            throw=False), (q.lines1, q.lines2, jax.random.key(1))),
     }
 
 
@@ -193,6 +195,8 @@ def main(argv=None):
     add_page_argument(ap)
     args = parse(ap, argv)
     p = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
+                            fov_deg=120.0)
+    q = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
                             fov_deg=120.0, outlier_fraction=args.outliers)
     versions = [("this commit", gj)]
     if args.before:
@@ -200,7 +204,7 @@ def main(argv=None):
     rows = []
     for name in estimators(p, 0.0):
         for version, g in versions:
-            fn, a = estimators(p, 2.0 / 800.0, g)[name]
+            fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
             rows.append(compile_one(version, g, name, fn, a))
             r = rows[-1]
             print(f"{version}: {name}: {r['fusions']} fusions, {r['instructions']} "
@@ -233,8 +237,9 @@ def main(argv=None):
     for r in rows:
         tops.append(f"**`{r['estimator']}`**, {r['version']}: " + ", ".join(
             f"`{src}` {n}" for src, n in r["top_lines"]))
-    intro = (f"One problem of {args.points} correspondences (float64; the robust estimator's "
-             f"with {args.outliers:.0%} wrong matches), each public estimator through "
+    intro = (f"One problem of {args.points} correspondences (float64, 1 px; the robust "
+             f"estimator's the same with {args.outliers:.0%} of them wrong), each public "
+             f"estimator through "
              f"`jax.jit(..., compiler_options=COMPILER_OPTIONS)` of its version. Fusions: "
              f"the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO "
              f"(each one kernel, once per loop iteration where inside a loop); "
