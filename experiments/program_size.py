@@ -237,8 +237,8 @@ def main(argv=None):
     for r in rows:
         tops.append(f"**`{r['estimator']}`**, {r['version']}: " + ", ".join(
             f"`{src}` {n}" for src, n in r["top_lines"]))
-    intro = (f"One problem of {args.points} correspondences (float64, 1 px; the robust "
-             f"estimator's the same with {args.outliers:.0%} of them wrong), each public "
+    intro = (f"One problem of {args.points} correspondences (float64, 1 px; for the robust "
+             f"estimator one with {args.outliers:.0%} of them wrong), each public "
              f"estimator through "
              f"`jax.jit(..., compiler_options=COMPILER_OPTIONS)` of its version. Fusions: "
              f"the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO "
