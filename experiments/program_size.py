@@ -182,6 +182,66 @@ def poselib_latency(p, calls):
     return dict(latency_min_us=min(ts) * 1e6, latency_median_us=float(np.median(ts)) * 1e6)
 
 
+def _page(name):
+    """A benchmark page's JSON (results and stamp), or None."""
+    import json
+
+    path = os.path.join(os.path.dirname(HERE), "docs", "benchmarks", f"{name}.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def targets(rows, batched, peer):
+    """The targets of the compiled programs against this run's figures, and the
+    throughput targets against the speed and robust pages' (named with their commit)."""
+    ours = [r for r in rows if r["version"] == "this commit"]
+    get = lambda name: next(r for r in ours if r["estimator"] == name)
+    pipe, rob = get("estimate_relative_pose"), get("estimate_relative_pose_robust")
+    ok = lambda good: "✓" if good else "✗"
+    out = ["| target | measured | met |", "|---|---|---|"]
+    out.append(f"| `estimate_relative_pose`, one problem: ≤ 200 fusions | {pipe['fusions']} "
+               f"| {ok(pipe['fusions'] <= 200)} |")
+    tl = pipe["trace_lower_s"] + pipe["compile_s"]
+    out.append(f"| … trace + lower + compile ≤ 2.5 s | {tl:.2f} s | {ok(tl <= 2.5)} |")
+    peer_txt = f" (PoseLib's refinement {peer['latency_min_us']:.0f} µs)" if peer else ""
+    out.append(f"| … latency ≤ 200 µs | {pipe['latency_min_us']:.0f} µs min{peer_txt} | "
+               f"{ok(pipe['latency_min_us'] <= 200)} |")
+    out.append(f"| `estimate_relative_pose_robust`, one problem: ≤ 450 fusions | "
+               f"{rob['fusions']} | {ok(rob['fusions'] <= 450)} |")
+    tr = rob["trace_lower_s"] + rob["compile_s"]
+    out.append(f"| … trace + lower + compile ≤ 6 s | {tr:.2f} s | {ok(tr <= 6.0)} |")
+    for b in batched:
+        if b["version"] == "this commit":
+            out.append(f"| `jax.jit(batched(estimate_relative_pose))` at {b['problems']}, "
+                       f"{b['dtype']}: compile + first call ≤ 6 s | "
+                       f"{b['compile_and_first_s']:.2f} s | {ok(b['compile_and_first_s'] <= 6)} |")
+    speed = _page("benchmark")
+    if speed:
+        res, st = speed["results"], speed["stamp"]
+        pl = res.get("poselib") or {}
+        by = pl.get("gem_jax_pipeline_us_by_batch", {})
+        big = max(by, key=int) if by else None
+        if big and pl.get("poselib_refine_us"):
+            x = by[big] / pl["poselib_refine_us"]
+            out.append(f"| the pipeline at {big} on all cores ≤ 0.5× PoseLib's refinement per "
+                       f"problem ([speed](benchmark.md), `{st['commit']}`) | {by[big]:.1f} "
+                       f"against {pl['poselib_refine_us']:.1f} µs: {x:.2f}× | {ok(x <= 0.5)} |")
+    robust = _page("robust_benchmark")
+    if robust:
+        rr, st = robust["results"]["rows"], robust["stamp"]
+        for frac in (0.1, 0.25, 0.5):
+            ms = {r["method"]: r["ms_per_problem"] for r in rr if r["outliers"] == frac}
+            if "gem_jax" in ms and "PoseLib" in ms:
+                x = ms["PoseLib"] / ms["gem_jax"]
+                out.append(f"| the robust estimator ≥ 10× faster than PoseLib at {frac:.0%} "
+                           f"([robust](robust_benchmark.md), `{st['commit']}`) | "
+                           f"{ms['gem_jax']:.2f} against {ms['PoseLib']:.2f} ms: {x:.1f}× | "
+                           f"{ok(x >= 10)} |")
+    return "\n".join(out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=100)
@@ -248,7 +308,7 @@ def main(argv=None):
              f"compiled program, the programs taking turns.")
     print(table)
     print(btable)
-    sections = [("Programs", table)]
+    sections = [("Targets", targets(rows, batched, peer)), ("Programs", table)]
     if batched:
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
                          f"on {args.batch} problems over {len(jax.devices())} CPU devices "
