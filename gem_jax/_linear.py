@@ -163,10 +163,12 @@ def _depth_votes(R, t, lines1, lines2):
 
 
 # A candidate's algebraic cost at most this share of trace P fits exactly (rounding:
-# ~1e-16 on noise-free problems; 1 px of noise gives ~1e-6); two such rotations more
-# than this many radians apart are two poses.
+# ~1e-16 on noise-free problems; 1 px of noise gives ~1e-6 on a moving rig); two such
+# rotations more than this many radians apart are two poses. (At rest the baselines,
+# and with them every candidate's cost, vanish whatever the noise: rotations within
+# the noise of each other, ~1e-3 rad at 1 px, are one pose there.)
 _EXACT = 1e3 * float(np.finfo(np.float64).eps)
-_DISTINCT = 1e-4
+_DISTINCT = 1e-2
 
 
 def _real_cubic_roots(c):
