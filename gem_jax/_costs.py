@@ -182,7 +182,8 @@ def robust_loss(loss, r2, s2):
 
 def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
     """``(R, t) -> (cost, H, g)`` of the weighted Sampson cost in the chart at
-    ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))`` in tuple-vector form. With a
+    ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))``, the first four (N, 3) arrays or
+    tuple-vectors (:func:`sampson`). With a
     robust ``loss`` (:func:`robust_loss`, scale ``√s2`` in radians) the cost is
     ``Σ w ρ(r²)`` and ``(H, g)`` the normal equations of iteratively reweighted
     least squares, the weights ``w ρ'(r²)`` taken at ``(R, t)``: ``g`` is then the

@@ -77,12 +77,9 @@ def _bz_index():
 
 _BZ_PLUS, _BZ_MINUS = _bz_index()
 # Products of polynomials of five coefficients: (a * b)_k = Σ a_i b_j T[i, j, k].
-_MUL5 = np.zeros((5, 5, 9))
-for _i, _j in itertools.product(range(5), range(5)):
-    _MUL5[_i, _j, _i + _j] = 1.0
-_MUL59 = np.zeros((5, 9, 13))
-for _i, _j in itertools.product(range(5), range(9)):
-    _MUL59[_i, _j, _i + _j] = 1.0
+_POWERS = [(k,) for k in range(13)]  # monomials of one variable, z^0 .. z^12
+_MUL5 = _mul_table(_POWERS[:5], _POWERS[:5], _POWERS[:9])
+_MUL59 = _mul_table(_POWERS[:5], _POWERS[:9], _POWERS)
 
 
 def _bz(G):

@@ -98,8 +98,8 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     G0, _ = translation_frame(t0)
     gauge = jnp.where(central, 1.0, 0.0).astype(dtype)
     if cost == "geometric":
-        cols = (V.cols(sl1[:, :3]), V.cols(sl2[:, :3]), V.cols(sp1), V.cols(sp2))
-        normal_eq = geometric_normal_eq(cols + (jnp.sqrt(sw_),), G0, loss,
+        data = (sl1[:, :3], sl2[:, :3], sp1, sp2, jnp.sqrt(sw_))
+        normal_eq = geometric_normal_eq(data, G0, loss,
                                         None if s2 is None else jax.lax.stop_gradient(s2))
     else:
         moments = baseline_moments(sp1, sp2, sw_) if cost == "normalized" else None
