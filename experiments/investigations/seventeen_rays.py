@@ -9,6 +9,7 @@ prints the rays per camera, ``Σ_k min(n_k, 8)`` (the most rows the linear syste
 have) and the fewest rays off the line through any two cameras.
 
     python experiments/investigations/seventeen_rays.py [--problems 4096] [--noise-px 0]
+        [--method linear|constrained|refined]   (the first 20 cases are listed)
 """
 
 import argparse
@@ -60,10 +61,11 @@ def main():
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--noise-px", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--method", default="linear", choices=["linear", "constrained", "refined"])
     args = ap.parse_args()
     p = problems(args.problems, args.points, args.cameras, args.noise_px, args.seed)
     run = jax.jit(jax.vmap(lambda a, b, o: gj.estimate_relative_pose(
-        a, b, origins1=o, origins2=o, method="linear", throw=False)))
+        a, b, origins1=o, origins2=o, method=args.method, throw=False)))
     est = run(jnp.asarray(p["l1"]), jnp.asarray(p["l2"]), jnp.asarray(p["c"]))
     code = np.asarray(est.result._value)
     err = np.asarray(jax.vmap(gj.sim.rotation_error_deg)(
@@ -73,7 +75,7 @@ def main():
     print(f"{args.problems} problems: {int((code != 0).sum())} failures "
           f"{ {int(k): int((code == k).sum()) for k in np.unique(code) if k} }, "
           f"{int(wrong.sum())} successes more than {tol}° off")
-    for i in np.nonzero((code != 0) | wrong)[0]:
+    for i in np.nonzero((code != 0) | wrong)[0][:20]:
         counts, rows, off = structure(p["c"][i])
         what = f"code {code[i]}" if code[i] else f"success {err[i]:.3g}° off"
         print(f"  problem {i}: {what}; rays per camera {counts}, "
