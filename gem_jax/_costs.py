@@ -33,11 +33,34 @@ def algebraic_residuals(
     return V.dot(d2, V.add(V.cross(V.const(t), Rd1), V.mv(R, m1))) + V.dot(m2, Rd1)
 
 
-def _pivot_baseline(R, t, d1, p1, p2):
+def _coplanarity(R, t, d1, d2, p1, p2):
     """Ray 1 in frame 2 (direction ``a = R d1``, pivot ``R p1 + t``; ``u = R p1``) and
-    the baseline ``q = t + u − p2`` from pivot 2 to it."""
-    a, u = V.mv(R, d1), V.mv(R, p1)
-    return a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
+    the baseline ``q = t + u − p2`` from pivot 2 to it; returns ``(d2, a, u, q)``, on
+    (N, 3) arrays or, where ``d1`` is one, on tuple-vectors (:mod:`gem_jax._vec`)."""
+    if isinstance(d1, tuple):
+        a, u = V.mv(R, d1), V.mv(R, p1)
+        return d2, a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
+    a, u = d1 @ R.T, p1 @ R.T
+    return d2, a, u, t + u - p2
+
+
+def _dot(x, y):
+    """Rowwise dot products of (N, 3) arrays or of tuple-vectors, as elementwise
+    arithmetic (a reduction over an axis of three is a kernel of its own on
+    XLA:CPU)."""
+    if isinstance(x, tuple):
+        return V.dot(x, y)
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+
+
+def _cross(x, y):
+    return V.cross(x, y) if isinstance(x, tuple) else jnp.cross(x, y)
+
+
+def _behind(a, d2, qd, qa, min_parallax):
+    c = _dot(a, d2)
+    crossing = 1.0 - c * c > min_parallax * min_parallax
+    return crossing & ((c * qd - qa < 0) | (qd - c * qa < 0))
 
 
 def behind(R, t, d1, d2, p1, p2, min_parallax):
@@ -47,34 +70,36 @@ def behind(R, t, d1, d2, p1, p2, min_parallax):
     exceeds ``min_parallax``. Below that angle the sign of a depth is noise (distant
     points, zero baseline) and nothing is claimed. Meaningful where the pivots are the
     camera centres (the ``origins``). With ``c = a · d2``, ``(1 − c²) λ1 = c (q·d2) −
-    q·a`` and ``(1 − c²) λ2 = q·d2 − c (q·a)``."""
-    a, _, q = _pivot_baseline(R, t, d1, p1, p2)
-    c, qd, qa = V.dot(a, d2), V.dot(q, d2), V.dot(q, a)
-    crossing = 1.0 - c * c > min_parallax * min_parallax
-    return crossing & ((c * qd - qa < 0) | (qd - c * qa < 0))
+    q·a`` and ``(1 − c²) λ2 = q·d2 − c (q·a)`` (``a``, ``q``: :func:`sampson`)."""
+    d2, a, _, q = _coplanarity(R, t, d1, d2, p1, p2)
+    return _behind(a, d2, _dot(q, d2), _dot(q, a), min_parallax)
 
 
-def sampson(R, t, d1, d2, p1, p2, jacobian):
+def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
     """Sampson residuals (N,) and, if asked, their derivatives (N, 6) with respect to
     ``(δt, ω)`` with ``t → t + δt`` and ``R → exp([ω]×) R`` (world-frame rotation);
     the directions and pivots ``d1``, ``d2``, ``p1``, ``p2`` as (N, 3) arrays or as
-    tuple-vectors (:mod:`gem_jax._vec`).
+    tuple-vectors (:mod:`gem_jax._vec`). With ``min_parallax`` (and no Jacobian) the
+    residuals and :func:`behind`, from the same intermediate products.
 
     With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
     constraint is ``num = q · (a × d2)`` (coplanarity), and because ``a · (d2 × q)``
     and ``d2 · (q × a)`` both equal ``num`` the Sampson denominator collapses to
     ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
 
-    Computed on (N, 3) arrays, ``R`` applied as a product: measured 2× faster than
-    the same arithmetic on tuple-vectors, on one problem and vmapped over 32, with
-    :data:`gem_jax.COMPILER_OPTIONS` (``docs/design.md``).
+    The residuals alone are computed in the form of ``d1`` (tuple-vectors: one
+    elementwise kernel, measured 1.3× faster than arrays for the robust estimator's
+    scores of 768 poses on 24 correspondences), the derivatives on (N, 3) arrays
+    (``R`` applied as a product: measured 2× faster than tuple-vectors, on one
+    problem and vmapped over 32, with :data:`gem_jax.COMPILER_OPTIONS`,
+    ``docs/design.md``).
     """
-    d1, d2, p1, p2 = (jnp.stack(x, -1) if isinstance(x, tuple) else x
-                      for x in (d1, d2, p1, p2))
-    a, u = d1 @ R.T, p1 @ R.T
-    q = t + u - p2
-    c = jnp.cross(a, d2)
-    dot = lambda x, y: jnp.sum(x * y, -1)
+    if jacobian:
+        d1, d2, p1, p2 = (jnp.stack(x, -1) if isinstance(x, tuple) else x
+                          for x in (d1, d2, p1, p2))
+    d2, a, u, q = _coplanarity(R, t, d1, d2, p1, p2)
+    c = _cross(a, d2)
+    dot = _dot
     num, qd, qa = dot(q, c), dot(q, d2), dot(q, a)
     den2 = 2 * dot(q, q) - qd * qd - qa * qa - 2 * num * num
     # A pair whose pivot baseline vanishes (q = 0: a locally central pair at zero
@@ -84,7 +109,7 @@ def sampson(R, t, d1, d2, p1, p2, jacobian):
     inv = jax.lax.rsqrt(den2 + jnp.finfo(num.dtype).eps)
     r = num * inv
     if not jacobian:
-        return r
+        return r if min_parallax is None else (r, _behind(a, d2, qd, qa, min_parallax))
     # dr = dnum / den − num d(den²) / (2 den³)
     h = 0.5 * num * inv**3
     col = lambda x: x[:, None]

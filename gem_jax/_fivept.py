@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _vec as V
-from ._small import gauss_jordan, orthonormalize
+from ._small import first_true, gauss_jordan, orthonormalize
 
 _LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
 _QUAD = sorted({tuple(a + b for a, b in zip(p, q)) for p in _LIN for q in _LIN})
@@ -128,7 +128,7 @@ def _real_roots(n, iters):
     n = n / jnp.max(jnp.abs(n))
     q = jnp.asarray(_VQ, dtype) @ n
     change = (q[:-1] * q[1:]) < 0
-    idx = jnp.nonzero(change, size=ROOTS, fill_value=0)[0]
+    idx = first_true(change, ROOTS)
     valid = jnp.arange(ROOTS) < jnp.sum(change)
     th, zb, wb = (jnp.asarray(a, dtype) for a in (_TH, _ZB, _WB))
     use_w = jnp.abs(th[idx] + th[idx + 1]) > jnp.pi / 2
@@ -136,14 +136,19 @@ def _real_roots(n, iters):
     lo = jnp.where(use_w, wb[idx + 1], zb[idx])
     hi = jnp.where(use_w, wb[idx], zb[idx + 1])
     slo = jnp.sign(jnp.where(use_w, q[idx + 1], q[idx]))
-    u = 0.5 * (lo + hi)
-    for _ in range(iters):
+
+    def step(_, state):
+        u, lo, hi = state
         v, dv = _polyval(p, u)
         left = slo * jnp.sign(v) <= 0  # the root is in [lo, u]
         hi = jnp.where(left, u, hi)
         lo = jnp.where(left, lo, u)
         un = u - v / jnp.where(dv == 0, 1.0, dv)
-        u = jnp.where((un >= lo) & (un <= hi), un, 0.5 * (lo + hi))
+        return jnp.where((un >= lo) & (un <= hi), un, 0.5 * (lo + hi)), lo, hi
+
+    # A loop of one compiled step: unrolled, XLA fused the steps into the consumers
+    # of the roots and recomputed them there for every power of every root.
+    u = jax.lax.fori_loop(0, iters, step, (0.5 * (lo + hi), lo, hi))[0]
     z = jnp.where(use_w, 1.0 / jnp.where(u == 0, jnp.finfo(dtype).tiny, u), u)
     return z, valid
 
@@ -172,7 +177,8 @@ def essentials(d1, d2):
 
     # (x, y, 1) ∝ the null vector of B(z): the largest cross product of two rows,
     # for all ten roots at once (selects, not gathers: cheaper under vmap).
-    Bz = B @ (z[None, :] ** np.arange(5)[:, None])  # (3, 3, 10): one product
+    z2 = z * z  # the powers by products: `z ** k` is a call of pow each
+    Bz = B @ jnp.stack([jnp.ones_like(z), z, z2, z2 * z, z2 * z2])  # (3, 3, 10)
     xs = [V.cross(Bz[0], Bz[1]), V.cross(Bz[0], Bz[2]), V.cross(Bz[1], Bz[2])]
     n2 = [sum(c * c for c in x) for x in xs]
     pick1 = n2[1] > n2[0]

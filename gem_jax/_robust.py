@@ -96,8 +96,8 @@ def _depths_positive(R, B, d1, d2):
     """Number of correspondences (rows of ``d1``, ``d2``) triangulated in front of both
     cameras of the central pair ``λ2 d2 = λ1 R d1 + B``: :func:`behind` with the
     pivots at the centres and no parallax margin."""
-    zero = (jnp.zeros((), B.dtype),) * 3
-    return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
+    zero = jnp.zeros(3, B.dtype)
+    return jnp.sum(~behind(R, B, d1, d2, zero, zero, 0.0))
 
 
 def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
@@ -192,11 +192,11 @@ def _errors2(R, t, cols, parallax):
     at a crossing angle above ``parallax`` (:func:`gem_jax._costs.behind`): the Sampson
     error is blind to the sign of depth, which is what tells a pose from its twisted
     pair."""
-    r = sampson(R, t, *cols, False)
-    r2 = jnp.where(jnp.isfinite(r), r * r, jnp.inf)
     if parallax is None:
-        return r2
-    return jnp.where(behind(R, t, *cols, parallax), jnp.inf, r2)
+        r = sampson(R, t, *cols, False)
+        return jnp.where(jnp.isfinite(r), r * r, jnp.inf)
+    r, back = sampson(R, t, *cols, False, parallax)
+    return jnp.where(jnp.isfinite(r) & ~back, r * r, jnp.inf)
 
 
 def _chance_inliers(R, t, cols, groups, valid, c2, rest, d1, d2):

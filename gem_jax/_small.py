@@ -57,6 +57,33 @@ def gauss_jordan(M, pivot=True):
     return jax.lax.fori_loop(0, m, step, M)[:, m:]
 
 
+def first_true(mask, size):
+    """The positions (``size``,) int32 of the first ``size`` true entries of the 1-D
+    ``mask`` in increasing order, 0 past the last: ``jnp.nonzero(mask, size=size,
+    fill_value=0)[0]`` without its scatter (on XLA:CPU a loop over every entry of
+    the mask, a third of the five-point solver's time under ``jax.vmap``). The mask
+    as 32-bit words; slot ``r`` is in the word where the running count of set bits
+    passes ``r``, at the bit left after clearing that word's lower set bits."""
+    n = mask.shape[0]
+    words = -(-n // 32)
+    m = jnp.zeros(words * 32, bool).at[:n].set(mask) if n % 32 else mask
+    shifts = jnp.arange(32, dtype=jnp.uint32)
+    w = jnp.sum(m.reshape(words, 32).astype(jnp.uint32) << shifts, axis=1, dtype=jnp.uint32)
+    count = jax.lax.population_count(w).astype(jnp.int32)
+    upto = jnp.cumsum(count) if words > 1 else count
+    r = jnp.arange(size, dtype=jnp.int32)
+    word = jnp.sum(upto[None, :] <= r[:, None], axis=1, dtype=jnp.int32)
+    word_c = jnp.minimum(word, words - 1)
+    onehot = jnp.arange(words)[None, :] == word_c[:, None]
+    v = jnp.sum(jnp.where(onehot, w[None, :], jnp.uint32(0)), axis=1, dtype=jnp.uint32)
+    k = r - jnp.sum(jnp.where(onehot, (upto - count)[None, :], 0), axis=1, dtype=jnp.int32)
+    for j in range(min(size, 32) - 1):  # clear the k lower set bits
+        v = jnp.where(j < k, v & (v - jnp.uint32(1)), v)
+    low = v & (~v + jnp.uint32(1))
+    bit = jax.lax.population_count(low - jnp.uint32(1)).astype(jnp.int32)
+    return jnp.where(word < words, 32 * word_c + bit, 0)
+
+
 def spd_solve(A, B):
     """``A⁻¹ B`` for a small symmetric positive definite ``A`` (n, n), ``B`` (n, k)."""
     return gauss_jordan(jnp.concatenate([A, B], 1), pivot=False)
