@@ -161,16 +161,20 @@ def essentials(d1, d2):
     A = (d2[:, :, None] * d1[:, None, :]).reshape(5, 9)
     X, Y, Z, W = null_basis(A, 4).reshape(4, 3, 3)
     Ep = jnp.stack([X, Y, Z, W], -1)  # (3, 3, 4) over (x, y, z, 1)
-    LL, QL = jnp.asarray(_LL, dtype), jnp.asarray(_QL, dtype)
+    LL, QL = jnp.asarray(_LL, dtype), jnp.asarray(_QL.reshape(40, 20), dtype)
     EEt = jnp.einsum("ikp,jkq,pqr->ijr", Ep, Ep, LL)
-    EEtE = jnp.einsum("ikp,kjq,pqr->ijr", EEt, Ep, QL)
     tr = EEt[0, 0] + EEt[1, 1] + EEt[2, 2]
-    trE = jnp.einsum("p,ijq,pqr->ijr", tr, Ep, QL)
-    cof = jnp.stack([jnp.einsum("p,q,pqr->r", Ep[1, (j + 1) % 3], Ep[2, (j + 2) % 3], LL)
-                     - jnp.einsum("p,q,pqr->r", Ep[1, (j + 2) % 3], Ep[2, (j + 1) % 3], LL)
-                     for j in range(3)])
-    det = jnp.einsum("jq,jp,pqr->r", Ep[0], cof, QL)
-    M = jnp.concatenate([det[None], (2 * EEtE - trE).reshape(9, 20)], 0)
+    # The cubic rows as products of quadratic (p) and linear (q) coefficients, all
+    # ten multiplied out by one product with the table: det E (by the cofactors of
+    # the first row) and 2 E Eᵀ E − tr(E Eᵀ) E.
+    r1, r2 = (1, 2, 0), (2, 0, 1)
+    C = (Ep[1, r1][:, :, None] * Ep[2, r2][:, None, :]
+         - Ep[1, r2][:, :, None] * Ep[2, r1][:, None, :])  # (3, 4, 4)
+    cof = jnp.einsum("jpq,pqr->jr", C, LL)
+    det = jnp.einsum("jp,jq->pq", cof, Ep[0])
+    T = (2 * jnp.einsum("ikp,kjq->ijpq", EEt, Ep)
+         - tr[None, None, :, None] * Ep[:, :, None, :])
+    M = jnp.concatenate([det.reshape(1, 40), T.reshape(9, 40)], 0) @ QL
     G = gauss_jordan(M)
     B = _bz(G)
     z, valid = _real_roots(_det_poly(B), iters=4)
