@@ -18,7 +18,7 @@ from ._errors import check_array
 from ._linear import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
-from ._small import factored, qr_r
+from ._small import factored, qr_r, rsqrt
 from ._so3 import vee
 
 
@@ -106,7 +106,7 @@ def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
     # motion) constrains nothing and its residual is 0/0: the floor ε makes it 0
     # with a finite derivative, and leaves every baseline above ~√ε (the estimators
     # call this in conditioned units) unchanged.
-    inv = jax.lax.rsqrt(den2 + jnp.finfo(num.dtype).eps)
+    inv = rsqrt(den2 + jnp.finfo(num.dtype).eps)
     r = num * inv
     if not jacobian:
         return r if min_parallax is None else (r, _behind(a, d2, qd, qa, min_parallax))
@@ -249,7 +249,7 @@ def mean_baseline2(R, t, moments):
 
 
 def _rsqrt_pos(x):
-    return jax.lax.rsqrt(jnp.maximum(x, jnp.finfo(x.dtype).tiny))
+    return rsqrt(jnp.maximum(x, jnp.finfo(x.dtype).tiny))
 
 
 def algebraic_normal_eq(M, Gamma, moments=None):

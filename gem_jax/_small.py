@@ -15,6 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def rsqrt(x):
+    """``1/√x`` as ``√(1/x)`` (equal to within an ulp): XLA:CPU's float64 ``rsqrt``,
+    which its simplifier also makes of ``1/√x`` and ``y/√x``, is not vectorized and
+    measured 4× slower than a square root and a division on 18,432 elements."""
+    return jnp.sqrt(1.0 / x)
+
+
 def det3(A):
     """Determinant of a 3×3 matrix (cofactor expansion)."""
     return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
@@ -141,7 +148,7 @@ def _rotation(app, aqq, apq):
     r = jnp.sqrt(jnp.where(zero, 1.0, r2))
     sgn = jnp.where(d >= 0, 1.0, -1.0)
     t = jnp.where(zero, 0.0, 2 * apq * sgn / jnp.where(zero, 1.0, jnp.abs(d) + r))
-    c = 1.0 / jnp.sqrt(1 + t * t)
+    c = rsqrt(1 + t * t)
     return c, t * c
 
 
