@@ -96,8 +96,8 @@ def _depths_positive(R, B, d1, d2):
     """Number of correspondences (rows of ``d1``, ``d2``) triangulated in front of both
     cameras of the central pair ``λ2 d2 = λ1 R d1 + B``: :func:`behind` with the
     pivots at the centres and no parallax margin."""
-    zero = jnp.zeros(3, B.dtype)
-    return jnp.sum(~behind(R, B, d1, d2, zero, zero, 0.0))
+    zero = (jnp.zeros((), B.dtype),) * 3
+    return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
 
 
 def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
