@@ -81,33 +81,102 @@ def library_at(rev):
     return importlib.import_module("gem_jax_before")
 
 
-_LOC_DEF = re.compile(r"^(#loc\d*) = loc\((.*)\)$", re.M)
-_LOC_TOKEN = re.compile(r'"([^"]+\.py)":(\d+)|(#loc\d+)')
-_OP_LOC = re.compile(r"^\s*(?:%\S+ = )?\"?(stablehlo|chlo)\.(\w+).*loc\((#loc\d+)\)\s*$", re.M)
+_TABLE = re.compile(r"^(FileNames|FunctionNames|FileLocations|StackFrames)\n((?:\d+ .*\n)*)", re.M)
+_KERNEL = re.compile(r"^\s+(?:ROOT )?%([\w.\-]+) = .*? ([a-z][a-z\-]*)\((.*)$", re.M)
+_NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while",
+                "conditional", "call"}
 
 
-def ops_per_source_line(lowered, package="gem_jax"):
-    """StableHLO operations (before XLA fuses them) per innermost gem_jax source line of
-    their location (``file:line``), from the lowered module's debug locations."""
-    text = lowered.as_text(debug_info=True)
-    defs = dict(_LOC_DEF.findall(text))
-    memo = {}
+def frames(text):
+    """The optimized HLO module's stack frame table: frame id -> its chain of
+    ``(file path, line, function)``, innermost first."""
+    tables = {name: dict((int(i), rest) for i, rest in re.findall(r"^(\d+) (.*)$", body, re.M))
+              for name, body in _TABLE.findall(text)}
+    files = {i: v.strip('"') for i, v in tables.get("FileNames", {}).items()}
+    funcs = {i: v.strip('"') for i, v in tables.get("FunctionNames", {}).items()}
+    locs = {}
+    for i, v in tables.get("FileLocations", {}).items():
+        d = dict(re.findall(r"(\w+)=(\d+)", v))
+        locs[i] = (files[int(d["file_name_id"])], int(d["line"]), funcs[int(d["function_name_id"])])
+    table = {i: tuple(int(x) for x in re.findall(r"=(\d+)", v))
+             for i, v in tables.get("StackFrames", {}).items()}
 
-    def frames(alias, depth=0):
-        if alias in memo or depth > 200:
-            return memo.get(alias, [])
+    def chain(fid):
         out = []
-        for f, line, ref in _LOC_TOKEN.findall(defs.get(alias, "")):
-            out += [(f, int(line))] if f else frames(ref, depth + 1)
-        memo[alias] = out
+        while fid in table and len(out) < 64:  # parent ids count from 1; 0: none
+            loc, parent = table[fid]
+            out.append(locs[loc])
+            fid = parent - 1
         return out
 
-    count = collections.Counter()
-    for _, _, alias in _OP_LOC.findall(text):
-        own = [(f, n) for f, n in frames(alias) if f"{os.sep}{package}{os.sep}" in f]
-        if own:
-            count[f"{os.path.basename(own[0][0])}:{own[0][1]}"] += 1
-    return count
+    return {fid: chain(fid) for fid in table}
+
+
+def kernels(text, package="gem_jax"):
+    """Every kernel of the optimized HLO ``text`` (a fusion, or an unfused operation
+    other than control flow and tuples, in any computation but a fused one): its
+    name, operation and innermost ``package`` frame ``(file, line, function)`` (for
+    a fusion the most common among its fused operations), or None."""
+    chains = frames(text)
+    own = {fid: next(((os.path.basename(f), n, fn) for f, n, fn in ch
+                      if f"{os.sep}{package}{os.sep}" in f), None) for fid, ch in chains.items()}
+    comps = re.split(r"\n(?=\S)", text)
+    body = {}
+    for c in comps:
+        m = re.match(r"(?:ENTRY )?%?([\w.\-]+) ", c)
+        if m:
+            body[m.group(1)] = c
+    fused = set(re.findall(r"calls=%([\w.\-]+)", text))
+    out = []
+    for name, c in body.items():
+        if name in fused:
+            continue
+        for inst, op, rest in _KERNEL.findall(c):
+            if op in _NOT_KERNELS:
+                continue
+            if op == "fusion":
+                callee = re.search(r"calls=%([\w.\-]+)", rest).group(1)
+                ids = re.findall(r"stack_frame_id=(\d+)", body.get(callee, ""))
+            else:
+                ids = re.findall(r"stack_frame_id=(\d+)", rest)
+            where = collections.Counter(own.get(int(i)) for i in ids if own.get(int(i)))
+            out.append((inst, op, where.most_common(1)[0][0] if where else None))
+    return out
+
+
+def kernels_per_source_line(text, package="gem_jax"):
+    """Fusions of the optimized HLO per innermost ``package`` source line
+    (``file:line``): where the kernels come from."""
+    return collections.Counter(f"{w[0]}:{w[1]}" for _, op, w in kernels(text, package)
+                               if op == "fusion" and w)
+
+
+def kernel_time(compiled, args, text, calls=5, package="gem_jax"):
+    """Where the time of a call goes: the kernels' time per call, from a
+    ``jax.profiler`` trace of ``calls`` calls, summed by the innermost ``package``
+    function of each kernel (``{function: µs}``, and the number of kernels run per
+    call). The profiler's own cost per kernel inflates the small ones."""
+    from jax.profiler import ProfileData
+
+    where = {inst: w for inst, _, w in kernels(text, package)}
+    for _ in range(2):
+        jax.block_until_ready(compiled(*args))
+    d = tempfile.mkdtemp(prefix="gem_jax_profile")
+    jax.profiler.start_trace(d)
+    for _ in range(calls):
+        jax.block_until_ready(compiled(*args))
+    jax.profiler.stop_trace()
+    path = next(os.path.join(r, f) for r, _, fs in os.walk(d) for f in fs
+                if f.endswith(".xplane.pb"))
+    total, count = collections.Counter(), 0
+    for plane in ProfileData.from_file(path).planes:
+        for line in plane.lines:
+            for ev in line.events:
+                if ev.name in where:
+                    w = where[ev.name]
+                    total[w[2] if w else "(no source)"] += ev.duration_ns / calls / 1e3
+                    count += 1
+    return total, count / calls
 
 
 def compile_one(version, g, name, fn, args):
@@ -121,12 +190,12 @@ def compile_one(version, g, name, fn, args):
     t2 = time.perf_counter()
     text = compiled.as_text()
     kinds = collections.Counter(m.group(1) for m in _FUSION.finditer(text))
-    lines = ops_per_source_line(lowered, g.__name__)
+    lines = kernels_per_source_line(text, g.__name__)
     jax.block_until_ready(compiled(*args))
     return dict(version=version, estimator=name, fusions=sum(kinds.values()),
                 fusion_kinds=dict(kinds), instructions=len(_INSTR.findall(text)),
                 trace_lower_s=t1 - t0, compile_s=t2 - t1, top_lines=lines.most_common(12),
-                _call=(compiled, args))
+                _call=(compiled, args), _text=text)
 
 
 def time_round_robin(rows, calls, rounds=8):

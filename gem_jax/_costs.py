@@ -45,12 +45,8 @@ def _coplanarity(R, t, d1, d2, p1, p2):
 
 
 def _dot(x, y):
-    """Rowwise dot products of (N, 3) arrays or of tuple-vectors, as elementwise
-    arithmetic (a reduction over an axis of three is a kernel of its own on
-    XLA:CPU)."""
-    if isinstance(x, tuple):
-        return V.dot(x, y)
-    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+    """Rowwise dot products of (N, 3) arrays or of tuple-vectors."""
+    return V.dot(x, y) if isinstance(x, tuple) else jnp.sum(x * y, -1)
 
 
 def _cross(x, y):

@@ -16,10 +16,13 @@ import numpy as np
 
 
 def rsqrt(x):
-    """``1/√x`` as ``√(1/x)`` (equal to within an ulp): XLA:CPU's float64 ``rsqrt``,
-    which its simplifier also makes of ``1/√x`` and ``y/√x``, is not vectorized and
-    measured 4× slower than a square root and a division on 18,432 elements."""
-    return jnp.sqrt(1.0 / x)
+    """``1/√x``; in float64 as ``√(1/x)`` (equal to within an ulp): XLA:CPU's float64
+    ``rsqrt``, which its simplifier also makes of ``1/√x`` and ``y/√x``, is not
+    vectorized and measured 4× slower than a square root and a division on 18,432
+    elements (its float32 ``rsqrt`` is the faster)."""
+    if x.dtype == jnp.float64:
+        return jnp.sqrt(1.0 / x)
+    return jax.lax.rsqrt(x)
 
 
 def det3(A):
