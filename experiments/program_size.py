@@ -115,11 +115,26 @@ def frames(text):
 def kernels(text, package="gem_jax"):
     """Every kernel of the optimized HLO ``text`` (a fusion, or an unfused operation
     other than control flow and tuples, in any computation but a fused one): its
-    name, operation and innermost ``package`` frame ``(file, line, function)`` (for
-    a fusion the most common among its fused operations), or None."""
-    chains = frames(text)
-    own = {fid: next(((os.path.basename(f), n, fn) for f, n, fn in ch
-                      if f"{os.sep}{package}{os.sep}" in f), None) for fid, ch in chains.items()}
+    name, operation and where in ``package`` it comes from, ``(file:line, "f (in
+    g)")``: the innermost line, and the innermost two functions other than the
+    tuple-vector helpers and the jit wrapper (for a fusion the most common among its
+    fused operations), or None."""
+    helpers = ("_vec.py", "_compile.py")
+
+    def where(chain):
+        own = [(os.path.basename(f), n, fn) for f, n, fn in chain
+               if f"{os.sep}{package}{os.sep}" in f]
+        own = [x for x in own if x[0] != "_compile.py"]
+        if not own:
+            return None
+        names = []
+        for f, _, fn in own:
+            if f not in helpers and fn not in names:
+                names.append(fn)
+        label = " (in ".join(names[:2]) + (")" if len(names) > 1 else "")
+        return f"{own[0][0]}:{own[0][1]}", label or own[0][2]
+
+    own = {fid: where(ch) for fid, ch in frames(text).items()}
     comps = re.split(r"\n(?=\S)", text)
     body = {}
     for c in comps:
@@ -147,15 +162,15 @@ def kernels(text, package="gem_jax"):
 def kernels_per_source_line(text, package="gem_jax"):
     """Fusions of the optimized HLO per innermost ``package`` source line
     (``file:line``): where the kernels come from."""
-    return collections.Counter(f"{w[0]}:{w[1]}" for _, op, w in kernels(text, package)
+    return collections.Counter(w[0] for _, op, w in kernels(text, package)
                                if op == "fusion" and w)
 
 
 def kernel_time(compiled, args, text, calls=5, package="gem_jax"):
     """Where the time of a call goes: the kernels' time per call, from a
     ``jax.profiler`` trace of ``calls`` calls, summed by the innermost ``package``
-    function of each kernel (``{function: µs}``, and the number of kernels run per
-    call). The profiler's own cost per kernel inflates the small ones."""
+    functions of each kernel (:func:`kernels`; ``{functions: µs}``, and the number
+    of kernels run per call). The profiler's own cost per kernel inflates the small ones."""
     from jax.profiler import ProfileData
 
     where = {inst: w for inst, _, w in kernels(text, package)}
@@ -174,7 +189,7 @@ def kernel_time(compiled, args, text, calls=5, package="gem_jax"):
             for ev in line.events:
                 if ev.name in where:
                     w = where[ev.name]
-                    total[w[2] if w else "(no source)"] += ev.duration_ns / calls / 1e3
+                    total[w[1] if w else "(no source)"] += ev.duration_ns / calls / 1e3
                     count += 1
     return total, count / calls
 
@@ -213,7 +228,7 @@ def time_round_robin(rows, calls, rounds=8):
     for r, ts in zip(rows, times):
         r["latency_min_us"] = min(ts) * 1e6
         r["latency_median_us"] = float(np.median(ts)) * 1e6
-        del r["_call"]
+        del r["_call"], r["_text"]
 
 
 def batched_compile(version, g, dtype, n, points):
@@ -339,6 +354,19 @@ def main(argv=None):
             print(f"{version}: {name}: {r['fusions']} fusions, {r['instructions']} "
                   f"instructions, trace+lower {r['trace_lower_s']:.2f} s, compile "
                   f"{r['compile_s']:.2f} s", flush=True)
+    # Where the time of a call goes, for this commit: the pipeline on the problem
+    # above, the robust estimator (the same compiled program) on one with half of the
+    # matches wrong, where sampling dominates.
+    h = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
+                            fov_deg=120.0, outlier_fraction=0.5)
+    profiles = []
+    for name, a in (("estimate_relative_pose", None),
+                    ("estimate_relative_pose_robust", (h.lines1, h.lines2, jax.random.key(1)))):
+        r = next(r for r in rows if r["version"] == "this commit" and r["estimator"] == name)
+        compiled, a0 = r["_call"]
+        total, count = kernel_time(compiled, a if a else a0, r["_text"])
+        profiles.append(dict(estimator=name, kernels_per_call=count,
+                             kernel_us=sum(total.values()), top=total.most_common(12)))
     time_round_robin(rows, args.calls)
     peer = poselib_latency(p, args.calls)
     batched = []
@@ -383,12 +411,25 @@ def main(argv=None):
                          f"on {args.batch} problems over {len(jax.devices())} CPU devices "
                          f"(`batch_size=32`): the first call (trace, compile, run) and the "
                          f"best of three calls after it.\n\n" + btable))
-    sections.append(("Source lines with the most operations", "StableHLO operations of "
-                     "the lowered program (before XLA fuses them into kernels) counted by "
-                     "the innermost line of the library in their location: where the "
-                     "program's size comes from.\n\n" + "\n\n".join(tops)))
+    sections.append(("Source lines with the most kernels", "The fusions of the optimized "
+                     "program counted by the innermost line of the library that their "
+                     "operations come from (the HLO's stack frames): where the program's "
+                     "size comes from.\n\n" + "\n\n".join(tops)))
+    ptabs = []
+    for pr in profiles:
+        ptabs.append(f"**`{pr['estimator']}`**{' (half the matches wrong)' if 'robust' in pr['estimator'] else ''}: "
+                     f"{pr['kernels_per_call']:.0f} kernels run per call, "
+                     f"{pr['kernel_us']:.0f} µs of kernel time under the profiler.\n\n"
+                     "| kernels of (innermost functions) | share of the kernel time |\n|---|---|\n"
+                     + "\n".join(f"| `{k}` | {v / pr['kernel_us']:.1%} |" for k, v in pr["top"]))
+    sections.append(("Where the time goes", "Each kernel's time in a `jax.profiler` trace of "
+                     "five calls of this commit's program, summed by the innermost two "
+                     "functions of the library it comes from (`(no source)`: copies and "
+                     "other kernels XLA adds). The profiler's cost per kernel inflates the "
+                     "total and the share of many small kernels; the ranking is what "
+                     "matters.\n\n" + "\n\n".join(ptabs)))
     write_page("program_size", "Program size", intro, sections,
-               dict(rows=rows, batched=batched, poselib=peer,
+               dict(rows=rows, batched=batched, poselib=peer, profiles=profiles,
                     config={k: v for k, v in vars(args).items() if k != "argv"}),
                page_dir=args.page_dir, argv=[__file__, *args.argv])
 
