@@ -158,7 +158,9 @@ def essentials(d1, d2):
     ``d1``, ``d2`` (5, 3): returns ``E`` (10, 3, 3) (unit Frobenius norm) and a mask of
     the valid ones (real roots)."""
     dtype = d1.dtype
-    A = (d2[:, :, None] * d1[:, None, :]).reshape(5, 9)
+    # A (5, 9): rows d2 ⊗ d1; built transposed, the layout the null basis reads (built
+    # as rows, XLA transposed it in a copy kernel of its own).
+    A = (d2.T[:, None, :] * d1.T[None, :, :]).reshape(9, 5).T
     X, Y, Z, W = null_basis(A, 4).reshape(4, 3, 3)
     Ep = jnp.stack([X, Y, Z, W], -1)  # (3, 3, 4) over (x, y, z, 1)
     LL, QL = jnp.asarray(_LL, dtype), jnp.asarray(_QL.reshape(40, 20), dtype)
