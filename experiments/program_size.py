@@ -405,7 +405,16 @@ def main(argv=None):
              f"compiled program, the programs taking turns.")
     print(table)
     print(btable)
-    sections = [("Targets", targets(rows, batched, peer)), ("Programs", table)]
+    pipe_k = next(pr["kernels_per_call"] for pr in profiles
+                  if pr["estimator"] == "estimate_relative_pose")
+    why = (f"Where a target is missed: one call of the pipeline runs {pipe_k:.0f} kernels "
+           f"one after another, and at about a microsecond of XLA:CPU's runtime per kernel "
+           f"([design notes](../design.md#the-xlacpu-cost-model): what a kernel costs) "
+           f"they are most of its latency; the compile times follow the fusion counts "
+           f"(LLVM compiles every kernel, none dominates); the throughput figures are "
+           f"where the time goes below.")
+    sections = [("Targets", targets(rows, batched, peer) + "\n\n" + why),
+                ("Programs", table)]
     if batched:
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
                          f"on {args.batch} problems over {len(jax.devices())} CPU devices "
