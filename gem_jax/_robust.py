@@ -356,8 +356,9 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
         Rs = jnp.where(ok[:, None, None], Rs, jnp.nan)
         ts = jnp.where(ok[:, None, None], ts, jnp.nan).reshape(-1, 3)
         pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
-        # The poses of a root share its rotation: what depends on it alone (the
-        # rotated rays) is computed once for its `scales` translations.
+        # Each root's rotation with its `scales` translations (XLA fuses the scores
+        # into one kernel and recomputes the rotated rays per pose: measured no
+        # faster, nor slower, than the flat list of poses, docs/design.md).
         psc, _ = score_shared(Rs, ts.reshape(budget, scales, 3), _gather(scols, pv), sw[pv],
                               c2, parallax)
         psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf).reshape(-1)
