@@ -95,9 +95,8 @@ def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
                           for x in (d1, d2, p1, p2))
     d2, a, u, q = _coplanarity(R, t, d1, d2, p1, p2)
     c = _cross(a, d2)
-    dot = _dot
-    num, qd, qa = dot(q, c), dot(q, d2), dot(q, a)
-    den2 = 2 * dot(q, q) - qd * qd - qa * qa - 2 * num * num
+    num, qd, qa = _dot(q, c), _dot(q, d2), _dot(q, a)
+    den2 = 2 * _dot(q, q) - qd * qd - qa * qa - 2 * num * num
     # A pair whose pivot baseline vanishes (q = 0: a locally central pair at zero
     # motion) constrains nothing and its residual is 0/0: the floor ε makes it 0
     # with a finite derivative, and leaves every baseline above ~√ε (the estimators

@@ -101,8 +101,7 @@ def _depths_positive(R, B, d1, d2):
 
 
 def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
-    """``K`` poses (one rotation (3, 3), ``K`` translations (K, 3)) from one five-point
-    essential matrix ``E`` of a camera pair
+    """``K`` poses from one five-point essential matrix ``E`` of a camera pair
     (centres ``ca`` in frame 1, ``cb`` in frame 2; its five bearings ``d1``, ``d2``
     (5, 3)) and ``K`` correspondences ``(l1j, l2j)`` (K, 6) of other pairs, each of
     which fixes the length of the baseline (unit length where there is none: the
@@ -129,7 +128,8 @@ def _hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
     cnt = jax.vmap(_depths_positive, (0, 0, None, None))(Rs4, B4, d1, d2)
     i = jnp.argmax(cnt)
     R, b = Rs4[i], B4[i]
-    return R, jax.vmap(translation, (None, None, 0, 0))(R, b, l1j, l2j)
+    ts = jax.vmap(translation, (None, None, 0, 0))(R, b, l1j, l2j)
+    return jnp.broadcast_to(R, ts.shape[:1] + (3, 3)), ts
 
 
 def _groups(o1, o2, valid):
@@ -317,8 +317,6 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     uniform = uniform / jnp.sum(uniform)
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
     score_all = jax.vmap(_scores, (0, 0, None, None, None, None))
-    score_shared = jax.vmap(jax.vmap(_scores, (None, 0, None, None, None, None)),
-                            (0, 0, None, None, None, None))
     n_valid_f = n_valid.astype(dtype)
     ratio = jnp.asarray(min_inlier_ratio, dtype)
     hopeless_chance = _good_chance(jnp.where(vs, ratio, 0.0), gid, size, eligible, n_valid_f,
@@ -353,29 +351,24 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
             Es.reshape(-1, 3, 3)[pick], sl1[m, :3], sl2[m, :3],
             so1[m[:, 0]], so2[m[:, 0]], sl1[j[smp]], sl2[j[smp]], has_other[smp], floor)
         ok = jnp.arange(budget) < jnp.sum(real)
-        Rs = jnp.where(ok[:, None, None], Rs, jnp.nan)
+        Rs = jnp.where(ok[:, None, None, None], Rs, jnp.nan).reshape(-1, 3, 3)
         ts = jnp.where(ok[:, None, None], ts, jnp.nan).reshape(-1, 3)
         pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
-        # Each root's rotation with its `scales` translations (XLA fuses the scores
-        # into one kernel and recomputes the rotated rays per pose: measured no
-        # faster, nor slower, than the flat list of poses, docs/design.md).
-        psc, _ = score_shared(Rs, ts.reshape(budget, scales, 3), _gather(scols, pv), sw[pv],
-                              c2, parallax)
-        psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf).reshape(-1)
+        psc, _ = score_all(Rs, ts, _gather(scols, pv), sw[pv], c2, parallax)
+        psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
         top = []
         for _ in range(finalists):  # a few argmins: cheaper than sorting for top_k
             top.append(jnp.argmin(psc))
             psc = psc.at[top[-1]].set(jnp.inf)
         top = jnp.stack(top)
-        Rs = Rs[top // scales]
-        sc, _ = score_all(Rs, ts[top], scols, sw, c2, parallax)
+        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
-        i = jnp.argmin(sc)
+        i = top[jnp.argmin(sc)]
         better = jnp.min(sc) < s.score
         long_run = s.k >= LONG_RUN
 
         def improve(_):
-            lo = _local_optimization(Rs[i], ts[top[i]], scols, sw, c2, parallax, rounds=2,
+            lo = _local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=2,
                                      steps=3, widen=(3.0,))
             keep = lo[2] < s.score
             return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), lo,
