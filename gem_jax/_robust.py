@@ -403,13 +403,26 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable, (order, start, size)
 
 
-def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=(), gauge=0.0):
+def _lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, gauge):
+    """One round of LO: Gauss-Newton (at most ``steps`` steps; ``gauge``: :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``) on the
+    Sampson cost of the correspondences ``fit``, kept only if it lowers the MSAC
+    score of ``(R, t)``, ``score`` with inlier mask ``inl`` (:func:`_scores`)."""
+    G, _ = translation_frame(t)
+    ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
+    R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
+                               gauge=jnp.asarray(gauge, t.dtype))
+    s1, inl1 = _scores(R1, t1, cols, w, c2, parallax)
+    better = jnp.isfinite(s1) & (s1 < score)
+    return (jnp.where(better, R1, R), jnp.where(better, t1, t),
+            jnp.where(better, s1, score), jnp.where(better, inl1, inl))
+
+
+def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
     """LO: ``rounds`` times, Gauss-Newton on the Sampson cost of the current inliers
     (in round ``r < len(widen)``, of the correspondences within ``widen[r]``
-    thresholds; ``gauge``: :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``);
-    a round is kept only if it lowers the MSAC score. The rounds are one loop (one
-    compiled Gauss-Newton solve instead of one per round). Returns the pose, its score
-    and its inlier mask (:func:`_scores`)."""
+    thresholds); a round is kept only if it lowers the MSAC score. The rounds are one
+    loop (one compiled Gauss-Newton solve instead of one per round). Returns the pose,
+    its score and its inlier mask (:func:`_scores`)."""
     widen_r = [widen[r] if r < len(widen) else 0.0 for r in range(rounds)]
 
     def round_(r, state):
@@ -419,22 +432,53 @@ def _local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=(), ga
             wr = jnp.asarray(widen_r, t.dtype)[r]
             wide = (w > 0) & (_errors2(R, t, cols, parallax) < wr**2 * c2)
             fit = jnp.where(r < len(widen), wide, inl)
-        G, _ = translation_frame(t)
-        ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
-        R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
-                                   gauge=jnp.asarray(gauge, t.dtype))
-        s1, inl1 = _scores(R1, t1, cols, w, c2, parallax)
-        better = jnp.isfinite(s1) & (s1 < score)
-        return (jnp.where(better, R1, R), jnp.where(better, t1, t),
-                jnp.where(better, s1, score), jnp.where(better, inl1, inl))
+        return _lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, 0.0)
 
     score, inl = _scores(R, t, cols, w, c2, parallax)
     return jax.lax.fori_loop(0, rounds, round_, (R, t, score, inl))
 
 
-def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, central):
-    """Whether the inliers (weights ``w``) leave the metric scale open at the LO-RANSAC
-    pose ``(R, t)`` (MSAC ``score``), as for locally central rays of a rig that only
+def _final_local_optimization(R, t, cols, w, c2, parallax, scale_start, rounds=3, steps=10,
+                              held_rounds=2, held_steps=3):
+    """The LO of the LO-RANSAC pose, ``rounds`` rounds of :func:`_local_optimization`,
+    then the test of :func:`_scale_start`: where the scale may be open, ``held_rounds``
+    rounds more from its start with ``‖t‖`` held, and where they score no worse than
+    the first pose by more than ``2 c²`` the scale is open (the spurious scale fits the
+    noise: measured up to 1.2 c² lower at 1 px, 75 inliers, with the rotation no
+    better). One loop for both, so that one Gauss-Newton solve is compiled. ``scale_start(R, t, inliers) ->
+    (candidate, R1, t1)``. Returns the pose (the held one where the scale is open),
+    the first pose's score and inlier mask, and whether the scale is open."""
+    score, inl = _scores(R, t, cols, w, c2, parallax)
+    first = (R, t, score, inl)
+
+    def round_(r, state):
+        cur, main, candidate = state
+
+        def restart(_):
+            cand, R1, t1 = scale_start(*cur[:2], cur[3])
+            return (R1, t1, *_scores(R1, t1, cols, w, c2, parallax)), cur, cand
+
+        cur, main, candidate = jax.lax.cond(r == rounds, restart, lambda _: state, None)
+        held = r >= rounds
+        n = jnp.where(held, held_steps, steps)
+        # A branch: outside jax.vmap the held rounds are skipped where the scale is
+        # fixed (most problems).
+        cur = jax.lax.cond(
+            ~held | candidate,
+            lambda c: _lo_round(*c, cols, w, c2, parallax, c[3], n, jnp.where(held, 1.0, 0.0)),
+            lambda c: c, cur)
+        return cur, main, candidate
+
+    cur, main, candidate = jax.lax.fori_loop(0, rounds + held_rounds, round_,
+                                             (first, first, jnp.asarray(False)))
+    open_ = jax.lax.stop_gradient(candidate & (cur[2] <= main[2] + 2.0 * c2))
+    return (jnp.where(open_, cur[0], main[0]), jnp.where(open_, cur[1], main[1]), main[2],
+            main[3], open_)
+
+
+def _scale_start(R, t, l1, l2, w, origins, central):
+    """Whether the inliers (weights ``w``) may leave the metric scale open at the
+    LO-RANSAC pose ``(R, t)``, as for locally central rays of a rig that only
     translates: every camera's baseline is then ``t``, the Sampson errors depend on
     ``t̂`` alone, and the scale correspondences of the samples fix ``‖t‖`` by their
     noise. Measured on 64 such problems (25 % outliers, ``‖t‖`` 0.1 m): the LO-RANSAC
@@ -442,15 +486,14 @@ def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, c
     stepping through zero to ``−t``, after which the cheirality test rejects the true
     inliers (F1 0.05-0.5 on 8 of 64 noise-free problems).
 
-    Judged at the pose with ``t`` scaled to unit length in the conditioned
-    coordinates ``cond`` (about the rig's size): open where the cost is flat along
-    ``t̂`` there or the standard error of ``‖t‖`` exceeds 1
-    (:func:`gem_jax._refine.scale_spread`), and that pose, after local optimization
-    with ``‖t‖`` held, scores no worse than ``(R, t)`` by more than ``2 c²`` (the
-    spurious scale fits the noise: measured up to 1.2 c² lower at 1 px, 75 inliers,
-    with the rotation no better). Returns that pose where open (refined with the
-    scale held; the caller returns a unit ``t`` with ``scale_observable`` False),
-    else ``(R, t)``, and the flag."""
+    Judged at the pose with ``t`` scaled to unit length in the inliers' conditioned
+    coordinates (about the rig's size): a candidate where the cost is flat along ``t̂``
+    there or the standard error of ``‖t‖`` exceeds 1
+    (:func:`gem_jax._refine.scale_spread`). Returns ``(candidate, R1, t1)``, ``(R1,
+    t1)`` that pose, the start of :func:`_final_local_optimization`'s held rounds
+    (where the scale is open the caller returns a unit ``t`` with
+    ``scale_observable`` False)."""
+    cond = condition(l1, l2, w)
     Rc, tc = cond.pose_to_conditioned(R, t)
     n = jnp.linalg.norm(tc)
     tu = jnp.where(n > 0, tc / jnp.where(n > 0, n, 1.0), jnp.zeros_like(tc).at[2].set(1.0))
@@ -461,17 +504,7 @@ def _open_scale(R, t, score, cond, l1, l2, w, origins, cols, sw, c2, parallax, c
     spread, flat = scale_spread(Rc, tu, ccols, w)
     candidate = ~central & (flat | (spread > 1.0))
     R1, t1 = cond.pose_from_conditioned(Rc, tu)
-
-    def held(_):
-        return _local_optimization(R1, t1, cols, sw, c2, parallax, rounds=2, steps=3,
-                                   gauge=1.0)[:3]
-
-    # A branch: most problems are no candidates, and outside jax.vmap they skip the LO
-    # (measured with it for every problem: 165 µs per problem, twice the refinement).
-    R1, t1, s1 = jax.lax.cond(candidate, held,
-                              lambda _: (R1, t1, jnp.full_like(score, jnp.inf)), None)
-    open_ = jax.lax.stop_gradient(candidate & (s1 <= score + 2.0 * c2))
-    return jnp.where(open_, R1, R), jnp.where(open_, t1, t), open_
+    return candidate, R1, t1
 
 
 def _at_rest(R, d1, d2, w, sw, c2, e2_moving):
@@ -676,16 +709,14 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
         confidence=confidence, max_samples=max_samples, min_samples=min_samples,
         chunk=chunk, scales=scales, min_inliers=min_inliers,
         min_inlier_ratio=min_inlier_ratio)
-    Rw, tw, lo_score, inl = _local_optimization(Rw, tw, wcols, sw, c2, parallax, rounds=3,
-                                                steps=10)
+    Rw, tw, lo_score, inl, open_scale = _final_local_optimization(
+        Rw, tw, wcols, sw, c2, parallax,
+        lambda R, t, inl: _scale_start(R, t, wl1, wl2, sw * inl, worigins, central))
     enough = sampleable & (jnp.sum(inl) >= min_inliers)
     cond = condition(l1, l2, w * inl)
-    Rw, tw, open_scale = _open_scale(Rw, tw, lo_score, condition(wl1, wl2, sw * inl), wl1,
-                                     wl2, sw * inl, worigins, wcols, sw, c2, parallax,
-                                     central)
     # At rest: the rotation fit to the bearings alone (differentiable, with the inlier
     # set held), t ≈ 0 (below), the crossing angle as the error.
-    # A branch, as in _open_scale: only where the scale is open.
+    # A branch: only where the scale is open.
     rest, R_rest, rinl, e2r = jax.lax.cond(
         open_scale,
         lambda _: _at_rest(Rw, l1[:, :3], l2[:, :3], sw * inl, sw, c2,

@@ -34,9 +34,8 @@ def mm(A, B):
 
 def det3(A):
     """Determinant of a 3×3 matrix (cofactor expansion)."""
-    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
-            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
-            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+    a, b, c, d, e, f, g, h, i = jnp.unstack(A.reshape(9))
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def cofactor3(A):

@@ -12,17 +12,27 @@ import jax.numpy as jnp
 
 def cols(x):
     """``(N, 3)`` array -> tuple of its three columns."""
-    return x[:, 0], x[:, 1], x[:, 2]
+    return tuple(jnp.unstack(x, axis=1))
+
+
+def entries(R):
+    """The entries of a (3, 3) matrix, ``E[i][j] = R[i, j]``: one operation to trace
+    and lower where nine indexings were eighteen (the same program after XLA's
+    simplification)."""
+    e = jnp.unstack(R.reshape(9))
+    return e[0:3], e[3:6], e[6:9]
 
 
 def mv(R, v):
     """``R v`` for a (3, 3) matrix and a tuple-vector."""
-    return tuple(R[i, 0] * v[0] + R[i, 1] * v[1] + R[i, 2] * v[2] for i in range(3))
+    E = entries(R)
+    return tuple(E[i][0] * v[0] + E[i][1] * v[1] + E[i][2] * v[2] for i in range(3))
 
 
 def mtv(R, v):
     """``Rᵀ v``."""
-    return tuple(R[0, i] * v[0] + R[1, i] * v[1] + R[2, i] * v[2] for i in range(3))
+    E = entries(R)
+    return tuple(E[0][i] * v[0] + E[1][i] * v[1] + E[2][i] * v[2] for i in range(3))
 
 
 def cross(a, b):
@@ -43,4 +53,4 @@ def scale(s, v):
 
 def const(v):
     """A (3,) array as a tuple-vector that broadcasts against (N,) coordinates."""
-    return v[0], v[1], v[2]
+    return tuple(jnp.unstack(v))

@@ -32,15 +32,24 @@ _SCRIPT = textwrap.dedent("""
         s = jax.lax.while_loop(lambda c: c[0] < x[0], body, (jnp.int32(0), x[1]))[1]
         return {"s": s, "x": 2 * x}
 
+    def problems(n):
+        slow = jnp.arange(n) >= n - 2  # the last two problems: the second device's
+        x = jnp.stack([jnp.where(slow, 10_000_000, 10), jnp.arange(n) * 0.1], 1)
+        return x.astype(jnp.float32)
+
+    # The reference by jax.vmap, the slow problems of both sizes in one call (a
+    # vmapped loop runs every lane to the slowest lane's count).
+    one = jax.jit(jax.vmap(uneven))
+    x126, x127 = problems(126), problems(127)
+    slow = one(jnp.concatenate([x126[-2:], x127[-1:]]))
     # 126: not whole chunks of 32 per device (the padding cut off after the devices'
     # shares was a collective); 127: odd, not even shares under jit. Directly, the
     # problems are dealt round-robin; the slow ones then go to both devices.
-    for n, fs in ((126, (jax.jit(gj.batched(uneven)), gj.batched(uneven))),
-                  (127, (jax.jit(gj.batched(uneven)),))):
-        slow = jnp.arange(n) >= n - 2  # the last two problems: the second device's
-        x = jnp.stack([jnp.where(slow, 10_000_000, 10), jnp.arange(n) * 0.1], 1)
-        x = x.astype(jnp.float32)
-        ref = jax.vmap(uneven)(x)
+    for x, fs, tail in ((x126, (jax.jit(gj.batched(uneven)), gj.batched(uneven)), [0, 1]),
+                        (x127, (jax.jit(gj.batched(uneven)),), [1, 2])):
+        n = x.shape[0]
+        fast = one(x[:-2])
+        ref = {k: jnp.concatenate([fast[k], slow[k][jnp.array(tail)]]) for k in fast}
         for f in fs:
             out = jax.block_until_ready(f(x))
             assert all(np.array_equal(out[k], ref[k]) for k in ref), n
