@@ -19,6 +19,7 @@ environment) is ``""`` from that version on (checked: 0.10.2 and 0.11.0 have it,
 """
 
 import functools
+import inspect
 import re
 
 import equinox as eqx
@@ -57,19 +58,37 @@ if _has_kernel_options(jaxlib.__version__):
 
 def filter_jit(fn):
     """``eqx.filter_jit(fn)``, with :data:`COMPILER_OPTIONS` where it is the outermost
-    ``jit`` (called on concrete arrays, outside any trace)."""
+    ``jit`` (called on concrete arrays, outside any trace).
+
+    There ``fn``'s keyword-only ``throw`` is checked on the host instead of in the
+    program: ``fn`` runs with ``throw=False`` and a failure code in the result's
+    ``result`` then raises ``equinox.EquinoxRuntimeError`` with the code's message, as
+    ``eqx.error_if`` would. One compiled program serves both values of ``throw``, and
+    it holds no host callback, so JAX's persistent compilation cache keeps it (JAX
+    never caches a program with a callback, as ``eqx.error_if`` makes). Inside a trace
+    ``throw=True`` raises through ``eqx.error_if`` as before."""
+    from ._errors import RESULTS
+
     top = eqx.filter_jit(fn, compiler_options=COMPILER_OPTIONS)
     nested = eqx.filter_jit(fn)
+    param = inspect.signature(fn).parameters.get("throw")
+    if param is not None and param.kind is not inspect.Parameter.KEYWORD_ONLY:
+        raise TypeError(f"`throw` of {fn.__name__} must be keyword-only.")
+    default = None if param is None else param.default
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
             return nested(*args, **kwargs)
+        throw = param is not None and kwargs.get("throw", default)
         try:
-            return top(*args, **kwargs)
+            out = top(*args, **(dict(kwargs, throw=False) if param is not None else kwargs))
         except ValueError as e:  # inside a trace that none of the arguments shows
             if "compiler_options" not in str(e):
                 raise
             return nested(*args, **kwargs)
+        if throw and bool(out.result != RESULTS.successful):
+            raise eqx.EquinoxRuntimeError(RESULTS[out.result])
+        return out
 
     return call

@@ -245,6 +245,26 @@ def test_bad_values_give_result_codes_and_do_not_abort_a_batch():
         gj.estimate_relative_pose(l1[1], l2[1])
 
 
+def test_throw_is_checked_on_the_host_by_one_program(caplog):
+    """Called directly, ``throw=True`` and ``throw=False`` run one compiled program,
+    which holds no host callback (so JAX's persistent cache can keep it): the code is
+    checked after the call. Inside a trace, ``throw=True`` is ``eqx.error_if``."""
+    probs = problems(B, seed=6, num_points=N)
+    l1, l2 = probs.lines1[1], probs.lines2[1]
+    bad = l1.at[3, 2].set(jnp.nan)
+    with jax.log_compiles():
+        assert int(gj.linear_17pt(l1, l2, throw=False).result._value) == 0
+        caplog.clear()
+        with pytest.raises(eqx.EquinoxRuntimeError, match="NaN or inf"):
+            gj.linear_17pt(bad, l2)
+        assert int(gj.linear_17pt(bad, l2, throw=False).result._value) == (
+            gj.RESULTS.nonfinite_input._value)
+    assert not [r for r in caplog.records if "linear_17pt" in r.getMessage()
+                and "ompil" in r.getMessage()]
+    prims = lambda throw: str(jax.make_jaxpr(lambda a, b: gj.linear_17pt(a, b, throw=throw))(l1, l2))
+    assert "callback" not in prims(False) and "callback" in prims(True)
+
+
 def test_rank_deficient_axial_locally_central_is_reported():
     probs = problems(B, seed=7, num_points=N, rig="axial", noise_px=1.0)
     lin, con, ref = pipeline(probs.lines1, probs.lines2)
