@@ -19,9 +19,11 @@ _SMALL_SQ = 1e-4
 def skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
     """Cross-product matrix ``[v]x`` with ``[v]x w = v x w`` (paper's ``s(t)``, eq. 1)."""
     v = check_array(v, "v", (3,))
-    x, y, z = jnp.unstack(v)
+    x, y, z = v[0], v[1], v[2]
     o = jnp.zeros_like(x)
-    return jnp.stack([o, -z, y, z, o, -x, -y, x, o]).reshape(3, 3)
+    return jnp.stack(
+        [jnp.stack([o, -z, y]), jnp.stack([z, o, -x]), jnp.stack([-y, x, o])]
+    )
 
 
 def vee(S: Float[Array, "3 3"]) -> Float[Array, "3"]:
