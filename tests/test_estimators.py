@@ -173,8 +173,8 @@ def test_constrained_normalized_objective_is_not_pulled_toward_identity():
 def test_eager_jit_vmap_agree():
     probs = problems(B, seed=2, num_points=N, noise_px=1.0)
     batched = pipeline(probs.lines1, probs.lines2)
-    # One problem, each estimator compiled on its own; with ``throw=True`` (the problem
-    # is fine), so that the pipeline's compilation is the one the bad-values test uses.
+    # One problem, each estimator compiled on its own (called directly, ``throw=True``
+    # runs the ``throw=False`` program: the one the bad-values test uses).
     l1, l2 = probs.lines1[1], probs.lines2[1]
     eager = (gj.linear_17pt(l1, l2), gj.constrained_17pt(l1, l2),
              gj.estimate_relative_pose(l1, l2))
