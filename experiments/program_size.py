@@ -233,7 +233,7 @@ def time_round_robin(rows, calls, rounds=8):
 
 def batched_compile(version, g, dtype, n, points):
     """``jax.jit(g.batched(estimate_relative_pose))`` at ``n`` problems: trace, compile
-    and the first call (s), then the best of three calls per problem (µs)."""
+    and the first call (s); the row keeps the compiled call for :func:`time_batched`."""
     jax.clear_caches()
     keys = jax.random.split(jax.random.key(2), n)
     P = jax.jit(jax.vmap(lambda k: gj.sim.make_problem(k, num_points=points, noise_px=1.0,
@@ -243,15 +243,28 @@ def batched_compile(version, g, dtype, n, points):
     f = jax.jit(g.batched(lambda a, b, c, d: g.estimate_relative_pose(
         a, b, origins1=c, origins2=d, throw=False)), compiler_options=g.COMPILER_OPTIONS)
     t0 = time.perf_counter()
-    jax.block_until_ready(f(*args))
+    compiled = f.lower(*args).compile()  # held: later rows clear JAX's caches
+    jax.block_until_ready(compiled(*args))
     first = time.perf_counter() - t0
-    runs = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        runs.append(time.perf_counter() - t0)
     return dict(version=version, dtype=jnp.dtype(dtype).name, problems=n,
-                compile_and_first_s=first, per_problem_us=min(runs) / n * 1e6)
+                compile_and_first_s=first, _call=(compiled, args))
+
+
+def time_batched(rows, rounds=6):
+    """Per problem (µs) of each row of :func:`batched_compile`: the best of ``rounds``
+    calls, the rows' calls interleaved (forwards, then backwards) so that every version
+    sees the same drift of the machine's speed."""
+    times = [[] for _ in rows]
+    for k in range(rounds):
+        order = list(range(len(rows)))
+        for i in (order if k % 2 == 0 else order[::-1]):
+            f, args = rows[i]["_call"]
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            times[i].append(time.perf_counter() - t0)
+    for r, ts in zip(rows, times):
+        f, args = r.pop("_call")
+        r["per_problem_us"] = min(ts) / r["problems"] * 1e6
 
 
 def poselib_latency(p, calls):
@@ -381,7 +394,9 @@ def main(argv=None):
         for dtype in (jnp.float64, jnp.float32):
             for version, g in versions:
                 batched.append(batched_compile(version, g, dtype, args.batch, args.points))
-                print(batched[-1], flush=True)
+        time_batched(batched)
+        for b in batched:
+            print(b, flush=True)
     table = "\n".join(
         ["| estimator | version | fusions | HLO instructions | trace + lower (s) | XLA "
          "compile (s) | latency min (µs) | latency median (µs) |",
@@ -427,7 +442,7 @@ def main(argv=None):
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
                          f"on {args.batch} problems over {len(jax.devices())} CPU devices "
                          f"(`batch_size=32`): the first call (trace, compile, run) and the "
-                         f"best of three calls after it.\n\n" + btable))
+                         f"best of six calls after it, the rows' calls interleaved.\n\n" + btable))
     sections.append(("Source lines with the most kernels", "The fusions of the optimized "
                      "program counted by the innermost line of the library that their "
                      "operations come from (the HLO's stack frames): where the program's "
