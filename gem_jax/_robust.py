@@ -404,9 +404,10 @@ def _ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confi
 
 
 def _lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, gauge):
-    """One round of LO: Gauss-Newton (at most ``steps`` steps; ``gauge``: :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``) on the
-    Sampson cost of the correspondences ``fit``, kept only if it lowers the MSAC
-    score of ``(R, t)``, ``score`` with inlier mask ``inl`` (:func:`_scores`)."""
+    """One round of LO: Gauss-Newton (at most ``steps`` steps; ``gauge``:
+    :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``) on the Sampson cost of the
+    correspondences ``fit``, kept only if it lowers the MSAC score of ``(R, t)``,
+    ``score`` with inlier mask ``inl`` (:func:`_scores`)."""
     G, _ = translation_frame(t)
     ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
     R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
@@ -445,9 +446,10 @@ def _final_local_optimization(R, t, cols, w, c2, parallax, scale_start, rounds=3
     rounds more from its start with ``‖t‖`` held, and where they score no worse than
     the first pose by more than ``2 c²`` the scale is open (the spurious scale fits the
     noise: measured up to 1.2 c² lower at 1 px, 75 inliers, with the rotation no
-    better). One loop for both, so that one Gauss-Newton solve is compiled. ``scale_start(R, t, inliers) ->
-    (candidate, R1, t1)``. Returns the pose (the held one where the scale is open),
-    the first pose's score and inlier mask, and whether the scale is open."""
+    better). One loop for both, so that one Gauss-Newton solve is compiled.
+    ``scale_start(R, t, inliers) -> (candidate, R1, t1)``. Returns the pose (the held
+    one where the scale is open), the first pose's score and inlier mask, and whether
+    the scale is open."""
     score, inl = _scores(R, t, cols, w, c2, parallax)
     first = (R, t, score, inl)
 

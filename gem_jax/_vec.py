@@ -17,8 +17,7 @@ def cols(x):
 
 def entries(R):
     """The entries of a (3, 3) matrix, ``E[i][j] = R[i, j]``: one operation to trace
-    and lower where nine indexings were eighteen (the same program after XLA's
-    simplification)."""
+    and lower where nine indexings were eighteen."""
     e = jnp.unstack(R.reshape(9))
     return e[0:3], e[3:6], e[6:9]
 

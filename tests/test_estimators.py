@@ -261,8 +261,10 @@ def test_throw_is_checked_on_the_host_by_one_program(caplog):
             gj.RESULTS.nonfinite_input._value)
     assert not [r for r in caplog.records if "linear_17pt" in r.getMessage()
                 and "ompil" in r.getMessage()]
-    prims = lambda throw: str(jax.make_jaxpr(lambda a, b: gj.linear_17pt(a, b, throw=throw))(l1, l2))
-    assert "callback" not in prims(False) and "callback" in prims(True)
+    def jaxpr(throw):
+        return str(jax.make_jaxpr(lambda a, b: gj.linear_17pt(a, b, throw=throw))(l1, l2))
+
+    assert "callback" not in jaxpr(False) and "callback" in jaxpr(True)
 
 
 def test_rank_deficient_axial_locally_central_is_reported():
