@@ -347,6 +347,9 @@ def main(argv=None):
     ap.add_argument("--calls", type=int, default=400, help="calls timed per estimator")
     ap.add_argument("--before", default=None,
                     help="a git revision to measure beside this commit, in the same process")
+    ap.add_argument("--compiles", type=int, default=2,
+                    help="compiles of each program, the versions taking turns; the least "
+                         "times are kept")
     ap.add_argument("--batch", type=int, default=4096,
                     help="problems of the batched pipeline's compile row (0: none)")
     add_page_argument(ap)
@@ -361,10 +364,19 @@ def main(argv=None):
     versions_by = dict(versions)
     rows = []
     for name in estimators(p, 0.0):
-        for version, g in versions:
-            fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
-            rows.append(compile_one(version, g, name, fn, a))
-            r = rows[-1]
+        # Each program compiled `--compiles` times, the versions taking turns; the
+        # least times are kept (a slow spell of the machine then hits both versions).
+        best = {}
+        for k in range(args.compiles):
+            for version, g in (versions if k % 2 == 0 else versions[::-1]):
+                fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
+                r = compile_one(version, g, name, fn, a)
+                b = best.setdefault(version, r)
+                for key in ("trace_lower_s", "compile_s"):
+                    b[key] = min(b[key], r[key])
+        for version, _ in versions:
+            r = best[version]
+            rows.append(r)
             print(f"{version}: {name}: {r['fusions']} fusions, {r['instructions']} "
                   f"instructions, trace+lower {r['trace_lower_s']:.2f} s, compile "
                   f"{r['compile_s']:.2f} s", flush=True)
@@ -392,8 +404,14 @@ def main(argv=None):
     batched = []
     if args.batch:
         for dtype in (jnp.float64, jnp.float32):
-            for version, g in versions:
-                batched.append(batched_compile(version, g, dtype, args.batch, args.points))
+            best = {}
+            for k in range(args.compiles):
+                for version, g in (versions if k % 2 == 0 else versions[::-1]):
+                    r = batched_compile(version, g, dtype, args.batch, args.points)
+                    b = best.setdefault(version, r)
+                    b["compile_and_first_s"] = min(b["compile_and_first_s"],
+                                                   r["compile_and_first_s"])
+            batched += [best[version] for version, _ in versions]
         time_batched(batched)
         for b in batched:
             print(b, flush=True)
@@ -423,7 +441,9 @@ def main(argv=None):
              f"the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO "
              f"(each one kernel, once per loop iteration where inside a loop); "
              f"instructions: every instruction of the optimized HLO module. Trace and "
-             f"lower after `jax.clear_caches()`. Latency over {args.calls} calls of the "
+             f"lower after `jax.clear_caches()`; trace, lower and compile times the least "
+             f"of {args.compiles} compiles, the versions taking turns. Latency over "
+             f"{args.calls} calls of the "
              f"compiled program, the programs taking turns.")
     print(table)
     print(btable)
@@ -441,8 +461,9 @@ def main(argv=None):
     if batched:
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
                          f"on {args.batch} problems over {len(jax.devices())} CPU devices "
-                         f"(`batch_size=32`): the first call (trace, compile, run) and the "
-                         f"best of six calls after it, the rows' calls interleaved.\n\n" + btable))
+                         f"(`batch_size=32`): the first call (trace, compile, run; the least "
+                         f"of {args.compiles}, the versions taking turns) and the best of six "
+                         f"calls after it, the rows' calls interleaved.\n\n" + btable))
     sections.append(("Source lines with the most kernels", "The fusions of the optimized "
                      "program counted by the innermost line of the library that their "
                      "operations come from (the HLO's stack frames): where the program's "
