@@ -450,8 +450,20 @@ def main(argv=None):
     pipes = [r for r in rows if r["estimator"] == "estimate_relative_pose"]
     runs = ", ".join(f"{r['kernels_per_call']:.0f} kernels in {r['latency_min_us']:.0f} µs "
                      f"({r['version']})" for r in pipes)
-    why = (f"Where a target is missed: the compile times follow the fusion counts (LLVM "
-           f"compiles every kernel, none dominates). One call of the pipeline runs "
+
+    def change(name):
+        a, b = [r for r in rows if r["estimator"] == name]
+        return (f"`{name}` {a['fusions']} to {b['fusions']} fusions "
+                f"({b['fusions'] / a['fusions'] - 1:+.0%}), XLA compile {a['compile_s']:.2f} "
+                f"to {b['compile_s']:.2f} s ({b['compile_s'] / a['compile_s'] - 1:+.0%})")
+
+    moved = "" if len(versions) < 2 else (
+        "fusions and compile times before and after: " + "; ".join(
+            change(n) for n in ("estimate_relative_pose", "estimate_relative_pose_robust"))
+        + " (the [design notes](../design.md#the-xlacpu-cost-model) on what sets the "
+        "compile time). ")
+    why = (f"Where a target is missed: {moved}"
+           f"One call of the pipeline runs "
            f"{runs}; the count of kernels alone does not set the latency (the "
            f"[design notes](../design.md#the-xlacpu-cost-model) measure fewer kernels "
            f"per call running no faster). The throughput figures are where the time "
