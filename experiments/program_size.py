@@ -213,6 +213,20 @@ def compile_one(version, g, name, fn, args):
                 _call=(compiled, args), _text=text)
 
 
+def least_of(k, versions, make, keys):
+    """``make(version, g)`` ``k`` times per version, the versions taking turns (so that
+    a slow spell of the machine hits them all): per version its first row, holding the
+    least of each of ``keys`` over the ``k``."""
+    best = {}
+    for i in range(k):
+        for version, g in (versions if i % 2 == 0 else versions[::-1]):
+            r = make(version, g)
+            b = best.setdefault(version, r)
+            for key in keys:
+                b[key] = min(b[key], r[key])
+    return [best[version] for version, _ in versions]
+
+
 def time_round_robin(rows, calls, rounds=8):
     """Latency of every compiled program, ``calls`` calls in ``rounds`` turns each,
     the programs taking turns (so that a slow spell of the machine hits them all)."""
@@ -364,20 +378,13 @@ def main(argv=None):
     versions_by = dict(versions)
     rows = []
     for name in estimators(p, 0.0):
-        # Each program compiled `--compiles` times, the versions taking turns; the
-        # least times are kept (a slow spell of the machine then hits both versions).
-        best = {}
-        for k in range(args.compiles):
-            for version, g in (versions if k % 2 == 0 else versions[::-1]):
-                fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
-                r = compile_one(version, g, name, fn, a)
-                b = best.setdefault(version, r)
-                for key in ("trace_lower_s", "compile_s"):
-                    b[key] = min(b[key], r[key])
-        for version, _ in versions:
-            r = best[version]
+        def one(version, g):
+            fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
+            return compile_one(version, g, name, fn, a)
+
+        for r in least_of(args.compiles, versions, one, ("trace_lower_s", "compile_s")):
             rows.append(r)
-            print(f"{version}: {name}: {r['fusions']} fusions, {r['instructions']} "
+            print(f"{r['version']}: {name}: {r['fusions']} fusions, {r['instructions']} "
                   f"instructions, trace+lower {r['trace_lower_s']:.2f} s, compile "
                   f"{r['compile_s']:.2f} s", flush=True)
     # Where the time of a call goes, for this commit: the pipeline on the problem
@@ -404,14 +411,10 @@ def main(argv=None):
     batched = []
     if args.batch:
         for dtype in (jnp.float64, jnp.float32):
-            best = {}
-            for k in range(args.compiles):
-                for version, g in (versions if k % 2 == 0 else versions[::-1]):
-                    r = batched_compile(version, g, dtype, args.batch, args.points)
-                    b = best.setdefault(version, r)
-                    b["compile_and_first_s"] = min(b["compile_and_first_s"],
-                                                   r["compile_and_first_s"])
-            batched += [best[version] for version, _ in versions]
+            batched += least_of(
+                args.compiles, versions,
+                lambda version, g: batched_compile(version, g, dtype, args.batch, args.points),
+                ("compile_and_first_s",))
         time_batched(batched)
         for b in batched:
             print(b, flush=True)

@@ -125,9 +125,9 @@ def qr_r(M):
     (``RᵀR = MᵀM``; zero rows are appended when m < n), by n Householder
     reflections on whole columns, unrolled (as one loop of masked steps it compiled
     a third faster but ran 20 % slower batched: ``docs/design.md``). Unlike forming
-    ``MᵀM``, ``‖R x‖`` is computed without cancellation: with ``MᵀM`` nearly singular (the linear system
-    of noisy correspondences: smallest eigenvalue ~1e-6 of the largest) ``xᵀ MᵀM x``
-    loses ~6 digits to rounding, all of float32's."""
+    ``MᵀM``, ``‖R x‖`` is computed without cancellation: with ``MᵀM`` nearly singular
+    (the linear system of noisy correspondences: smallest eigenvalue ~1e-6 of the
+    largest) ``xᵀ MᵀM x`` loses ~6 digits to rounding, all of float32's."""
     m, n = M.shape
     if m < n:
         M = jnp.concatenate([M, jnp.zeros((n - m, n), M.dtype)], 0)
@@ -136,8 +136,8 @@ def qr_r(M):
         x = M[j:, j]
         nx = jnp.sqrt(x @ x)
         v = x.at[0].add(jnp.where(x[0] >= 0, nx, -nx))
-        Mj = M[j:, j:]
-        M = M.at[j:, j:].set(Mj - (2.0 / jnp.maximum(v @ v, tiny)) * v[:, None] * (v @ Mj)[None, :])
+        Mj, s = M[j:, j:], 2.0 / jnp.maximum(v @ v, tiny)
+        M = M.at[j:, j:].set(Mj - s * v[:, None] * (v @ Mj)[None, :])
     return jnp.triu(M[:n])
 
 
