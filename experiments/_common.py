@@ -17,9 +17,12 @@ def use_all_cpu_cores():
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         flags = f"{flags} --xla_force_host_platform_device_count={n}"
-    from gem_jax._compile import XLA_FLAGS  # "" where this jaxlib lacks the option
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        flags = f"{flags} {XLA_FLAGS}"
+    from gem_jax import COMPILER_OPTIONS  # {} where this jaxlib lacks the options
+
+    for name, value in COMPILER_OPTIONS.items():
+        if name not in flags:
+            value = str(value).lower() if isinstance(value, bool) else value
+            flags = f"{flags} --{name}={value}"
     os.environ["XLA_FLAGS"] = flags.strip()
 
 

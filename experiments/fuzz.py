@@ -103,7 +103,10 @@ def _corrupt(l1, kind):
     return l1
 
 
-def run_config(name, count, points, kw, extra, seed):
+def config_inputs(count, points, kw, extra, seed):
+    """The ``count`` problems of one configuration: ``(lines1, lines2, origins1,
+    origins2, dtype, t_true, problems)``, the rays in float64 (cast to ``dtype`` to
+    estimate), shifted and corrupted as ``extra`` says."""
     dtype = jnp.float32 if "float32" in extra else jnp.float64
     keys = jax.random.split(jax.random.key(seed), count)
     probs = jax.jit(jax.vmap(lambda k: sim.make_problem(k, num_points=points, **kw)))(keys)
@@ -115,6 +118,11 @@ def run_config(name, count, points, kw, extra, seed):
         t_true = s * (probs.t + off - jnp.einsum("bij,j->bi", probs.R, off))
     for k in extra:
         l1 = _corrupt(l1, k)
+    return l1, l2, o1, o2, dtype, t_true, probs
+
+
+def run_config(name, count, points, kw, extra, seed):
+    l1, l2, o1, o2, dtype, t_true, probs = config_inputs(count, points, kw, extra, seed)
     fn = jax.jit(gj.batched(lambda a, b, c, d: gj.estimate_relative_pose(
         a, b, origins1=c, origins2=d, throw=False), batch_size=32))
     t0 = time.perf_counter()

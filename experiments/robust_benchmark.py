@@ -91,6 +91,15 @@ def _motion(key, args, dtype):
     return dict(rotation=R, translation=args.straight * d / jnp.linalg.norm(d))
 
 
+def level_problems(args, li, frac, dtype):
+    """The problems of outlier level ``li`` (fraction ``frac``) and their sampler keys."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
+    probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
+        k, num_points=args.points, noise_px=args.noise_px, fov_deg=120.0,
+        outlier_fraction=frac, mode=args.mode, dtype=dtype, **_motion(k, args, dtype))))(keys)
+    return probs, jax.random.split(jax.random.key(args.seed + 1), args.trials)
+
+
 def _pixels(f):
     return FOCAL * f[:, :2] / f[:, 2:]
 
@@ -190,11 +199,7 @@ def main(argv=None):
                 print(f"  {frac:4.2f}: kept from {level_file}", flush=True)
             continue
         first_row = len(rows)
-        keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), li), args.trials)
-        probs = jax.jit(jax.vmap(lambda k: sim.make_problem(
-            k, num_points=args.points, noise_px=args.noise_px, fov_deg=120.0,
-            outlier_fraction=frac, mode=args.mode, dtype=dtype, **_motion(k, args, dtype))))(keys)
-        skeys = jax.random.split(jax.random.key(args.seed + 1), args.trials)
+        probs, skeys = level_problems(args, li, frac, dtype)
         a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
         ests = {}
         for loss, est_fn in est_fns.items():
