@@ -121,12 +121,12 @@ def kernels(text, package="gem_jax"):
     g)")``: the innermost line, and the innermost two functions other than the
     tuple-vector helpers and the jit wrapper (for a fusion the most common among its
     fused operations), or None."""
-    helpers = ("_vec.py", "_compile.py")
+    helpers = ("_columns.py", "_jit.py")
 
     def where(chain):
         own = [(os.path.basename(f), n, fn) for f, n, fn in chain
                if f"{os.sep}{package}{os.sep}" in f]
-        own = [x for x in own if x[0] != "_compile.py"]
+        own = [x for x in own if x[0] != "_jit.py"]
         if not own:
             return None
         names = []
@@ -532,7 +532,7 @@ def main(argv=None):
                 f"{f32['instructions']} instructions against float64's {f64['fusions']} "
                 f"and {f64['instructions']}; {f32['qr_fusions']} of its fusions (float64: "
                 f"{f64['qr_fusions']}) come from the unrolled Householder QR "
-                f"(`_small.qr_r`) by which the linear and constrained stages factor their "
+                f"(`_linalg.qr_r`) by which the linear and constrained stages factor their "
                 f"systems in float32 instead of forming them.")
     if suite:
         t = suite["total"]

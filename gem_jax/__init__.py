@@ -6,7 +6,7 @@ Conventions: Plücker lines ``l = (d, m)`` with unit ``d`` and ``m = c × d``; a
 """
 
 from ._batch import batched as batched
-from ._compile import COMPILER_OPTIONS as COMPILER_OPTIONS
+from ._jit import COMPILER_OPTIONS as COMPILER_OPTIONS
 from ._distributed import (
     broadcast_from_process_zero as broadcast_from_process_zero,
     gather_to_process_zero as gather_to_process_zero,
@@ -20,7 +20,7 @@ from ._conventions import (
     rig_camera as rig_camera,
     rotation_from_quaternion as rotation_from_quaternion,
 )
-from ._errors import RESULTS as RESULTS
+from ._errors import RESULTS as RESULTS, result_names as result_names
 from ._gem import (
     essential_matrix as essential_matrix,
     from_svd_params as from_svd_params,
@@ -73,5 +73,5 @@ from ._robust import (
     RobustPoseEstimate as RobustPoseEstimate,
     estimate_relative_pose_robust as estimate_relative_pose_robust,
 )
-from ._solution import PoseEstimate as PoseEstimate
+from ._estimate import PoseEstimate as PoseEstimate
 from . import sim as sim

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from ._compile import COMPILER_OPTIONS
+from ._jit import COMPILER_OPTIONS
 
 
 def _chunked(fn, size, args):

@@ -6,11 +6,11 @@ from typing import Literal
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._compile import filter_jit
+from ._jit import filter_jit
 from ._errors import RESULTS, maybe_throw
 from ._linear import is_central, linear_core
 from ._refine import check_input, finish, solve
-from ._solution import PoseEstimate
+from ._estimate import PoseEstimate
 
 
 Objective = Literal["normalized", "algebraic"]

@@ -13,12 +13,12 @@ import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
-from . import _vec as V
+from . import _columns as V
 from ._errors import check_array
 from ._linear import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
-from ._small import factored, qr_r, rsqrt
+from ._linalg import factored, qr_r, rsqrt
 from ._so3 import vee
 
 
@@ -36,7 +36,7 @@ def algebraic_residuals(
 def _coplanarity(R, t, d1, d2, p1, p2):
     """Ray 1 in frame 2 (direction ``a = R d1``, pivot ``R p1 + t``; ``u = R p1``) and
     the baseline ``q = t + u − p2`` from pivot 2 to it; returns ``(d2, a, u, q)``, on
-    (N, 3) arrays or, where ``d1`` is one, on tuple-vectors (:mod:`gem_jax._vec`)."""
+    (N, 3) arrays or, where ``d1`` is one, on tuple-vectors (:mod:`gem_jax._columns`)."""
     if isinstance(d1, tuple):
         a, u = V.mv(R, d1), V.mv(R, p1)
         return d2, a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
@@ -75,7 +75,7 @@ def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
     """Sampson residuals (N,) and, if asked, their derivatives (N, 6) with respect to
     ``(δt, ω)`` with ``t → t + δt`` and ``R → exp([ω]×) R`` (world-frame rotation);
     the directions and pivots ``d1``, ``d2``, ``p1``, ``p2`` as (N, 3) arrays or as
-    tuple-vectors (:mod:`gem_jax._vec`). With ``min_parallax`` (and no Jacobian) the
+    tuple-vectors (:mod:`gem_jax._columns`). With ``min_parallax`` (and no Jacobian) the
     residuals and :func:`behind`, from the same intermediate products.
 
     With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
@@ -281,7 +281,7 @@ def moment_form(l1, l2, w, P=None):
     """What :func:`algebraic_normal_eq` takes: the moment matrix ``P = Σ w a aᵀ`` over
     the rows ``a`` of :func:`gem_jax._linear.design_matrix` in float64, and in float32
     an ``F`` with ``FᵀF = P`` from a QR factorization of the weighted rows
-    (:func:`gem_jax._small.qr_r`; measured 11 µs per problem more than forming ``P``
+    (:func:`gem_jax._linalg.qr_r`; measured 11 µs per problem more than forming ``P``
     on this CPU, which float64 does not need); ``P``: that form, when the caller has
     it (the linear stage's :class:`gem_jax._linear.LinearSystem`)."""
     if P is not None:

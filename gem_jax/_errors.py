@@ -12,6 +12,7 @@ Two layers of errors, as in optimistix:
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 
@@ -70,6 +71,30 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
         "meet behind their cameras: a wrong local minimum (try "
         "estimate_relative_pose_robust, or another start)."
     )
+
+
+def result_names(result: RESULTS) -> np.ndarray:
+    """The names of result codes, as in ``RESULTS.<name>``.
+
+    **Arguments:**
+
+    - `result`: a [`gem_jax.RESULTS`][] item, one estimate's or a batch's (the
+      ``result`` field of an estimate, with any leading batch axes), concrete (not
+      traced).
+
+    **Returns:**
+
+    A NumPy array of ``str`` of the batch's shape (a 0-d array for one estimate):
+    ``"successful"``, ``"too_few_inliers"``, ... Count the outcomes of a batch with
+    ``np.unique(gj.result_names(est.result), return_counts=True)``, or test one with
+    ``gj.result_names(est.result) == "rank_deficient"``.
+    """
+    if not isinstance(result, RESULTS):
+        raise ValueError(f"`result` must be a gem_jax.RESULTS item, got {type(result)}.")
+    names = np.empty(len(RESULTS), dtype=object)
+    for name, item in RESULTS._name_to_item.items():
+        names[int(item._value)] = name
+    return np.asarray(names[np.asarray(result._value)], dtype=str)
 
 
 def check_array(x, name: str, shape: tuple, *, floating: bool = True):

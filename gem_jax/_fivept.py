@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _vec as V
-from ._small import first_true, gauss_jordan, orthonormalize
+from . import _columns as V
+from ._linalg import first_true, gauss_jordan, orthonormalize
 
 _LIN = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0, 0, 0)]  # x, y, z, 1
 _QUAD = sorted({tuple(a + b for a, b in zip(p, q)) for p in _LIN for q in _LIN})
@@ -45,7 +45,7 @@ ROOTS = 10
 
 def null_basis(A, k):
     """``k`` orthonormal vectors (k, n) spanning the null space of ``A`` (m, n),
-    ``m + k = n``: Gram-Schmidt on the rows (:func:`gem_jax._small.orthonormalize`),
+    ``m + k = n``: Gram-Schmidt on the rows (:func:`gem_jax._linalg.orthonormalize`),
     then pivoted Gram-Schmidt on the columns of the null-space projector, each a loop
     of one compiled step. Elementwise arithmetic only, so cheap for many small
     systems under ``jax.vmap``."""

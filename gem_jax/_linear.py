@@ -6,12 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._compile import filter_jit
+from ._jit import filter_jit
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._small import det3, eigh, factored, mm, qr_r, smallest_eigh, solve3, spd_solve
-from . import _vec as V
+from ._linalg import det3, eigh, factored, mm, qr_r, smallest_eigh, solve3, spd_solve
+from . import _columns as V
 from ._so3 import frame_from_direction, rotation_angle, safe_normalize, skew
-from ._solution import PoseEstimate, nan_if, no_estimate, prepare_lines
+from ._estimate import PoseEstimate, nan_if, no_estimate, prepare_lines
 
 
 def lines_center(lines: Float[Array, "n 6"], w: Float[Array, " n"] | None = None):
@@ -45,7 +45,7 @@ def axial_system(lines):
     singular value of the N×6 matrix ``Q = [m | d]``, whose null vector ``(a, m_a)`` is
     that line, vanishes. ``A`` (9, 9) is ``QᵀQ`` with ``trace(QᵀQ) I₃`` beside it (its
     three smallest eigenvalues are those of ``QᵀQ``), the size of the reduced system,
-    so that both share one :func:`gem_jax._small.smallest_eigh`; see :func:`is_axial`."""
+    so that both share one :func:`gem_jax._linalg.smallest_eigh`; see :func:`is_axial`."""
     Q = jnp.concatenate([lines[:, 3:], lines[:, :3]], -1)
     QQ = Q.T @ Q
     scale = jnp.trace(QQ)

@@ -8,7 +8,7 @@ which, in jaxlib 0.10, deadlock when as many run at once as XLA's pool has threa
 (captured with gdb: both pool threads in ``lapack_dgeqrf_ffi`` →
 ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``; ``docs/design.md``).
 :class:`NormalEquations` forms ``AᵀA`` (6×6) and solves it by the unpivoted
-Gauss-Jordan of :mod:`gem_jax._small`, as the built-in solvers do; ``refine`` puts it
+Gauss-Jordan of :mod:`gem_jax._linalg`, as the built-in solvers do; ``refine`` puts it
 into an optimistix solver's descent in place of those two defaults.
 """
 
@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-from ._small import rounding_floor, spd_solve
+from ._linalg import rounding_floor, spd_solve
 
 
 class NormalEquations(lx.AbstractLinearSolver):

@@ -5,7 +5,7 @@ forward-mode autodiff, then a QR factorization of the N×6 Jacobian; under ``jax
 that costs about 40 µs per problem and iteration at 100 correspondences on this CPU.
 The estimators instead hand over the 6×6 normal equations ``(cost, H, g)`` computed in
 closed form (:mod:`gem_jax._costs`), solved here by unpivoted Gauss-Jordan
-elimination on whole rows (:func:`gem_jax._small.spd_solve`), so that one iteration
+elimination on whole rows (:func:`gem_jax._linalg.spd_solve`), so that one iteration
 costs a few µs. optimistix solvers remain
 available through ``refine(..., solver=optx.LevenbergMarquardt(...))``.
 
@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from ._manifold import pose_retract
-from ._small import inverse, rounding_floor, spd_solve
+from ._linalg import inverse, rounding_floor, spd_solve
 from ._so3 import skew
 
 

@@ -26,7 +26,7 @@ from jaxtyping import Array, Float
 from ._errors import check_array
 from ._gem import gem_matrix, pose_from_svd_params, svd_params
 from ._so3 import _align, nearest_rotation, safe_normalize, so3_exp, so3_log, vee
-from ._small import mm
+from ._linalg import mm
 
 
 class GEMPoint(eqx.Module):

@@ -6,16 +6,16 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._compile import filter_jit
+from ._jit import filter_jit
 from ._constrained import constrained_solve
 from ._costs import check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
 from ._gem import gem_matrix
 from ._linear import is_central, linear_core
 from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
-from ._rest import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation
+from ._rotation_only import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation
 from ._so3 import rotation_angle
-from ._solution import PoseEstimate, nan_if, no_estimate
+from ._estimate import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
 
@@ -110,7 +110,7 @@ _REST_ITERATE = 1e-2
 
 def _at_rest_if_stalled(ref, w, central, system, errors2):
     """The refined estimate ``ref``, or where it ran out of steps at rest, the rig at
-    rest: ``R`` fit to the bearings alone (:func:`gem_jax._rest.fit_rotation`) about
+    rest: ``R`` fit to the bearings alone (:func:`gem_jax._rotation_only.fit_rotation`) about
     the lines' meeting point (``t = c − R c`` for the conditioning centre ``c``, which
     is the meeting point: the same pose whatever the origin; ``t ≈ 0`` for a rig near
     it), with a success code.
@@ -121,7 +121,7 @@ def _at_rest_if_stalled(ref, w, central, system, errors2):
     of 30 steps, with last iterates 0.015° off (median), where the rotation fit to the
     bearings is 0.011° off. At rest means: the last iterate itself nearly at rest
     (``_REST_ITERATE``), and the rays without parallax beyond the noise, the
-    rotation-only cost (crossing angles, :func:`gem_jax._rest.crossing_errors2`) at
+    rotation-only cost (crossing angles, :func:`gem_jax._rotation_only.crossing_errors2`) at
     most ``REST_RATIO`` times the Sampson cost of the last iterate (measured 2.0-3.7 at
     rest; a parallax above the noise adds to the first only, e.g. 112-292 (p10-max) at
     0.1 m and 0.01 rad). Without the first, rows of wrong matches, whose iterates wander
@@ -192,7 +192,7 @@ def estimate_relative_pose(
     rays of a rig at rest, whose Sampson errors then measure nothing), the rig is at
     rest: ``R`` fit to the bearings alone about the lines' meeting point (``t ≈ 0``),
     with a success code, ``cost``
-    the sum of the squared crossing errors (:func:`gem_jax._rest.crossing_errors2`;
+    the sum of the squared crossing errors (:func:`gem_jax._rotation_only.crossing_errors2`;
     ``docs/reliability.md``). Assumes every
     correspondence is right: with wrong matches use
     :func:`estimate_relative_pose_robust`.

@@ -5,7 +5,7 @@ point ``c`` on the line. Lengths are in the units of the rig (metres in ``gem_ja
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from . import _vec as V
+from . import _columns as V
 from ._errors import check_array
 
 

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from . import _vec as V
-from ._compile import filter_jit
+from . import _columns as V
+from ._jit import filter_jit
 from ._costs import (
     COST_IN_CHART, RESIDUALS, algebraic_normal_eq, baseline_moments, behind,
     check_cost, check_origins, geometric_normal_eq, moment_form, pivots, residuals,
@@ -29,8 +29,8 @@ from ._lineax import optimistix_gauss_newton, without_lapack
 from ._linear import condition, is_central
 from ._lsq import at_solution, minimize_pose
 from ._manifold import pose_retract
-from ._small import rounding_floor, spd_solve
-from ._solution import (
+from ._linalg import rounding_floor, spd_solve
+from ._estimate import (
     PoseEstimate, nan_if, no_estimate, prepare_lines, stop_gradient_tree,
 )
 
@@ -321,7 +321,7 @@ def scale_spread(R, t, cols, w, normal=None):
 
 def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
     """Shape checks and input preparation shared by the estimators: returns
-    ``(l1, l2, w, ok, code, origins)`` (see :func:`gem_jax._solution.prepare_lines`)."""
+    ``(l1, l2, w, ok, code, origins)`` (see :func:`gem_jax._estimate.prepare_lines`)."""
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights, min_count=min_count)
     origins = check_origins(origins1, origins2, lines1.shape[0])
     extra = () if origins is None else tuple(o.astype(lines1.dtype) for o in origins)

@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from . import _vec as V
-from ._compile import filter_jit
+from . import _columns as V
+from ._jit import filter_jit
 from ._costs import behind, check_cost, geometric_normal_eq, pivots, sampson
 from ._errors import RESULTS, maybe_throw
 from ._fivept import ROOTS
@@ -33,10 +33,10 @@ from ._gem import gem_matrix, translation_frame
 from ._linear import condition, is_central
 from ._lsq import minimize_pose
 from ._refine import Loss, check_input, refine_core, scale_ran_off, scale_spread
-from ._rest import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation, polar
-from ._small import cofactor3
+from ._rotation_only import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation, polar
+from ._linalg import cofactor3
 from ._so3 import skew
-from ._solution import nan_if, no_estimate
+from ._estimate import nan_if, no_estimate
 
 SAMPLE = 5  # correspondences of one camera pair per sample (plus one for the scale)
 ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
@@ -203,7 +203,7 @@ def _chance_inliers(R, t, cols, groups, valid, c2, rest, d1, d2):
     """How many wrong matches of the same rays the pose ``(R, t)`` calls inliers: each
     frame-1 ray paired with the frame-2 ray half its camera pair away (in the order of
     :func:`_groups`: ``groups = (order, start, size)``), by the Sampson error, or at ``rest`` by the crossing angle of the
-    bearings ``d1``, ``d2`` (:func:`gem_jax._rest.crossing_errors2`). What a pose
+    bearings ``d1``, ``d2`` (:func:`gem_jax._rotation_only.crossing_errors2`). What a pose
     explains by chance, for the test that it explains the real matches better."""
     order, start, size = groups
     pos = jnp.arange(order.shape[0])

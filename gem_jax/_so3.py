@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._errors import check_array
-from ._small import mm
+from ._linalg import mm
 
 # Below this squared angle the Taylor branches are used. Their truncation error is
 # O(theta^6) < 1e-14 relative, so the same threshold serves float32 and float64.

@@ -8,9 +8,9 @@ import os
 # instead of 14.2 s; the pipeline then runs 4x slower (1690 against 426 us per
 # problem), which small test batches do not feel; the suite took 8 min 10 s instead
 # of 14 min 26 s (same machine, back to back). Users keep the default level.
-# (The first flag only where this jaxlib has it: gem_jax._compile. Importing gem_jax
+# (The first flag only where this jaxlib has it: gem_jax._jit. Importing gem_jax
 # does not start a JAX backend, which reads XLA_FLAGS when it starts.)
-from gem_jax._compile import XLA_FLAGS  # noqa: E402
+from gem_jax._jit import XLA_FLAGS  # noqa: E402
 
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
                                     "--xla_backend_optimization_level=0"]).strip()

@@ -187,12 +187,12 @@ def test_project_to_gem_exact_and_not_worse_than_naive():
 
 
 def test_small_linear_algebra_matches_numpy():
-    """The LAPACK-free kernels of gem_jax._small (Jacobi eigh, det, solves)."""
-    from gem_jax import _small
+    """The LAPACK-free kernels of gem_jax._linalg (Jacobi eigh, det, solves)."""
+    from gem_jax import _linalg
 
     # Each kernel compiled once per size (eagerly, each of its operations would be).
     eigh, smallest3, spd_solve = (jax.jit(f) for f in (
-        _small.eigh, lambda A: _small.smallest_eigh(A, 3), _small.spd_solve))
+        _linalg.eigh, lambda A: _linalg.smallest_eigh(A, 3), _linalg.spd_solve))
     rng = np.random.default_rng(0)
     for n in (3, 6, 9):
         Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
@@ -214,19 +214,19 @@ def test_small_linear_algebra_matches_numpy():
         np.testing.assert_allclose(spd_solve(jnp.asarray(A + np.eye(n)), jnp.eye(n)),
                                    np.linalg.inv(A + np.eye(n)), atol=1e-11)
     A, b = rng.normal(size=(3, 3)), rng.normal(size=3)
-    assert abs(float(jax.jit(_small.det3)(jnp.asarray(A))) - np.linalg.det(A)) < 1e-14
-    np.testing.assert_allclose(jax.jit(_small.solve3)(jnp.asarray(A), jnp.asarray(b)),
+    assert abs(float(jax.jit(_linalg.det3)(jnp.asarray(A))) - np.linalg.det(A)) < 1e-14
+    np.testing.assert_allclose(jax.jit(_linalg.solve3)(jnp.asarray(A), jnp.asarray(b)),
                                np.linalg.solve(A, b), atol=1e-13)
     A = rng.normal(size=(6, 6))
-    np.testing.assert_allclose(jax.jit(_small.inverse)(jnp.asarray(A)), np.linalg.inv(A),
+    np.testing.assert_allclose(jax.jit(_linalg.inverse)(jnp.asarray(A)), np.linalg.inv(A),
                                atol=1e-12)
     # The QR factor: RᵀR = MᵀM, upper triangular, also for m < n (zero rows added).
     for m, n in ((30, 18), (6, 18)):
         M = rng.normal(size=(m, n))
-        Rq = np.asarray(jax.jit(_small.qr_r)(jnp.asarray(M)))
+        Rq = np.asarray(jax.jit(_linalg.qr_r)(jnp.asarray(M)))
         assert Rq.shape == (n, n) and np.all(np.tril(Rq, -1) == 0)
         np.testing.assert_allclose(Rq.T @ Rq, M.T @ M, atol=1e-12)
-    g = jax.grad(lambda M: _small.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
+    g = jax.grad(lambda M: _linalg.eigh(M)[0][0])(jnp.eye(4))  # repeated eigenvalues
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -236,7 +236,7 @@ def test_compiler_options_only_where_this_jaxlib_has_them():
     process, so gem_jax asks for it only before that version (checked by hand on
     0.10.2, 0.11.0, 0.11.1, 0.11.2, 0.12.0, 0.12.1). The options in use compile."""
     import jaxlib
-    from gem_jax._compile import XLA_FLAGS, _has_fusion_emitters_option as has
+    from gem_jax._jit import XLA_FLAGS, _has_fusion_emitters_option as has
 
     assert has("0.10.2") and has("0.11.0") and has("0.9.2.dev20260101")
     assert not has("0.11.1") and not has("0.12.1") and not has("1.0.0")

@@ -77,7 +77,7 @@ def test_sampson_closed_form_and_jacobian():
     """The collapsed denominator equals the definition with F, P1, P2, and the
     closed-form derivatives equal forward-mode autodiff. (Everything in one
     ``jax.jit``: run eagerly, each of its primitives compiled on its own, 28 s.)"""
-    from gem_jax import _vec as V
+    from gem_jax import _columns as V
     from gem_jax._costs import RESIDUALS
     from gem_jax._costs import sampson as _sampson
     from gem_jax._gem import translation_frame

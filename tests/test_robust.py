@@ -167,7 +167,7 @@ def test_polar_factor_and_its_derivative():
     ``Rᵀ M`` symmetric positive definite, and its closed-form derivative (the exact
     factor's, not the unrolled steps') against central finite differences, forward
     and reverse, from near-orthogonal to far from it."""
-    from gem_jax._rest import polar as _polar
+    from gem_jax._rotation_only import polar as _polar
 
     f = lambda M: _polar(M, 8, True)
 
@@ -300,7 +300,7 @@ def test_cheirality_tells_a_pose_from_its_twisted_pair():
     true pose. `behind` flags it (most rays meet behind a camera) and not the true
     pose, also at zero baseline, where every depth is noise (1 px here)."""
     from gem_jax._costs import behind
-    from gem_jax import _vec as V
+    from gem_jax import _columns as V
     for t in (None, jnp.zeros(3)):
         p = sim.make_problem(jax.random.key(3), num_points=N, rig="central", noise_px=1.0,
                              fov_deg=120.0, translation=t)

@@ -7,7 +7,7 @@ the pool has threads (one per core), every thread can end up waiting for work qu
 behind it: the process hangs with the CPU idle (``py-spy dump --native`` shows
 ``tsl::BlockUntilReady``; gdb shows every ``tf_XLAEigen`` thread in
 ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``). gem_jax's estimators therefore
-call no LAPACK routine (``gem_jax/_small.py``).
+call no LAPACK routine (``gem_jax/_linalg.py``).
 
     python experiments/investigations/lapack_hang.py          # prints "no hang", or exits 1 with a traceback when hung
 """

@@ -18,7 +18,7 @@ import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 from gem_jax._constrained import constrained_core  # noqa: E402
 from gem_jax._linear import is_central, linear_core  # noqa: E402
-from gem_jax._solution import prepare_lines  # noqa: E402
+from gem_jax._estimate import prepare_lines  # noqa: E402
 
 
 def variants(l1, l2):

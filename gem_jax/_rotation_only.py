@@ -13,7 +13,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ._small import cofactor3, det3, solve3
+from ._linalg import cofactor3, det3, solve3
 from ._so3 import skew, vee
 
 # At rest the rotation-only cost is about 2-3.7 times the moving pose's Sampson cost
