@@ -8,8 +8,10 @@ from jaxtyping import Array, Float
 
 from ._jit import filter_jit
 from ._errors import RESULTS, maybe_throw
-from ._linear import is_central, linear_core
-from ._refine import check_input, finish, solve
+from ._conditioning import is_central
+from ._linear import linear_core
+from ._estimate import check_input, finish
+from ._solve import solve
 from ._estimate import PoseEstimate
 
 

@@ -14,11 +14,11 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
 from . import _columns as V
-from ._errors import check_array
-from ._linear import design_matrix, pose_vector
+from ._gem import design_matrix, pose_vector
 from ._manifold import pose_retract
 from ._plucker import line_points_near_each_other
 from ._linalg import factored, qr_r, rsqrt
+from ._losses import LOSSES, get_loss
 from ._so3 import vee
 
 
@@ -137,17 +137,6 @@ def geometric_residuals(
     return sampson(R, t, lines1[:, :3], lines2[:, :3], p1, p2, False)
 
 
-def check_origins(origins1, origins2, n):
-    """Both or neither: (N, 3) camera centres of the rays of each frame."""
-    if (origins1 is None) != (origins2 is None):
-        missing = "origins2" if origins2 is None else "origins1"
-        raise ValueError(f"`origins1` and `origins2` go together: `{missing}` is missing.")
-    if origins1 is None:
-        return None
-    return (check_array(origins1, "origins1", (n, 3)),
-            check_array(origins2, "origins2", (n, 3)))
-
-
 def _foot(lines, c):
     """The point of each (unit-direction) line nearest to ``c`` (N, 3)."""
     d, m = lines[:, :3], lines[:, 3:]
@@ -174,41 +163,11 @@ def chart_transform(R, Gamma):
     return jnp.block([[Gamma, Z], [Z, R]])
 
 
-LOSSES = ("squared", "huber", "cauchy", "tls")
-
-
-def robust_loss(loss, r2, s2):
-    """``(ρ(r²), ρ'(r²))`` of a robust loss at the squared residuals ``r2`` with scale
-    ``s`` (``s2 = s²``, the residuals' unit), ``ρ(r²) ≈ r²`` for ``r ≪ s``:
-    ``"squared"`` ``r²``; ``"huber"`` ``r²`` up to ``s``, ``2 s |r| − s²`` beyond;
-    ``"cauchy"`` ``s² log(1 + r²/s²)``; ``"tls"`` (truncated least squares)
-    ``min(r², s²)``. PoseLib's and Ceres' losses of the same names, at the same
-    scale. ``ρ'`` is the weight of iteratively reweighted least squares: the gradient
-    of ``½ Σ w ρ(r²)`` is ``Σ w ρ' r ∂r``. (Its Hessian's own weight, ``ρ' + 2 r² ρ''``,
-    is negative in Cauchy's tail and zero in Huber's and the truncated one's: a start
-    with every residual beyond ``s`` would have no curvature at all. Ceres, too,
-    keeps ``ρ'`` where ``ρ'' < 0``.)"""
-    if loss == "squared":
-        return r2, jnp.ones_like(r2)
-    if loss == "huber":
-        far = r2 > s2
-        a = jnp.sqrt(jnp.where(far, r2, s2))  # |r| beyond s; a safe sqrt inside
-        s = jnp.sqrt(s2)
-        return jnp.where(far, 2 * s * a - s2, r2), jnp.where(far, s / a, 1.0)
-    if loss == "cauchy":
-        u = r2 / s2
-        return s2 * jnp.log1p(u), 1.0 / (1.0 + u)
-    if loss == "tls":
-        inside = r2 < s2
-        return jnp.where(inside, r2, s2), inside.astype(r2.dtype)
-    raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}.")
-
-
 def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
     """``(R, t) -> (cost, H, g)`` of the weighted Sampson cost in the chart at
     ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))``, the first four (N, 3) arrays or
     tuple-vectors (:func:`sampson`). With a
-    robust ``loss`` (:func:`robust_loss`, scale ``√s2`` in radians) the cost is
+    robust ``loss`` (:mod:`gem_jax._losses`, scale ``√s2`` in radians) the cost is
     ``Σ w ρ(r²)`` and ``(H, g)`` the normal equations of iteratively reweighted
     least squares, the weights ``w ρ'(r²)`` taken at ``(R, t)``: ``g`` is then the
     exact gradient of half the cost, so that its fixed points are the robust cost's
@@ -219,8 +178,9 @@ def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
         r, J = sampson(R, t, d1, d2, p1, p2, True)
         s, cost = sw, None
         if loss != "squared":
-            rho, dr = robust_loss(loss, r * r, s2)
-            s, cost = sw * jnp.sqrt(dr), jnp.sum(sw * sw * rho)
+            rho = get_loss(loss)
+            r2 = r * r
+            s, cost = sw * jnp.sqrt(rho.weight(r2, s2)), jnp.sum(sw * sw * rho.loss(r2, s2))
         M = jnp.concatenate([J, r[:, None]], -1) * s[:, None]  # (N, 7)
         MM = M.T @ M
         T = chart_transform(R, Gamma)
@@ -279,7 +239,7 @@ def algebraic_normal_eq(M, Gamma, moments=None):
 
 def moment_form(l1, l2, w, P=None):
     """What :func:`algebraic_normal_eq` takes: the moment matrix ``P = Σ w a aᵀ`` over
-    the rows ``a`` of :func:`gem_jax._linear.design_matrix` in float64, and in float32
+    the rows ``a`` of :func:`gem_jax._gem.design_matrix` in float64, and in float32
     an ``F`` with ``FᵀF = P`` from a QR factorization of the weighted rows
     (:func:`gem_jax._linalg.qr_r`; measured 11 µs per problem more than forming ``P``
     on this CPU, which float64 does not need); ``P``: that form, when the caller has
@@ -303,7 +263,7 @@ def cost_in_chart(cost, loss="squared"):
     """The objective in the chart at ``(R, t)`` as a differentiable function of the
     data ``theta = (l1, l2, w, gauge, p1, p2, s2)``, for the implicit-function
     derivative (:func:`gem_jax._lsq.at_solution`): ``½ Σ w ρ(r²)`` with the robust
-    ``loss`` at scale ``√s2`` (:func:`robust_loss`), the exact objective, so that the
+    ``loss`` at scale ``√s2`` (:mod:`gem_jax._losses`), the exact objective, so that the
     derivative is that of its minimizer (the reweighting's weights are not held)."""
 
     def fn(xi, R, t, Gamma, theta):
@@ -314,7 +274,7 @@ def cost_in_chart(cost, loss="squared"):
             r = r * _rsqrt_pos(mean_baseline2(Rx, tx, baseline_moments(p1, p2, w)))
         else:
             r = residuals(cost, Rx, tx, l1, l2, p1, p2)
-        return 0.5 * jnp.sum(w * robust_loss(loss, r * r, s2)[0]) + 0.5 * gauge * xi[0] ** 2
+        return 0.5 * jnp.sum(w * get_loss(loss).loss(r * r, s2)) + 0.5 * gauge * xi[0] ** 2
 
     return fn
 
@@ -369,14 +329,14 @@ def residual_fn(cost):
 
 COSTS = ("algebraic", "geometric")  # public; "normalized" is the constrained estimate's
 COST_IN_CHART = {(c, "squared"): cost_in_chart(c) for c in COSTS + ("normalized",)}
-COST_IN_CHART.update({("geometric", l): cost_in_chart("geometric", l) for l in LOSSES[1:]})
+COST_IN_CHART.update({("geometric", l): cost_in_chart("geometric", l) for l in LOSSES
+                      if l != "squared"})
 RESIDUALS = {c: residual_fn(c) for c in COSTS}
 
 
 def check_cost(cost, loss="squared"):
     if cost not in COSTS:
         raise ValueError(f"`cost` must be 'algebraic' or 'geometric', got {cost!r}.")
-    if loss not in LOSSES:
-        raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}.")
+    get_loss(loss)
     if loss != "squared" and cost != "geometric":
         raise ValueError(f"`loss={loss!r}` needs `cost='geometric'`, got {cost!r}.")

@@ -10,7 +10,6 @@ Two layers of errors, as in optimistix:
   problem so that one bad problem cannot abort a vmapped batch.
 """
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx

@@ -1,4 +1,5 @@
-"""The value every estimator returns, and the input preparation they share."""
+"""The value every estimator returns, the input checks and preparation they share, and
+the assembly of the returned estimate."""
 
 import equinox as eqx
 import jax
@@ -6,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._errors import RESULTS, all_finite
+from ._errors import RESULTS, all_finite, check_array, check_lines_pair
+from ._gem import gem_matrix
 
 
 class PoseEstimate(eqx.Module):
@@ -18,8 +20,10 @@ class PoseEstimate(eqx.Module):
       linear solution (unit Frobenius norm, in the input coordinates); otherwise
       ``gem_matrix(R, t)``.
     - ``scale_observable``: False for central data (all lines of a frame through one
-      point): then only the direction of ``t`` is determined and ``‖t‖ = 1`` is
-      returned. :func:`refine` and :func:`estimate_relative_pose` also return False,
+      point ``c``): then only the direction of the translation is determined and its
+      length is arbitrary (the linear estimate moves ``c`` by a unit length,
+      ``‖t + R c − c‖ = 1``, and the estimators started from it about that; :func:`refine`
+      starts from the length of ``t0``). :func:`refine` and :func:`estimate_relative_pose` also return False,
       with a unit ``t`` (the direction of the translation of the lines' meeting
       point) and a success code, where the data determine the rotation and the
       direction of ``t`` but not its length: the scale ran off during the iterations,
@@ -99,3 +103,40 @@ def nan_if(bad, x):
 
 def stop_gradient_tree(tree):
     return jax.tree_util.tree_map(jax.lax.stop_gradient, tree)
+
+
+def check_origins(origins1, origins2, n):
+    """Both or neither: (N, 3) camera centres of the rays of each frame."""
+    if (origins1 is None) != (origins2 is None):
+        missing = "origins2" if origins2 is None else "origins1"
+        raise ValueError(f"`origins1` and `origins2` go together: `{missing}` is missing.")
+    if origins1 is None:
+        return None
+    return (check_array(origins1, "origins1", (n, 3)),
+            check_array(origins2, "origins2", (n, 3)))
+
+
+def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
+    """Shape checks and input preparation shared by the estimators: returns
+    ``(l1, l2, w, ok, code, origins)`` (see :func:`prepare_lines`)."""
+    lines1, lines2, weights = check_lines_pair(lines1, lines2, weights, min_count=min_count)
+    origins = check_origins(origins1, origins2, lines1.shape[0])
+    extra = () if origins is None else tuple(o.astype(lines1.dtype) for o in origins)
+    l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights, *extra)
+    if origins is not None:
+        pad = (w == 0)[:, None]
+        origins = tuple(jnp.where(ok & ~pad, o, 0.0) for o in extra)
+    return l1, l2, w, ok, code, origins
+
+
+def finish(R, t, code, ok, central, steps, cost, observable=None):
+    """The :class:`PoseEstimate`, NaN where the input was bad (``~ok``);
+    ``observable`` (default ``~central``): its ``scale_observable``."""
+    finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    code = RESULTS.where(ok & ~finite, RESULTS.nonfinite_estimate, code)
+    bad = ~ok | no_estimate(code)
+    observable = ~central if observable is None else observable
+    return PoseEstimate(
+        nan_if(bad, R), nan_if(bad, t), code, nan_if(bad, gem_matrix(R, t)), observable,
+        jnp.asarray(steps), nan_if(bad, cost),
+    )

@@ -9,7 +9,8 @@ LAPACK eigen-decomposition and no data-dependent shapes.
 ``(x, y, z)``; Gauss-Jordan elimination and ``⟨e⟩ − z⟨f⟩``, ``⟨g⟩ − z⟨h⟩``,
 ``⟨i⟩ − z⟨j⟩`` give ``B(z) (x, y, 1)ᵀ = 0`` whose determinant is the degree-10
 polynomial in ``z``. Its real roots are bracketed on a grid of ``θ = arctan z``
-(``q(θ) = cos¹⁰θ · n(tan θ)``, bounded) and refined by bisection: two roots closer
+(``q(θ) = cos¹⁰θ · n(tan θ)``, bounded) and refined by Newton's method safeguarded by
+bisection inside each bracket: two roots closer
 than the grid step (π/256 in θ) are missed, which costs a RANSAC loop an occasional
 sample, never a wrong answer.
 """

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._errors import check_array
+from ._linalg import mm
 from ._so3 import frame_from_direction, safe_normalize, skew, vee
 
 
@@ -199,3 +200,17 @@ def from_svd_params(
     A = (K.T / S[:, None]) @ _block(Gt, Gamma.T, Gamma.T, jnp.zeros_like(Gamma))
     U = _blockdiag(Gamma) @ K
     return (U * S) @ (A @ _blockdiag(Delta))
+
+
+def design_matrix(lines1, lines2):
+    """Rows ``a_i`` (N, 18) with ``a_i · (vec E, vec R) = l2ᵀ [[E, R], [R, 0]] l1``
+    (row-major ``vec``)."""
+    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
+    aE = jnp.einsum("ni,nj->nij", d2, d1).reshape(-1, 9)
+    aR = (jnp.einsum("ni,nj->nij", d2, m1) + jnp.einsum("ni,nj->nij", m2, d1)).reshape(-1, 9)
+    return jnp.concatenate([aE, aR], -1)
+
+
+def pose_vector(R, t):
+    """``x = (vec [t]×R, vec R)`` (18,), row-major: ``l2ᵀ 𝓔(R, t) l1 = a · x``."""
+    return jnp.concatenate([mm(skew(t), R).reshape(-1), R.reshape(-1)])

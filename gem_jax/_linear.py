@@ -8,36 +8,12 @@ from jaxtyping import Array, Float
 
 from ._jit import filter_jit
 from ._errors import RESULTS, check_lines_pair, maybe_throw
-from ._linalg import det3, eigh, factored, mm, qr_r, smallest_eigh, solve3, spd_solve
+from ._linalg import det3, eigh, factored, qr_r, smallest_eigh, solve3, spd_solve
 from . import _columns as V
 from ._so3 import frame_from_direction, rotation_angle, safe_normalize, skew
+from ._conditioning import Conditioning, condition, is_central
 from ._estimate import PoseEstimate, nan_if, no_estimate, prepare_lines
-
-
-def lines_center(lines: Float[Array, "n 6"], w: Float[Array, " n"] | None = None):
-    """Least-squares meeting point ``p`` of lines (minimizes ``Σ w ‖d × p + m‖²``, the
-    squared distances for unit ``d``) and the (weighted) RMS distance of the lines
-    from it; ``w`` defaults to ones.
-
-    The RMS distance is 0 exactly when all lines pass through one point (central)."""
-    w = jnp.ones(lines.shape[:1], lines.dtype) if w is None else w
-    # The moments Σ w d dᵀ and Σ w d mᵀ as one product over the lines (one kernel),
-    # Σ w d × m from the antisymmetric part of the second.
-    G = (lines[:, :3] * w[:, None]).T @ lines
-    S, DM = G[:, :3], G[:, 3:]
-    b = jnp.stack([DM[1, 2] - DM[2, 1], DM[2, 0] - DM[0, 2], DM[0, 1] - DM[1, 0]])
-    sw = jnp.sum(w)
-    p = solve3(jnp.eye(3, dtype=lines.dtype) * sw - S, b)
-    d, m = V.cols(lines[:, :3]), V.cols(lines[:, 3:])
-    r = V.add(V.cross(d, V.const(p)), m)
-    return p, jnp.sqrt(jnp.sum(w * V.dot(r, r)) / sw)
-
-
-def is_central(lines1, lines2):
-    """True when the lines of either frame all meet in one point (scale unobservable)."""
-    (p1, _), (r1, r2) = jax.vmap(lines_center)(jnp.stack([lines1, lines2]))
-    tol = 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(p1))
-    return (r1 <= tol) | (r2 <= tol)
+from ._gem import design_matrix, pose_vector
 
 
 def axial_system(lines):
@@ -66,60 +42,6 @@ def pairs_meet(lines1, lines2):
     the linear system; with an axial rig the system loses two more ranks (14)."""
     rec = jnp.sum(lines1[:, :3] * lines2[:, 3:] + lines1[:, 3:] * lines2[:, :3], -1)
     return jnp.max(jnp.abs(rec)) <= jnp.sqrt(jnp.finfo(lines1.dtype).eps) * 1e-2
-
-
-class Conditioning(eqx.Module):
-    """The similarity ``X' = k (X − c)``, the same in both frames.
-
-    The same map in both frames keeps the structure of rigs: the identity pose stays
-    ``(E, R) = (0, I)``, the spurious solution of locally central data, whose E-part
-    the Li-Hartley-Kim elimination then discards."""
-
-    c: Float[Array, "3"]
-    k: Float[Array, ""]
-
-    def lines(self, lines):
-        d, m = lines[:, :3], lines[:, 3:]
-        c = jnp.broadcast_to(self.c, d.shape)
-        return jnp.concatenate([d, self.k * (m - jnp.cross(c, d))], -1)
-
-    def pose_to_conditioned(self, R, t):
-        return R, self.k * (R @ self.c + t - self.c)
-
-    def pose_from_conditioned(self, R, t):
-        return R, t / self.k - R @ self.c + self.c
-
-    def points(self, X):
-        """Points (N, 3) in conditioned coordinates."""
-        return self.k * (X - self.c)
-
-    def line_transform(self):
-        """``T`` with ``l' = T l`` (6, 6)."""
-        Z = jnp.zeros((3, 3), self.c.dtype)
-        I = jnp.eye(3, dtype=self.c.dtype)
-        return jnp.block([[I, Z], [-self.k * skew(self.c), self.k * I]])
-
-
-def condition(lines1, lines2, w=None) -> Conditioning:
-    """Move the origin to the lines' least-squares meeting point and scale so that the
-    RMS distance of the lines from it is 1 (``k = 1`` for central data): the same
-    numbers whatever the origin and the unit of length of the input. Rows of weight
-    0 (padding) are left out."""
-    both = jnp.concatenate([lines1, lines2], 0)
-    mask = None if w is None else jnp.concatenate([w > 0, w > 0]).astype(lines1.dtype)
-    c, r = lines_center(both, mask)
-    ok = r > 1e3 * jnp.finfo(lines1.dtype).eps * (1 + jnp.linalg.norm(c))
-    k = jnp.where(ok, 1.0 / jnp.where(ok, r, 1.0), 1.0)
-    return Conditioning(c, k)
-
-
-def design_matrix(lines1, lines2):
-    """Rows ``a_i`` (N, 18) with ``a_i · (vec E, vec R) = l2ᵀ [[E, R], [R, 0]] l1``
-    (row-major ``vec``)."""
-    d1, m1, d2, m2 = lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]
-    aE = jnp.einsum("ni,nj->nij", d2, d1).reshape(-1, 9)
-    aR = (jnp.einsum("ni,nj->nij", d2, m1) + jnp.einsum("ni,nj->nij", m2, d1)).reshape(-1, 9)
-    return jnp.concatenate([aE, aR], -1)
 
 
 def _rotations_from_essential(E):
@@ -229,8 +151,9 @@ def linear_17pt(
     ``X2 = R X1 + t``; optional per-correspondence ``weights`` (N,).
 
     Stacks ``l2ᵀ [[E, R], [R, 0]] l1 = 0`` as ``A (vec E, vec R) = 0`` (N × 18) on
-    conditioned lines (each frame's origin at its lines' meeting point, unit RMS
-    distance). Following Li, Hartley & Kim (CVPR 2008), ``R`` is eliminated,
+    conditioned lines (one similarity for both frames: the origin at the lines'
+    meeting point, unit RMS distance). Following Li, Hartley & Kim (CVPR 2008), ``R``
+    is eliminated,
     ``min ‖A_E e + A_R r‖`` over ``r`` (a slightly regularized solve), and ``e`` is the least
     eigenvector of the reduced 9×9 system subject to ``‖e‖ = 1``. This handles the
     2-dimensional null space of locally central rigs (``(E, R) = (0, I)`` always
@@ -269,11 +192,6 @@ class LinearSystem(eqx.Module):
     F: Float[Array, "18 18"] | None = None
 
 
-def pose_vector(R, t):
-    """``x = (vec [t]×R, vec R)`` (18,), row-major: ``l2ᵀ 𝓔(R, t) l1 = a · x``."""
-    return jnp.concatenate([mm(skew(t), R).reshape(-1), R.reshape(-1)])
-
-
 def linear_core(l1, l2, w, ok, code, central):
     """:func:`linear_17pt` on prepared lines (see :func:`prepare_lines`); returns the
     estimate (not thrown) and the :class:`LinearSystem`."""
@@ -285,7 +203,7 @@ def linear_core(l1, l2, w, ok, code, central):
     P = (A * w[:, None]).T @ A
     Pee, Per, Prr = P[:9, :9], P[:9, 9:], P[9:, 9:]
     # r minimizing ‖A_E e + A_R r‖ is −Z e, Z = Prr⁻¹ Perᵀ, regularized by
-    # δ = ε^¾ trace P: Prr is singular for locally central data (A_R vec I = 0), and
+    # δ = ε trace P (+ the smallest normal number, for P = 0): Prr is singular for locally central data (A_R vec I = 0), and
     # zero up to rounding for central data, where Per is too.
     eps = jnp.finfo(dtype).eps
     delta = eps * jnp.trace(P) + jnp.finfo(dtype).tiny
@@ -327,11 +245,10 @@ def linear_core(l1, l2, w, ok, code, central):
     t_cond = jnp.where(central, cands_t[best], t_nc)
     _, t = cond.pose_from_conditioned(R, t_cond)  # k = 1 for central data
 
-    E3 = E1
     r = -Z @ sV[:, 0]
     # The linear 6×6 in input coordinates, unit Frobenius norm.
     Rm = r.reshape(3, 3)
-    M_cond = jnp.block([[E3, Rm], [Rm, jnp.zeros_like(Rm)]])
+    M_cond = jnp.block([[E1, Rm], [Rm, jnp.zeros_like(Rm)]])
     T = cond.line_transform()
     M = T.T @ M_cond @ T
     M = M / jnp.linalg.norm(M)

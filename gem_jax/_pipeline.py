@@ -11,8 +11,11 @@ from ._constrained import constrained_solve
 from ._costs import check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
 from ._gem import gem_matrix
-from ._linear import is_central, linear_core
-from ._refine import Cost, Solver, _is_builtin, check_input, finish, refine_core
+from ._conditioning import is_central
+from ._linear import linear_core
+from ._estimate import check_input, finish
+from ._refine import Cost, refine_core
+from ._solve import Solver, is_builtin
 from ._rotation_only import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation
 from ._so3 import rotation_angle
 from ._estimate import PoseEstimate, nan_if, no_estimate
@@ -199,7 +202,7 @@ def estimate_relative_pose(
     """
     check_method(method)
     check_cost(cost)
-    _is_builtin(solver)
+    is_builtin(solver)
     l1, l2, w, ok, code, origins = check_input(lines1, lines2, weights, origins1, origins2)
     out = pipeline_core(l1, l2, w, ok, code, is_central(l1, l2), method=method,
                         cost=cost, solver=solver, max_steps=max_steps, origins=origins)

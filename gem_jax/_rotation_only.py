@@ -71,7 +71,7 @@ def fit_rotation(R, d1, d2, w):
 
 def about_meeting_point(cond, R):
     """The pose of a rig at rest that turns by ``R`` about the lines' meeting point, the
-    centre ``c`` of the conditioning ``cond`` (:class:`gem_jax._linear.Conditioning`):
+    centre ``c`` of the conditioning ``cond`` (:class:`gem_jax._conditioning.Conditioning`):
     ``(R, c − R c)``, the same pose whatever the origin of the input (``t = 0`` would
     turn it about that origin)."""
     return cond.pose_from_conditioned(R, jnp.zeros(3, R.dtype))

@@ -1,0 +1,198 @@
+"""The hypothesize-and-verify loop of the robust estimator and its stopping rule."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .._fivept import ROOTS
+from .._fivept import essentials as five_point_essentials
+from .hypotheses import hypotheses
+from .sampler import DRAWS, SAMPLE, draw, good_chance, groups
+from .scoring import gather, local_optimization, scores
+
+
+ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
+
+
+# The exploiting draws pick a camera pair in proportion to the cube of its chance of
+# a good sample (docs/design.md, "The robust sampler": fewer samples than in
+# proportion to the chance, and unlike always the best pair, not stuck on a wrong
+# pose's favourite).
+FOCUS = 3
+
+
+# After this many samples (the stopping rule not yet met: at 50 % outliers a few hundred
+# suffice), every chunk's best finalist is polished and competes by its polished score.
+LONG_RUN = 4096
+
+
+class Search(eqx.Module):
+    """The loop's state: samples drawn ``k``, the PRNG key, the best pose ``(R, t)``,
+    its MSAC score and inlier mask, the chance of a good sample per sorted position
+    for those inliers, the samples drawn per camera pair (at its first position), and
+    whether to stop."""
+
+    k: Array
+    key: Array
+    R: Array
+    t: Array
+    score: Array
+    inliers: Array
+    chance: Array
+    drawn: Array
+    done: Array
+
+
+def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confidence,
+           max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
+           preview=24, finalists=4, explore=0.2):
+    """The hypothesize-and-verify loop over chunks of ``chunk`` samples (conditioned
+    coordinates).
+
+    Per chunk: the hypotheses (:func:`gem_jax._robust.hypotheses.hypotheses`, at most
+    ``ROOT_BUDGET`` real five-point roots per sample over the chunk) are scored on
+    ``preview`` random correspondences, the ``finalists`` best on all; a new best pose
+    gets two rounds of local optimization at once (on the correspondences within three
+    thresholds, then on its inliers), so that the inlier set that decides when to stop
+    is that of a polished pose. After ``LONG_RUN`` samples every chunk's best finalist
+    is polished and kept where its polished score is the better.
+
+    Sampling: until a pose has ``min_inliers`` inliers the anchor of a sample is
+    uniform among the correspondences whose camera pair has five; then a share
+    ``1 − explore`` of the draws picks the camera pair with probability proportional
+    to ``P_g ** FOCUS``, ``P_g`` the chance that a sample of pair ``g`` is good for the
+    best pose's inliers (:func:`gem_jax._robust.sampler.good_chance`), the rest
+    uniformly.
+
+    Stopping rule: the probability that every sample drawn so far was bad for the best
+    pose's inliers, ``Π_g (1 − P_g)^m_g`` over the ``m_g`` samples drawn from each pair,
+    is below ``1 − confidence``: exact for any sampling history, since each factor is
+    the chance of a bad sample of the pair it was drawn from. While no pose has
+    ``min_inlier_ratio`` of the matches as inliers, the search also ends once the same
+    bound holds for a hypothetical pose with that share of every pair's matches. At
+    least ``min_samples`` and at most ``max_samples`` samples are drawn (the last chunk
+    drawing only what is left). The design notes ("The robust sampler") give the
+    measurements behind these choices.
+
+    **Arguments:**
+
+    - `l1`, `l2`: (N, 6) conditioned lines; `o1`, `o2`: (N, 3) their pivots (camera
+      centres), which group the correspondences by camera pair.
+    - `w`: (N,) weights (0: padding); `cols`: the tuple-vector columns of directions
+      and pivots (:func:`gem_jax._robust.scoring.scores`).
+    - `c2`: the squared threshold (rad²); `parallax`: the cheirality margin (rad) or
+      None without origins; `key`: PRNG key; `central`: bool, central data (no scale
+      sampled); `floor`: the shortest baseline of a hypothesis.
+    - the keyword options of [`gem_jax.estimate_relative_pose_robust`][].
+
+    **Returns:**
+
+    ``(R, t, num_inliers, samples, sampleable, groups)``: the best pose by MSAC score,
+    its inlier count, the samples drawn, whether any camera pair has five
+    correspondences, and ``(order, start, size)`` of
+    :func:`gem_jax._robust.sampler.groups`.
+    """
+    chunk = min(chunk, max_samples)
+    dtype = l1.dtype
+    n = l1.shape[0]
+    valid = w > 0
+    order, start, size, gid, n_valid = groups(o1, o2, valid)
+    sl1, sl2, so1, so2 = l1[order], l2[order], o1[order], o2[order]
+    scols, sw = gather(cols, order), w[order]
+    vs = valid[order]
+    eligible = vs & (size >= SAMPLE)
+    sampleable = jnp.any(eligible)
+    uniform = jnp.where(sampleable, eligible, True).astype(dtype)
+    uniform = uniform / jnp.sum(uniform)
+    log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
+    score_all = jax.vmap(scores, (0, 0, None, None, None, None))
+    n_valid_f = n_valid.astype(dtype)
+    ratio = jnp.asarray(min_inlier_ratio, dtype)
+    hopeless_chance = good_chance(jnp.where(vs, ratio, 0.0), gid, size, eligible, n_valid_f,
+                                  central, scales)
+    hopeless_log = jnp.log1p(-jnp.minimum(hopeless_chance, 1.0 - 1e-9))
+
+    def body(s):
+        # Only a pose with at least `min_inliers` inliers steers the sampling.
+        weight = jnp.where(jnp.sum(s.inliers) >= min_inliers, s.chance ** FOCUS, 0.0)
+        total = jnp.sum(weight)
+        bias = jnp.where(total > 0, weight / jnp.where(total > 0, total, 1.0), uniform)
+        cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
+
+        def sample(u):
+            mem, j, has_other = draw(u, cdf, start, size, n_valid)
+            Es, real = five_point_essentials(sl1[mem, :3], sl2[mem, :3])
+            return Es, real, mem, j, has_other & ~central
+
+        # One call of the generator per chunk (each call is a loop of its own on CPU).
+        key, kc = jax.random.split(s.key)
+        u = jax.random.uniform(kc, (chunk * (DRAWS + scales) + preview,), dtype)
+        Es, real, mem, j, has_other = jax.vmap(sample)(
+            u[preview:].reshape(chunk, DRAWS + scales))
+        if max_samples % chunk:  # the last chunk draws only what is left
+            live = jnp.arange(chunk) < max_samples - s.k
+            real = real & live[:, None]
+            drawn = s.drawn.at[start[mem[:, 0]]].add(live.astype(dtype))
+        else:
+            drawn = s.drawn.at[start[mem[:, 0]]].add(1.0)
+        # The chunk's real roots (about 4.5 of the 10 slots per sample), at most
+        # `budget` of them: the poses and their scoring are computed for these only.
+        budget = min(ROOT_BUDGET * chunk, ROOTS * chunk)
+        pick = jnp.nonzero(real.reshape(-1), size=budget, fill_value=0)[0]
+        smp = pick // ROOTS
+        m = mem[smp]
+        Rs, ts = jax.vmap(hypotheses, (0,) * 8 + (None,))(
+            Es.reshape(-1, 3, 3)[pick], sl1[m, :3], sl2[m, :3],
+            so1[m[:, 0]], so2[m[:, 0]], sl1[j[smp]], sl2[j[smp]], has_other[smp], floor)
+        ok = jnp.arange(budget) < jnp.sum(real)
+        Rs = jnp.where(ok[:, None, None, None], Rs, jnp.nan).reshape(-1, 3, 3)
+        ts = jnp.where(ok[:, None, None], ts, jnp.nan).reshape(-1, 3)
+        pv = jnp.minimum(jnp.floor(u[:preview] * n_valid).astype(jnp.int32), n_valid - 1)
+        psc, _ = score_all(Rs, ts, gather(scols, pv), sw[pv], c2, parallax)
+        psc = jnp.where(jnp.isfinite(psc), psc, jnp.inf)
+        top = []
+        for _ in range(finalists):  # a few argmins: cheaper than sorting for top_k
+            top.append(jnp.argmin(psc))
+            psc = psc.at[top[-1]].set(jnp.inf)
+        top = jnp.stack(top)
+        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
+        sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
+        i = top[jnp.argmin(sc)]
+        better = jnp.min(sc) < s.score
+        long_run = s.k >= LONG_RUN
+
+        def improve(_):
+            lo = local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=2,
+                                    steps=3, widen=(3.0,))
+            keep = lo[2] < s.score
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), lo,
+                                          (s.R, s.t, s.score, s.inliers))
+
+        # A new best pose (or, in a long run, the chunk's best) is polished at once; a
+        # branch, so that the chunks without one (most of them) skip it (under jax.vmap
+        # both sides run, as selects).
+        R, t, score, inliers = jax.lax.cond(better | long_run, improve,
+                                            lambda _: (s.R, s.t, s.score, s.inliers), None)
+        k = jnp.minimum(s.k + chunk, max_samples)
+        chance = good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
+                             central, scales)
+        miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))
+        # No pose with `min_inlier_ratio` of the matches would have been missed.
+        none = (jnp.sum(drawn * hopeless_log) <= log1m) & (
+            jnp.sum(inliers) < ratio * n_valid_f)
+        done = (((miss <= log1m) | none) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
+        return Search(k, key, R, t, score, inliers, chance, drawn, done)
+
+    # The initial state as a function of the data (a select on it), so that under
+    # jax.vmap every part of the loop state is batched from the start: the while
+    # loop's batching rule then batches the body once less (jax.jit of the vmapped
+    # estimator, 4 problems: trace and lower 9.4 s against 10.9 s with an unbatched
+    # initial state, mean of 3 interleaved runs).
+    inf = jnp.asarray(jnp.inf, dtype)
+    s0 = Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
+                jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
+                jnp.asarray(False))
+    s0 = jax.tree_util.tree_map(lambda x: jnp.where(n_valid >= 0, x, x), s0)
+    s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
+    return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable, (order, start, size)

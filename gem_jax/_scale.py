@@ -1,0 +1,158 @@
+"""Whether the data fix the metric scale of ``t`` at a pose: the standard error of
+``‖t‖`` (:func:`scale_spread`), and the direction-only estimate where they do not
+(:func:`direction_only`)."""
+
+import jax
+import jax.numpy as jnp
+
+from . import _columns as V
+from ._costs import behind, geometric_normal_eq, pivots
+from ._errors import RESULTS
+from ._gem import translation_frame
+from ._linalg import rounding_floor, spd_solve
+
+# A converged metric pose is contradicted where more than half of the weight meets
+# behind a camera at a crossing angle of more than this many RMS errors of the fit.
+# Measured at the pipeline's poses (origins given): right poses (< 2° off) at most
+# 0.005 of the weight in the fuzz's noisy configurations (1,024 problems each, at 10
+# RMS errors), and with ‖t‖ = 100 m against a 6 m scene (4,096 problems each) 0.03
+# with mixed rays, 0.13 with locally central ones (0.40 at 10 RMS errors); the wrong
+# local minima of that family (success codes 18-180° off) 0.9-1.0 on about half of
+# them, whichever margin of 10-30. Without origins (the cameras' stand-ins) no right
+# pose of 1,024 each of ten configurations was flagged (docs/reliability.md).
+CONTRADICTED_PARALLAX = 20.0
+
+
+def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cost=None):
+    """Where the data determine the rotation and the direction of ``t`` but not the
+    metric scale: returns ``(R, t, res, flagged, own)``, with ``t`` the unit direction
+    (sign by cheirality), ``R`` the rotation or its twisted pair (below) and ``res``
+    successful where ``flagged``, all unchanged
+    elsewhere (conditioned coordinates); ``own``: flagged only for the third reason
+    below, where the estimate's own ``t`` (input coordinates) gives the direction:
+    on 199 such problems with points 200-400 m away its direction was 2.2° from the
+    truth (median; 23 more than 5°) against 2.6° (29) for the conditioned ``t``, the
+    motion of the lines' meeting point, which differs from it by ``(R − I) m``.
+    Flagged:
+
+    - a runaway scale (``res`` is ``scale_diverged``). Measured on a rig 1 mm wide
+      (1,024 problems, 1 px): the runaway's rotation as accurate as the converged
+      ones' (median 0.023° against 0.025°);
+    - a converged metric pose that most rays contradict while its reversal does not:
+      more than half of the weight triangulates behind a camera at ``(R, t)``, less
+      than a tenth at ``(R, −t)``. On the same nearly central rig 288 of 735
+      successes had ``t`` within 0.1° of ``−t_true`` (metric scale ~0.5 m): the
+      Sampson error of a nearly central rig hardly tells ``t`` from ``−t``, and the
+      least-squares scale from the rig's millimetre offsets takes its sign from the
+      noise. At the true pose at most 17 % of the rays were behind (512 problems
+      each of nine configurations, with and without origins; 17 % with points
+      200-400 m away, ≤ 1 % at 10 px, 9 % at zero translation). A pose
+      that is wrong in more than the sign of ``t`` (many rays behind at both signs)
+      is left as it is;
+    - a converged metric pose whose length of ``t`` the data leave open
+      (:func:`scale_spread`): the cost is flat along ``t̂``, or the standard error of
+      ``‖t‖`` exceeds both ``‖t‖`` and the unit of the conditioned coordinates (about
+      the rig's size, so that a translation near zero, known to be near zero, is not
+      flagged). Measured (128 problems each, 1 px unless said): largest ratio of the
+      standard error to ``max(‖t‖, 1)`` 0.037 (default), 0.13 (17 points), 0.41
+      (10 px), 0.03 (zero translation), 0.004 (cross-camera), 0.034 (float32); the
+      flagged ones (points 200-400 m away, a 1 mm rig, a rig that hardly rotates) had
+      ``‖t‖`` off by a median 41-230 %. Noise-free locally central rays of a rig
+      that only translates leave the cost flat along ``t̂`` (unflagged, they give
+      metric successes with ``‖t‖`` 1e5 times too long). With noise that case mostly
+      still gives a metric ``t`` that is too short (the noise fixes a spurious scale
+      that the local spread cannot see).
+
+    Sign: the one with the smaller weighted count of rays meeting behind their camera
+    centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
+    behind the points of the lines nearest the lines' meeting point). No gradient
+    flows through the flagged branch.
+
+    With ``cost`` (the geometric cost at ``(R, t)``, the sum of the weighted squared
+    errors in radians), also returns ``res`` ``rays_behind`` for a
+    metric pose that is not flagged but that the rays contradict: more than half of
+    the weight meets behind a camera at a crossing angle (sine) above
+    ``CONTRADICTED_PARALLAX`` RMS errors ``σ̂ = (cost / (Σw − 6))^½``, where the sign
+    of a depth is not noise (the cameras' stand-ins as above where ``origins`` is
+    None). Such poses are wrong local minima (measured 18-180° off with ‖t‖ = 100 m
+    against a 6 m scene, and without origins 74-180° off for a rig at rest), and at
+    the sign of ``t`` too: those that the reversal of ``t`` explains are flagged
+    above."""
+    runaway = res == RESULTS.scale_diverged
+    # Without the camera centres, each line's point nearest the conditioned origin
+    # (the lines' meeting point, inside the rig) stands in for its camera: the points
+    # where a pair's lines come closest would be the scene point itself for a
+    # cross-camera pair at zero motion, with no depth to sign.
+    centres = (jnp.zeros(3, l1.dtype),) * 2 if origins is None else origins
+    p1, p2 = jax.lax.stop_gradient(pivots(l1, l2, centres))
+    cols = (V.cols(l1[:, :3]), V.cols(l2[:, :3]), V.cols(p1), V.cols(p2))
+    R_, t_ = jax.lax.stop_gradient((R, jnp.where(jnp.all(t == 0), jnp.ones_like(t), t)))
+    total = jnp.sum(w)
+    check = cost is not None
+    sigma = (jnp.sqrt(jax.lax.stop_gradient(cost) / jnp.maximum(total - 6.0, 1.0))
+             if check else 0.0)
+    count = lambda RR, tt, m: jnp.sum(jnp.where(behind(RR, tt, *cols, m), w, 0.0))
+    # The twisted pair: (H R, ±t) with H the half turn about t̂ fits a (nearly) central
+    # rig's epipolar constraints as well as (R, ±t) (the E-block changes sign only);
+    # the depths' signs tell them apart. One pass: (R, ±t) and (H R, ±t) without a
+    # margin, and (R, t) with the parallax margin.
+    unit = t_ / jnp.linalg.norm(t_)
+    H = 2.0 * jnp.outer(unit, unit) - jnp.eye(3, dtype=unit.dtype)
+    margins = jnp.stack([0.0, 0.0, 0.0, 0.0, CONTRADICTED_PARALLAX * sigma]).astype(t_.dtype)
+    n_plus, n_minus, n_H, n_Hm, n_far = jax.vmap(count)(
+        jnp.stack([R_, R_, H @ R_, H @ R_, R_]), jnp.stack([t_, -t_, t_, -t_, t_]), margins)
+    metric = (res == RESULTS.successful) & ~central
+    wrong_sign = metric & (n_plus > 0.5 * total) & (n_minus < 0.1 * total)
+    # The cost's pivots: the centres where given (as above), else where the lines meet.
+    q1, q2 = (p1, p2) if origins is not None else jax.lax.stop_gradient(
+        pivots(l1, l2, None))
+    spread, flat = scale_spread(R_, t_, (cols[0], cols[1], V.cols(q1), V.cols(q2)), w,
+                                jax.lax.stop_gradient(normal))
+    weak = metric & (flat | (spread > jnp.maximum(jnp.linalg.norm(t_), 1.0)))
+    flagged = runaway | wrong_sign | weak
+    # A direction-only rotation that puts most rays behind at both signs while its
+    # twist puts few there is the twist of the pose.
+    twist = flagged & (jnp.minimum(n_plus, n_minus) > 0.5 * total) & (
+        jnp.minimum(n_H, n_Hm) < 0.1 * total)
+    R_out = jnp.where(twist, H @ R_, R)
+    unit = jnp.where(jnp.where(twist, n_Hm < n_H, n_minus < n_plus), -unit, unit)
+    res = RESULTS.where(flagged, RESULTS.successful, res)
+    if check:
+        contradicted = metric & ~flagged & (n_far > 0.5 * total)
+        res = RESULTS.where(contradicted, RESULTS.rays_behind, res)
+    return (R_out, jnp.where(flagged, unit, t), res, flagged,
+            weak & ~runaway & ~wrong_sign & ~twist)
+
+
+def scale_spread(R, t, cols, w, normal=None):
+    """How well the data fix the length of ``t`` at the pose ``(R, t)`` (conditioned
+    coordinates), from the Gauss-Newton normal equations ``H`` of the geometric cost
+    (``cols``: :func:`gem_jax._costs.geometric_normal_eq`'s data without the weights)
+    in the chart whose first axis is ``t̂``. Returns ``(spread, flat)``: ``spread`` the
+    standard error of ``‖t‖``, ``σ̂ / √S`` with ``S`` the Schur complement of the
+    other five chart directions in ``H`` and ``σ̂² = cost / (n − 6)`` over the ``n``
+    weighted rows (``inf`` where ``S ≤ 0``); ``flat``, ``S`` at most ``10 ε`` times
+    the curvature across ``t̂`` (the mean of the two other translation axes): the
+    cost does not change with the length of ``t``, as for locally central rays of a
+    rig that only translates. Measured: 1e-17-1.6e-16 of it there (float64,
+    noise-free), ~1e-8 at a rotation of 1e-3 rad; over 8192 default float32
+    problems at least 2.9e-6 (``10 ε`` = 1.2e-6 in float32). ``normal``: ``(cost,
+    H, Γ0)`` of the solver at ``(R, t)`` in chart axes ``Γ0`` (saves a pass over the
+    data: measured 59 µs of a 322 µs refinement per problem, one device)."""
+    dtype = t.dtype
+    G, _ = translation_frame(t)
+    if normal is None:
+        cost, H, _ = geometric_normal_eq(cols + (jnp.sqrt(w),), G)(R, t)
+    else:  # the solver's own H at (R, t), turned from its chart axes G0 to G
+        cost, H, G0 = normal
+        T = jnp.eye(6, dtype=dtype).at[:3, :3].set(G0.T @ G)
+        H = T.T @ H @ T
+    h = H[1:, 0]
+    Hr = H[1:, 1:]
+    Hr = Hr + jnp.diag(rounding_floor(jnp.diagonal(Hr)))
+    schur = H[0, 0] - h @ spd_solve(Hr, h[:, None])[:, 0]
+    n = jnp.sum(w > 0).astype(dtype)
+    var = cost / jnp.maximum(n - 6.0, 1.0)
+    spread = jnp.where(schur > 0, jnp.sqrt(var / jnp.where(schur > 0, schur, 1.0)), jnp.inf)
+    flat = schur <= 10 * jnp.finfo(dtype).eps * 0.5 * (H[1, 1] + H[2, 2])
+    return spread, flat
