@@ -25,59 +25,48 @@ CONTRADICTED_PARALLAX = 20.0
 
 def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cost=None):
     """Where the data determine the rotation and the direction of ``t`` but not the
-    metric scale: returns ``(R, t, res, flagged, own)``, with ``t`` the unit direction
-    (sign by cheirality), ``R`` the rotation or its twisted pair (below) and ``res``
-    successful where ``flagged``, all unchanged
-    elsewhere (conditioned coordinates); ``own``: flagged only for the third reason
-    below, where the estimate's own ``t`` (input coordinates) gives the direction:
-    on 199 such problems with points 200-400 m away its direction was 2.2° from the
-    truth (median; 23 more than 5°) against 2.6° (29) for the conditioned ``t``, the
-    motion of the lines' meeting point, which differs from it by ``(R − I) m``.
-    Flagged:
+    metric scale, the direction-only estimate (the design notes, "Scale observability
+    and direction-only results", give the measurements behind each test).
 
-    - a runaway scale (``res`` is ``scale_diverged``). Measured on a rig 1 mm wide
-      (1,024 problems, 1 px): the runaway's rotation as accurate as the converged
-      ones' (median 0.023° against 0.025°);
+    Flagged (conditioned coordinates):
+
+    - a runaway scale (``res`` is ``scale_diverged``);
     - a converged metric pose that most rays contradict while its reversal does not:
       more than half of the weight triangulates behind a camera at ``(R, t)``, less
-      than a tenth at ``(R, −t)``. On the same nearly central rig 288 of 735
-      successes had ``t`` within 0.1° of ``−t_true`` (metric scale ~0.5 m): the
-      Sampson error of a nearly central rig hardly tells ``t`` from ``−t``, and the
-      least-squares scale from the rig's millimetre offsets takes its sign from the
-      noise. At the true pose at most 17 % of the rays were behind (512 problems
-      each of nine configurations, with and without origins; 17 % with points
-      200-400 m away, ≤ 1 % at 10 px, 9 % at zero translation). A pose
-      that is wrong in more than the sign of ``t`` (many rays behind at both signs)
-      is left as it is;
+      than a tenth at ``(R, −t)`` (a nearly central rig hardly tells ``t`` from
+      ``−t``); a pose wrong in more than the sign of ``t`` is left as it is;
     - a converged metric pose whose length of ``t`` the data leave open
       (:func:`scale_spread`): the cost is flat along ``t̂``, or the standard error of
       ``‖t‖`` exceeds both ``‖t‖`` and the unit of the conditioned coordinates (about
-      the rig's size, so that a translation near zero, known to be near zero, is not
-      flagged). Measured (128 problems each, 1 px unless said): largest ratio of the
-      standard error to ``max(‖t‖, 1)`` 0.037 (default), 0.13 (17 points), 0.41
-      (10 px), 0.03 (zero translation), 0.004 (cross-camera), 0.034 (float32); the
-      flagged ones (points 200-400 m away, a 1 mm rig, a rig that hardly rotates) had
-      ``‖t‖`` off by a median 41-230 %. Noise-free locally central rays of a rig
-      that only translates leave the cost flat along ``t̂`` (unflagged, they give
-      metric successes with ``‖t‖`` 1e5 times too long). With noise that case mostly
-      still gives a metric ``t`` that is too short (the noise fixes a spurious scale
-      that the local spread cannot see).
+      the rig's size, so that a translation known to be near zero is not flagged).
 
     Sign: the one with the smaller weighted count of rays meeting behind their camera
     centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
-    behind the points of the lines nearest the lines' meeting point). No gradient
-    flows through the flagged branch.
+    behind the points of the lines nearest the lines' meeting point). A direction-only
+    rotation that puts most rays behind at both signs while its twisted pair (``H R``,
+    ``H`` the half turn about ``t̂``) puts few there is replaced by the twisted pair.
+    No gradient flows through the flagged branch.
 
-    With ``cost`` (the geometric cost at ``(R, t)``, the sum of the weighted squared
-    errors in radians), also returns ``res`` ``rays_behind`` for a
-    metric pose that is not flagged but that the rays contradict: more than half of
-    the weight meets behind a camera at a crossing angle (sine) above
-    ``CONTRADICTED_PARALLAX`` RMS errors ``σ̂ = (cost / (Σw − 6))^½``, where the sign
-    of a depth is not noise (the cameras' stand-ins as above where ``origins`` is
-    None). Such poses are wrong local minima (measured 18-180° off with ‖t‖ = 100 m
-    against a 6 m scene, and without origins 74-180° off for a rig at rest), and at
-    the sign of ``t`` too: those that the reversal of ``t`` explains are flagged
-    above."""
+    **Arguments:**
+
+    - `R`, `t`: the converged pose (conditioned coordinates); `res`: its result code.
+    - `l1`, `l2`: (N, 6) conditioned lines; `w`: (N,) weights; `central`: bool.
+    - `origins`: the conditioned camera centres ``(origins1, origins2)`` or None.
+    - `normal`: the solver's ``(cost, H, Γ)`` at ``(R, t)`` (:func:`scale_spread`).
+    - `cost`: the geometric cost at ``(R, t)`` (the sum of the weighted squared
+      errors, rad²), or None: with it, a metric pose that is not flagged but where more
+      than half of the weight meets behind a camera at a crossing angle (sine) above
+      ``CONTRADICTED_PARALLAX`` RMS errors ``σ̂ = (cost / (Σw − 6))^½`` gets
+      ``rays_behind`` (a wrong local minimum).
+
+    **Returns:**
+
+    ``(R, t, res, flagged, own)``: where ``flagged``, ``t`` the unit direction, ``R``
+    the rotation or its twisted pair and ``res`` successful; unchanged elsewhere.
+    ``own``: flagged for the third reason only, where the caller takes the direction
+    from the estimate's own ``t`` (input coordinates) rather than from the motion of the
+    lines' meeting point, which differs from it by ``(R − I) m``.
+    """
     runaway = res == RESULTS.scale_diverged
     # Without the camera centres, each line's point nearest the conditioned origin
     # (the lines' meeting point, inside the rig) stands in for its camera: the points
