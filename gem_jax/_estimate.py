@@ -78,6 +78,9 @@ def prepare_lines(lines1, lines2, weights, *extra):
     finite = all_finite(lines1, lines2, weights, *(rows(x) for x in extra))
     n1 = jnp.linalg.norm(lines1[:, :3], axis=-1)
     n2 = jnp.linalg.norm(lines2[:, :3], axis=-1)
+    # A direction shorter than this is zero up to the rounding of the input (a bearing
+    # from pixels has a norm near 1): normalizing it would multiply its moment by more
+    # than 1e4 / √ε, far beyond any real ray.
     tiny = jnp.sqrt(jnp.finfo(dtype).eps) * 1e-4
     nondegenerate = jnp.all(n1 > tiny) & jnp.all(n2 > tiny)
     code = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite_input)

@@ -41,6 +41,9 @@ def pairs_meet(lines1, lines2):
     central data: both pass through the same camera centre). Then ``(0, I)`` solves
     the linear system; with an axial rig the system loses two more ranks (14)."""
     rec = jnp.sum(lines1[:, :3] * lines2[:, 3:] + lines1[:, 3:] * lines2[:, :3], -1)
+    # Zero up to the rounding of the conditioned moments (a few ε times the input's
+    # distance from the lines' meeting point in conditioned units): √ε / 100 leaves
+    # that six orders of magnitude in float64, three in float32.
     return jnp.max(jnp.abs(rec)) <= jnp.sqrt(jnp.finfo(lines1.dtype).eps) * 1e-2
 
 

@@ -64,6 +64,9 @@ def fit_rotation(R, d1, d2, w):
     the rotation factor of ``Σ w d2 d1ᵀ`` (least squares of ``‖d2 − R d1‖²``), or ``R``
     where that matrix is nearly singular (and no NaN in either's gradient)."""
     M = jnp.einsum("n,ni,nj->ij", w, d2, d1)
+    # Nearly singular: the smallest singular value of M below about 1e-9 of the mean
+    # (bearings all in one plane or along one direction), where its rotation factor is
+    # set by rounding.
     good = det3(M) > 1e-9 * (jnp.abs(jnp.trace(M)) / 3) ** 3
     R1 = polar(jnp.where(good, M, R), 8, scaled=True)
     return jnp.where(good & jnp.all(jnp.isfinite(R1)), R1, R)
