@@ -6,35 +6,33 @@ import inspect
 import os
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+import gem_jax as gj
+from gem_jax import sim
+
 
 def use_all_cpu_cores():
     """Expose every CPU core as a JAX host device (``gem_jax.batched`` splits batches
     across devices), unless ``XLA_FLAGS`` already says otherwise, and compile with
     ``gem_jax.COMPILER_OPTIONS`` (as a flag, so that every ``jax.jit`` of the scripts
-    gets them). Only effective before JAX initializes its backend, so the scripts call
-    it at import time."""
+    gets them). Only effective before JAX starts its backend (importing jax and
+    gem_jax does not start it): each script calls it at its top, before anything that
+    computes. Reads only the public ``gem_jax.COMPILER_OPTIONS``, so that it works with
+    the package of an older commit (``regression.py``)."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         flags = f"{flags} --xla_force_host_platform_device_count={n}"
-    from gem_jax import COMPILER_OPTIONS  # {} where this jaxlib lacks the options
-
-    for name, value in COMPILER_OPTIONS.items():
+    for name, value in gj.COMPILER_OPTIONS.items():  # {} where jaxlib lacks the options
         if name not in flags:
             value = str(value).lower() if isinstance(value, bool) else value
             flags = f"{flags} --{name}={value}"
     os.environ["XLA_FLAGS"] = flags.strip()
 
-
-use_all_cpu_cores()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P  # noqa: E402
-
-import gem_jax as gj  # noqa: E402
-from gem_jax import sim  # noqa: E402
 
 METHODS = ("linear", "constrained", "constrained_algebraic", "refined_algebraic",
            "refined_geometric", "robust")
@@ -242,13 +240,6 @@ def loss_name(loss):
     its default."""
     default = inspect.signature(gj.estimate_relative_pose_robust).parameters["loss"].default
     return "gem_jax" if loss in (None, default) else f"gem_jax ({loss})"
-
-
-def code_names():
-    """``{code value: name}`` of :class:`gem_jax.RESULTS`."""
-    import gem_jax as gj
-
-    return {int(item._value): name for name, item in gj.RESULTS._name_to_item.items()}
 
 
 def _poselib_rig(x1, x2, cam1, cam2, cams_from_rig):

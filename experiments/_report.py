@@ -164,6 +164,13 @@ def _json_default(x):
     return str(x)
 
 
+def add_out_argument(ap, name, what="the run's files"):
+    """``--out``: the folder of ``what`` (default ``results/<name>``); every script
+    writes its files inside it."""
+    ap.add_argument("--out", default=os.path.join(ROOT, "results", name), metavar="DIR",
+                    help=f"folder of {what} (default results/{name})")
+
+
 def add_page_argument(ap):
     """``--page-dir``: where the page goes (default ``docs/benchmarks``; ``''``: none)."""
     ap.add_argument("--page-dir", default=None,

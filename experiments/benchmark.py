@@ -3,8 +3,8 @@ baseline timed in the same run on the same problems, and a comparison of refinem
 back ends (optimistix Gauss-Newton, optimistix Levenberg-Marquardt, jaxopt's
 Levenberg-Marquardt) on identical problems.
 
-    python experiments/benchmark.py                       # batches 1..4096, f32 + f64
-    python experiments/benchmark.py --batch-sizes 1 64 --dtypes float64
+    python experiments/benchmark.py     # batches 1..4096, f32 + f64: results/benchmark/run.json
+    python experiments/benchmark.py --batch-sizes 1 64 --dtypes float64 --no-poselib
 
 Compile time (first call) is reported separately from the steady-state time (best of
 --repeats calls). Stages: linear (linear_17pt), constrained (constrained_17pt, which
@@ -19,8 +19,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common as C  # noqa: E402  (first: sets the host device count)
-from _report import parse, Capture, versions, add_page_argument, atomic_write, printed_sections, write_page  # noqa: E402
+from _common import use_all_cpu_cores  # noqa: E402
+
+use_all_cpu_cores()  # before JAX starts its backend
 
 import jax  # noqa: E402
 
@@ -32,6 +33,11 @@ import numpy as np  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
+import _common as C  # noqa: E402
+from _report import (  # noqa: E402
+    parse, Capture, versions, add_out_argument, add_page_argument, atomic_write,
+    printed_sections, write_page,
+)
 
 STAGES = ("linear", "constrained", "refine", "pipeline")
 
@@ -54,8 +60,10 @@ def parse_args(argv=None):
     ap.add_argument("--poselib-problems", type=int, default=500)
     ap.add_argument("--backend-problems", type=int, default=256)
     ap.add_argument("--stages", nargs="+", default=list(STAGES), choices=list(STAGES))
-    ap.add_argument("--no-poselib", action="store_true")
-    ap.add_argument("--no-backends", action="store_true")
+    ap.add_argument("--poselib", action=argparse.BooleanOptionalAction, default=True,
+                    help="time PoseLib's refinement beside gem_jax's")
+    ap.add_argument("--backends", action=argparse.BooleanOptionalAction, default=True,
+                    help="compare the refinement back ends")
     ap.add_argument("--batching", choices=["batched", "vmap"], default="batched",
                     help="gem_jax.batched (chunks of --chunk, split across devices) or "
                          "one jax.vmap over the whole batch")
@@ -67,10 +75,9 @@ def parse_args(argv=None):
     ap.add_argument("--latency-options", nargs="+", default=list(LATENCY_OPTIONS),
                     choices=list(LATENCY_OPTIONS),
                     help="compiler options of the one-problem latency and compile rows")
-    ap.add_argument("--jaxopt", action="store_true",
+    ap.add_argument("--jaxopt", action=argparse.BooleanOptionalAction, default=False,
                     help="also time jaxopt's Levenberg-Marquardt among the back ends")
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(os.path.dirname(
-        os.path.abspath(__file__))), "results", "benchmark.json"))
+    add_out_argument(ap, "benchmark")
     add_page_argument(ap)
     return parse(ap, argv)
 
@@ -140,7 +147,7 @@ def stage_table(args):
                 sl = lambda a: a[:b]
                 a = (sl(big.lines1), sl(big.lines2), sl(con_all.R), sl(con_all.t))
                 first, best, out = time_fn(f, a, args.repeats)
-                ok = float(np.mean(np.asarray(out.result._value) == 0))
+                ok = float(np.mean(gj.result_names(out.result) == "successful"))
                 rows.append(dict(stage=stage, dtype=dname, batch=b, compile_s=first - best,
                                  per_problem_us=best / b * 1e6, problems_per_s=b / best,
                                  success_rate=ok))
@@ -154,7 +161,7 @@ def poselib_baseline(args, rows, used):
     """PoseLib's refinement on the first --poselib-problems of the float64 batch the
     stage table timed (same problems, same constrained start), next to the per-problem
     time of the whole gem_jax pipeline at each batch size from the same run."""
-    if args.no_poselib or not C.poselib_available():
+    if not args.poselib or not C.poselib_available():
         return None
     n = min(args.poselib_problems, max(args.batch_sizes))
     if "float64" not in used:
@@ -201,9 +208,9 @@ def poselib_baseline(args, rows, used):
 
 
 def backends(args):
-    if args.no_backends:
+    if not args.backends:
         return None
-    from gem_jax._linear import is_central
+    from gem_jax._conditioning import is_central
     from gem_jax._plucker import line_points_near_each_other
     from gem_jax._costs import RESIDUALS as _RESIDUALS
     from gem_jax._gem import translation_frame
@@ -249,7 +256,7 @@ def backends(args):
                         max_steps=int(np.max(est.steps)), per_problem_us=best[name] / n * 1e6,
                         compile_s=first[name] - best[name], median_cost=float(np.median(est.cost)),
                         median_rot_deg=float(np.median(re)),
-                        converged=float(np.mean(np.asarray(est.result._value) == 0))))
+                        converged=float(np.mean(gj.result_names(est.result) == "successful"))))
     jaxopt = None
     if args.jaxopt:  # off by default: its Cholesky steps are batched LAPACK calls,
         try:         # which can deadlock on jaxlib 0.10 (README)
@@ -335,7 +342,7 @@ def latency_and_compile(args):
                         latency_median_us=float(np.median(ts)) * 1e6,
                         steps=int(est.steps)))
     pl = None
-    if not args.no_poselib and C.poselib_available():
+    if args.poselib and C.poselib_available():
         con = gj.constrained_17pt(l1, l2, throw=False)
         host = C.camera_bearings(prob)[0]
         ts = [C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2]
@@ -393,8 +400,9 @@ def _measure(args):
                device_note=device_note, versions=versions(),
                config={k: v for k, v in vars(args).items() if k != "devs"},
                rows=rows, poselib=base, latency=lat, backends=back)
-    atomic_write(args.json, json.dumps(out, indent=2, default=str))
-    print(f"\nwritten {args.json}")
+    out_file = os.path.join(args.out, "run.json")
+    atomic_write(out_file, json.dumps(out, indent=2, default=str))
+    print(f"\nwritten {out_file}")
     return out
 
 

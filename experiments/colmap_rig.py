@@ -27,15 +27,9 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
-from _common import (  # noqa: E402
-    add_distributed_arguments, code_names, init_distributed, inlier_f1, loss_kwargs,
-    loss_name, on_processes,
-    outputs_written, poselib_refine_pairs, poselib_robust_pairs, pycolmap_robust_pairs,
-    use_all_cpu_cores,
-)
+from _common import use_all_cpu_cores  # noqa: E402
 
-use_all_cpu_cores()
+use_all_cpu_cores()  # before JAX starts its backend
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -44,6 +38,16 @@ jax.config.update("jax_enable_x64", True)
 
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
+
+from _checkpoint import Checkpoint, add_resume_argument, run_key  # noqa: E402
+from _common import (  # noqa: E402
+    add_distributed_arguments, init_distributed, inlier_f1, loss_kwargs, loss_name,
+    on_processes, outputs_written, poselib_refine_pairs, poselib_robust_pairs,
+    pycolmap_robust_pairs,
+)
+from _report import (  # noqa: E402
+    parse, add_out_argument, add_page_argument, atomic_write, write_page,
+)
 
 
 def parse_args(argv=None):
@@ -58,7 +62,7 @@ def parse_args(argv=None):
     ap.add_argument("--cameras", type=int, default=4)
     ap.add_argument("--frames", type=int, default=15,
                     help="frames of the rig (all pairs used: 105 for 15 frames)")
-    ap.add_argument("--points3D", type=int, default=200)
+    ap.add_argument("--points-3d", type=int, default=200, help="3D points of the scene")
     ap.add_argument("--inlier-ratio", type=float, default=0.7, help="COLMAP's inlier_match_ratio")
     ap.add_argument("--noise-px", type=float, default=0.5, help="keypoint noise (std, px)")
     ap.add_argument("--rig-translation-stddev", type=float, default=0.05,
@@ -74,12 +78,11 @@ def parse_args(argv=None):
     ap.add_argument("--colmap-max-trials", type=int, default=200,
                     help="pycolmap's RANSAC trials (its default of at least 1000 6-point "
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
-    ap.add_argument("--poselib", type=int, default=1, help="1: run PoseLib; 0: do not")
+    ap.add_argument("--poselib", action=argparse.BooleanOptionalAction, default=True,
+                    help="run PoseLib")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "colmap_rig"))
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the peers' results per frame pair that an earlier run with the "
-                         "same arguments wrote to --out/peers.json (written pair by pair)")
+    add_out_argument(ap, "colmap_rig")
+    add_resume_argument(ap, "peers' results per frame pair")
     ap.add_argument("--page-name", default="colmap_rig",
                     help="the benchmark page's name (several rigs, several pages)")
     add_distributed_arguments(ap)
@@ -93,7 +96,7 @@ def make_dataset(args):
     pycolmap.set_random_seed(args.seed)
     opt = pycolmap.SyntheticDatasetOptions(
         num_rigs=1, num_cameras_per_rig=args.cameras, num_frames_per_rig=args.frames,
-        num_points3D=args.points3D, inlier_match_ratio=args.inlier_ratio,
+        num_points3D=args.points_3d, inlier_match_ratio=args.inlier_ratio,
         sensor_from_rig_translation_stddev=args.rig_translation_stddev,
         sensor_from_rig_rotation_stddev=args.rig_rotation_stddev_deg)
     db = pycolmap.Database.open(":memory:")
@@ -257,14 +260,13 @@ def poses_json(pairs, est):
     into ``Database.read_matches(image_id1, image_id2)``)."""
     import pycolmap
 
-    names = code_names()
+    names = gj.result_names(est.result)
     out = []
     for i, p in enumerate(pairs):
-        code = int(est.result._value[i])
         inl = np.asarray(est.inliers[i])[: len(p["x1"])]
         row = dict(frame_id1=int(p["frames"][0]), frame_id2=int(p["frames"][1]),
-                   result=names.get(code, str(code)), num_inliers=int(inl.sum()))
-        if code == 0:
+                   result=str(names[i]), num_inliers=int(inl.sum()))
+        if names[i] == "successful":
             T = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(est.R[i])),
                                  np.asarray(est.t[i]))
             row.update(rig2_from_rig1=dict(rotation_xyzw=list(map(float, T.rotation.quat)),
@@ -346,20 +348,18 @@ def main(argv=None):
         if not lead:
             continue
         if li == 0:
-            os.makedirs(args.out, exist_ok=True)
-            atomic_write(os.path.join(args.out, "poses.json"),
-                         json.dumps(poses_json(pairs, est), indent=1))
-            codes = collections.Counter(poses_json(pairs, est)[i]["result"]
-                                        for i in range(len(pairs)))
+            poses = poses_json(pairs, est)
+            atomic_write(os.path.join(args.out, "poses.json"), json.dumps(poses, indent=1))
+            codes = collections.Counter(p["result"] for p in poses)
             print(f"{name}: {dict(codes)}; {dt * 1e3:.1f} ms per pair, compile "
                   f"{compile_s[loss]:.1f} s; wrote {os.path.join(args.out, 'poses.json')}")
         if rec is None:
             continue
         rows[name] = []
+        solved = gj.result_names(est.result) == "successful"
         for i, p in enumerate(pairs):
-            ok = int(est.result._value[i]) == 0
             e = (_errors(np.asarray(est.R[i]), np.asarray(est.t[i]), p["R"], p["t"],
-                         floor_R[i]) if ok else (np.inf,) * 4)
+                         floor_R[i]) if solved[i] else (np.inf,) * 4)
             rows[name].append((*e[:3], inlier_f1(np.asarray(est.inliers[i])[:len(p["x1"])],
                                                  p["inliers"]), dt, e[3]))
         if li == 0:
@@ -384,22 +384,16 @@ def main(argv=None):
         f"matches among gem_jax's returned inliers: median {np.median(wrong_returned):.0f}.")
     print(mechanism)
 
-    # The peers' results, pair by pair, kept on disk as they come (--resume keeps them).
-    run_key = {k: v for k, v in sorted(vars(args).items())
-               if k not in ("resume", "page_dir", "out", "argv", "losses", "loss_scale",
-                            "coordinator", "num_processes", "process_id", "page_name")}
-    peers_file = os.path.join(args.out, "peers.json")
-    peers = {}
-    if args.resume and os.path.exists(peers_file):
-        with open(peers_file) as fh:
-            saved = json.load(fh)
-        if saved.get("key") == run_key:
-            peers = {int(i): v for i, v in saved["pairs"].items()}
+    # The peers' results, pair by pair (unit i: frame pair i), kept on disk as they come;
+    # gem_jax's losses do not change them. Process 0 alone runs the peers.
+    ckpt = Checkpoint(args, run_key(args, ignore=("losses", "loss_scale", "page_name")),
+                      every_process=False)
     for name in ("PoseLib", "pycolmap", f"PoseLib {FLOOR}"):
         rows.setdefault(name, [])
     for i, pair in enumerate(pairs):
-        if i in peers:
-            for name, r in peers[i].items():
+        found, saved = ckpt.load(i)
+        if found:
+            for name, r in saved.items():
                 rows[name].append(tuple(r))
             continue
         done = {}
@@ -426,9 +420,7 @@ def main(argv=None):
                 e = tuple(map(float, _errors(R, t, Rg, tg, floor_R[i])))
                 done[name] = (*e[:3], f1, sec, e[3])
             rows[name].append(done[name])
-        peers[i] = done
-        os.makedirs(args.out, exist_ok=True)
-        atomic_write(peers_file, json.dumps(dict(key=run_key, pairs=peers)))
+        ckpt.save(i, done)
 
     floor = np.median(np.array(rows[f"gem_jax {FLOOR}"], float)[:, 0])
     lines = ["| method | pairs | success (< 1°) | rot. median (deg) | rot. median / floor | "
@@ -457,7 +449,6 @@ def main(argv=None):
     first = compile_s[args.losses[0]]
     print(f"gem_jax: one batched call over {len(pairs)} pairs padded to {n} matches; "
           f"compile {first:.1f} s")
-    os.makedirs(args.out, exist_ok=True)
     atomic_write(os.path.join(args.out, "summary.md"), table + "\n")
     atomic_write(os.path.join(args.out, "run.json"), json.dumps(
         dict(args=vars(args), sizes=sizes, summary=summary, wrong_inside=inside,
@@ -468,7 +459,7 @@ def main(argv=None):
               f"COLMAP's own synthetic multi-camera rig (`pycolmap.synthesize_dataset`): one "
               f"rig of {args.cameras} SIMPLE_RADIAL cameras (with distortion; sensor_from_rig "
               f"spread {args.rig_translation_stddev:g} units and "
-              f"{args.rig_rotation_stddev_deg:g}°), {args.frames} frames, {args.points3D} "
+              f"{args.rig_rotation_stddev_deg:g}°), {args.frames} frames, {args.points_3d} "
               f"points, `inlier_match_ratio={args.inlier_ratio:g}`, {args.noise_px:g} px "
               f"keypoint noise")
     intro = (

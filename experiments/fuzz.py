@@ -16,7 +16,7 @@ off (information, for the noisy configurations), ``t_dir`` successes whose ``t``
 points more than 5 deg away from the true direction (where ``t`` is not zero), and
 ``scale unobservable`` the successes that return only the direction of ``t``
 (``scale_observable`` False: every problem of a central rig). Writes
-``results/fuzz.json`` and a Markdown table.
+``results/fuzz/run.json`` (``--out``) and a Markdown table.
 """
 
 import argparse
@@ -26,8 +26,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _common as C  # noqa: E402  (first: sets the host device count)
-from _report import parse, add_page_argument, atomic_write, write_page  # noqa: E402
+from _common import use_all_cpu_cores  # noqa: E402
+
+use_all_cpu_cores()  # before JAX starts its backend
 
 import jax  # noqa: E402
 
@@ -39,7 +40,11 @@ import numpy as np  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+import _common as C  # noqa: E402
+from _checkpoint import Checkpoint, add_resume_argument, run_key  # noqa: E402
+from _report import (  # noqa: E402
+    parse, add_out_argument, add_page_argument, atomic_write, write_page,
+)
 
 
 def _shift(lines, origins, off, s):
@@ -138,8 +143,8 @@ def run_config(name, count, points, kw, extra, seed):
         return None
     R = np.asarray(est.R, np.float64)
     t = np.asarray(est.t, np.float64)
-    codes = np.asarray(est.result._value)
-    ok = codes == 0
+    names = gj.result_names(est.result)
+    ok = names == "successful"
     finite = np.all(np.isfinite(R), (1, 2)) & np.all(np.isfinite(t), 1)
     RtR = np.einsum("bji,bjk->bik", np.nan_to_num(R), np.nan_to_num(R))
     ortho = (np.abs(RtR - np.eye(3)).max((1, 2)) < 1e-4) & (np.abs(np.linalg.det(np.nan_to_num(R)) - 1) < 1e-4)
@@ -153,13 +158,12 @@ def run_config(name, count, points, kw, extra, seed):
     t_dir = np.asarray(jax.vmap(sim.translation_errors)(jnp.asarray(np.nan_to_num(t)),
                                                         jnp.asarray(t_true, jnp.float64))[2])
     direction_only = ok & ~np.asarray(est.scale_observable)
-    max_steps = codes == gj.RESULTS.nonlinear_max_steps_reached._value
+    max_steps = names == "nonlinear_max_steps_reached"
     pose_on_failure = ~ok & ~max_steps & finite
-    names = C.code_names()
-    by_code = {names.get(int(c), str(c)): int(np.sum(codes == c)) for c in np.unique(codes) if c != 0}
+    by_code = {str(n): int(k) for n, k in zip(*np.unique(names[~ok], return_counts=True))}
     extra_fields = {}
     if "float32" in extra:  # the same problems in float64
-        ok64 = np.asarray(e64.result._value) == 0
+        ok64 = gj.result_names(e64.result) == "successful"
         rot64 = np.asarray(jax.vmap(sim.rotation_error_deg)(e64.R, probs.R))
         extra_fields = dict(
             f64_median_rot_deg=float(np.median(rot64[ok64])),
@@ -176,45 +180,33 @@ def run_config(name, count, points, kw, extra, seed):
                 seconds=wall, **extra_fields)
 
 
-def _config_path(args, i):
-    return os.path.join(args.json + ".d", f"{i:03d}.json")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scale", type=float, default=1.0, help="problems per config × scale")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--configs", nargs="+", default=None)
-    ap.add_argument("--json", default=os.path.join(os.path.dirname(HERE), "results", "fuzz.json"))
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the configurations that an earlier run with the same --scale "
-                         "and --seed wrote to <--json>.d/ (each is written as it finishes)")
+    add_out_argument(ap, "fuzz")
+    add_resume_argument(ap, "configurations")
     C.add_distributed_arguments(ap)
     add_page_argument(ap)
     args = parse(ap, argv)
     C.init_distributed(args)
     lead = jax.process_index() == 0  # with several processes, process 0 writes
+    # Unit i: configuration i of CONFIGS (its seed is args.seed + i), whichever of them
+    # --configs selects; their names are in the key.
+    ckpt = Checkpoint(args, dict(run_key(args, ignore=("configs",)),
+                                 configs=[c[0] for c in CONFIGS]))
     rows = []
     for i, (name, count, points, kw, extra) in enumerate(CONFIGS):
         if args.configs and name not in args.configs:
             continue
         n = max(32, int(count * args.scale))
-        key = dict(name=name, n=n, seed=args.seed)
-        path = _config_path(args, i)
-        saved = None
-        if lead and args.resume and os.path.exists(path):
-            with open(path) as fh:
-                saved = json.load(fh)
-            saved = saved if saved.get("key") == key else None
-        if C.agree(saved is not None):  # every process skips what process 0 has
-            if not lead:
-                continue
-            r = saved["row"]
-        else:
+        found, r = ckpt.load(i)
+        if not found:
             r = run_config(name, n, points, kw, extra, args.seed + i)
-            if not lead:
-                continue
-            atomic_write(path, json.dumps(dict(key=key, row=r)))
+            ckpt.save(i, r)
+        if not lead:
+            continue
         rows.append(r)
         print(json.dumps(r), flush=True)
     if not lead:
@@ -244,8 +236,8 @@ def main(argv=None):
             f"in float32).")
     table = "\n".join(lines)
     print("\n" + table + "\n\n" + "\n".join(notes))
-    atomic_write(args.json, json.dumps(dict(rows=rows, total=total,
-                                            versions=dict(jax=jax.__version__)), indent=2))
+    atomic_write(os.path.join(args.out, "run.json"), json.dumps(
+        dict(rows=rows, total=total, versions=dict(jax=jax.__version__)), indent=2))
     doc = (__doc__ or "").split("\n\n")
     intro = ("Every public estimator on many configurations, each problem's result code and "
              "pose checked. " + " ".join(doc[2].split()) if len(doc) > 2 else "")

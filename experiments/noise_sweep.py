@@ -4,9 +4,9 @@ PoseLib's refinement as a peer, on OpenGV's non-central protocol (gem_jax.sim).
 Every method sees the same problems. Each batch of trials is one jitted call of
 ``gem_jax.batched`` (chunks of 32 problems, split across all JAX devices; on CPU one
 host device per core). Failures are counted from the
-result codes, never fatal. Writes to --out: trials.csv (per trial), summary.md,
-rotation.png / translation.png, run.json (configuration, seed, versions, device,
-timings).
+result codes, never fatal. Writes to --out (default results/noise_sweep/):
+trials.csv (per trial, with each result code's name), summary.md, rotation.png /
+translation.png, run.json (configuration, seed, versions, device, timings).
 
     python experiments/noise_sweep.py                 # the default sweep
     python experiments/noise_sweep.py --trials 200 --noise-levels 0.5 1 2
@@ -26,7 +26,20 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _report import parse, add_page_argument, atomic_write, page_paths, versions, write_page  # noqa: E402
+from _common import use_all_cpu_cores  # noqa: E402
+
+use_all_cpu_cores()  # before JAX starts its backend
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import gem_jax as gj  # noqa: E402
+
+import _common as C  # noqa: E402
+from _checkpoint import Checkpoint, add_resume_argument, run_key  # noqa: E402
+from _report import (  # noqa: E402
+    parse, add_out_argument, add_page_argument, atomic_write, page_paths, versions, write_page,
+)
 
 
 def parse_args(argv=None):
@@ -57,15 +70,12 @@ def parse_args(argv=None):
                          "cost and so reaches constrained_algebraic's minimum")
     ap.add_argument("--poselib-trials", type=int, default=None,
                     help="trials per level for PoseLib (default: all)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results", "noise_sweep"))
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the noise levels that an earlier run with the same arguments "
-                         "wrote to --out/levels/ (each level is written there as it finishes)")
+    add_out_argument(ap, "noise_sweep")
+    ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                    help="a progress bar (tqdm)")
+    add_resume_argument(ap, "noise levels")
     add_page_argument(ap)
-    from _common import add_distributed_arguments
-
-    add_distributed_arguments(ap)
+    C.add_distributed_arguments(ap)
     return parse(ap, argv)
 
 
@@ -87,7 +97,7 @@ def summarize(rows, methods, levels, metric=True):
             sel = [r for r in rows if r["method"] == m and r["noise_px"] == lv]
             if not sel:
                 continue
-            ok = [r for r in sel if r["result"] == 0]
+            ok = [r for r in sel if r["result"] == "successful"]
             re = np.array([r["rot_err_deg"] for r in ok])
             ok_t = [r for r in ok if r["scale_observable"] or not metric]
             te = np.array([r["t_err"] for r in ok_t])
@@ -164,16 +174,8 @@ def _progress(total, disabled):
 
 
 def run(args):
-    import _common as C  # first: it sets the host device count before JAX starts
-
-    import jax
-
-    import gem_jax as gj
-
     C.init_distributed(args)
     jax.config.update("jax_enable_x64", args.dtype == "float64")
-    import jax.numpy as jnp
-
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     os.makedirs(args.out, exist_ok=True)
     problem_kwargs = dict(num_points=args.points, num_cameras=args.cameras, mode=args.mode,
@@ -188,22 +190,19 @@ def run(args):
     if have_poselib and "constrained" not in fns:
         fns["constrained"] = C.batched_method("constrained")
     total = len(args.noise_levels) * (len(jax_methods) + int(have_poselib))
-    bar = _progress(total, args.no_progress)
+    bar = _progress(total, not args.progress)
     rows, timings = [], {m: {"compile_and_first_s": None, "run_s": 0.0} for m in fns}
     if have_poselib:
         timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
     t_start = time.perf_counter()
-    run_key = _run_key(args)
+    ckpt = Checkpoint(args, run_key(args, ignore=("progress",)))  # unit li: noise level li
     lead = jax.process_index() == 0  # with several processes, process 0 writes
     for li, lv in enumerate(args.noise_levels):
-        done = _load_level(args, li, run_key) if lead else None
-        if args.num_processes > 1:  # every process skips the levels process 0 has
-            flag = gj.broadcast_from_process_zero(b"1" if done is not None else b"0")
-            if flag == b"1" and not lead:
-                continue
-        if done is not None:  # --resume: this level is on disk from an earlier run
-            rows += done
-            bar.update(len(jax_methods) + int(have_poselib))
+        found, done = ckpt.load(li)
+        if found:  # --resume: this level is on disk from an earlier run
+            if lead:
+                rows += done
+                bar.update(len(jax_methods) + int(have_poselib))
             continue
         first_row = len(rows)
         keys, padded = C.shard_keys(args.seed, li, args.trials)
@@ -231,7 +230,7 @@ def run(args):
         for m in jax_methods:
             est = results[m]
             re, ta, tr, tang = (np.asarray(a) for a in errs(est.R, est.t, probs.R, probs.t))
-            code = np.asarray(est.result._value)
+            names = gj.result_names(est.result)
             steps = np.asarray(est.steps)
             obs = np.asarray(est.scale_observable)
             scale = t_scale(est.t, probs.t)
@@ -239,7 +238,7 @@ def run(args):
                 rows.append(dict(noise_px=lv, trial=i, method=m, rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
                                  t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
-                                 result=int(code[i]), steps=int(steps[i]),
+                                 result=str(names[i]), steps=int(steps[i]),
                                  scale_observable=bool(obs[i])))
         if have_poselib:
             con = results["constrained"]
@@ -247,17 +246,18 @@ def run(args):
             t0 = time.perf_counter()
             host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_pl], probs))
             R0, t0_, Rg, tg = (np.asarray(a) for a in (con.R, con.t, probs.R, probs.t))
-            ok0 = np.asarray(con.result._value) == 0
-            Rp, tp, code = [], [], []
+            ok0 = gj.result_names(con.result) == "successful"
+            Rp, tp, outcome = [], [], []
             for i in range(n_pl):
                 if not ok0[i] or np.any(host[i]["f1"][:, 2] <= 0) or np.any(host[i]["f2"][:, 2] <= 0):
-                    # no valid start, or a ray behind its camera (pinhole input)
-                    Rp.append(np.full((3, 3), np.nan)); tp.append(np.full(3, np.nan)); code.append(-1)
+                    # no valid start, or a ray behind its camera (pinhole input): not run
+                    Rp.append(np.full((3, 3), np.nan)); tp.append(np.full(3, np.nan))
+                    outcome.append("not_run")
                     continue
                 R_, t_, sdt = C.poselib_refine(host[i], R0[i], t0_[i])
                 timings["poselib"]["solver_s"] += sdt
                 ok = np.all(np.isfinite(R_)) and np.all(np.isfinite(t_))
-                Rp.append(R_); tp.append(t_); code.append(0 if ok else -2)
+                Rp.append(R_); tp.append(t_); outcome.append("successful" if ok else "not_finite")
             timings["poselib"]["run_s"] += time.perf_counter() - t0
             re, ta, tr, tang = (np.asarray(a) for a in errs(jnp.asarray(np.stack(Rp), dtype),
                                                              jnp.asarray(np.stack(tp), dtype),
@@ -267,9 +267,9 @@ def run(args):
                 rows.append(dict(noise_px=lv, trial=i, method="poselib", rot_err_deg=float(re[i]),
                                  t_err=float(ta[i]), t_err_rel=float(tr[i]),
                                  t_err_ang_deg=float(tang[i]), t_scale=float(scale[i]),
-                                 result=int(code[i]), steps=-1, scale_observable=True))
+                                 result=outcome[i], steps=-1, scale_observable=True))
             bar.update(1)
-        _save_level(args, li, run_key, rows[first_row:])
+        ckpt.save(li, rows[first_row:])
     bar.close()
     if jax.process_index() != 0:
         gj.broadcast_from_process_zero(None)  # wait for process 0's outputs, then exit
@@ -314,37 +314,6 @@ def run(args):
     print(f"wall time {wall:.1f} s on {len(jax.devices())} {jax.default_backend()} device(s); "
           f"outputs in {args.out}")
     return meta
-
-
-# Arguments that do not change the measured rows.
-_NOT_IN_KEY = ("resume", "no_progress", "page_dir", "out", "argv", "coordinator",
-               "num_processes", "process_id")
-
-
-def _run_key(args):
-    return json.dumps({k: v for k, v in sorted(vars(args).items()) if k not in _NOT_IN_KEY})
-
-
-def _level_path(args, li):
-    return os.path.join(args.out, "levels", f"{li:03d}.json")
-
-
-def _save_level(args, li, run_key, rows):
-    """One noise level's rows, written atomically as soon as the level is done."""
-    atomic_write(_level_path(args, li), json.dumps(dict(key=run_key, rows=rows)))
-
-
-def _load_level(args, li, run_key):
-    """With ``--resume``: that level's rows from an earlier run with the same arguments
-    (floats round-trip exactly through JSON), else None."""
-    if not args.resume:
-        return None
-    try:
-        with open(_level_path(args, li)) as fh:
-            saved = json.load(fh)
-    except (OSError, ValueError):
-        return None
-    return saved["rows"] if saved.get("key") == run_key else None
 
 
 def _page(args, table, md_text, pngs, timings, wall):

@@ -28,15 +28,14 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 _ENV = dict(os.environ)  # for the test suite's run: without the XLA flags set below
-# Every core a device (for the batched rows) and no other XLA option from the
-# environment, so that each version compiles with its own options only.
-_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={_cores}").strip()
-os.environ["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"  # _common adds none
+from _common import use_all_cpu_cores  # noqa: E402
 
-from _report import add_page_argument, parse, write_page  # noqa: E402
+# XLA:CPU's fusion emitters off for every version (also one whose COMPILER_OPTIONS
+# lack the option), then every core a device (for the batched rows) and this commit's
+# other COMPILER_OPTIONS as flags, as in the other scripts.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                           + " --xla_cpu_use_fusion_emitters=false").strip()
+use_all_cpu_cores()  # before JAX starts its backend
 
 import jax  # noqa: E402
 
@@ -46,7 +45,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import gem_jax as gj  # noqa: E402
+
 import _common as C  # noqa: E402
+from _report import add_page_argument, parse, write_page  # noqa: E402
 
 _FUSION = re.compile(r"= .*? fusion\(.*kind=(kLoop|kInput|kOutput|kCustom)")
 
@@ -415,7 +416,7 @@ def main(argv=None):
                          "times are kept")
     ap.add_argument("--batch", type=int, default=4096,
                     help="problems of the batched pipeline's compile row (0: none)")
-    ap.add_argument("--suite", action="store_true",
+    ap.add_argument("--suite", action=argparse.BooleanOptionalAction, default=False,
                     help="also run the test suite (the README's test command) and time it")
     add_page_argument(ap)
     args = parse(ap, argv)

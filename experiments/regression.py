@@ -27,16 +27,24 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 
+from _report import add_out_argument  # noqa: E402
+
 
 def _record(path, problems, trials):
-    import fuzz  # sets the host device count before JAX starts
-    import robust_benchmark as rb
+    # Here, not at import: only the recording process computes, and the processes of
+    # --before get no XLA flags from this one (each its own package's options).
+    from _common import use_all_cpu_cores
+
+    use_all_cpu_cores()  # before JAX starts its backend
 
     import jax
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
     import gem_jax as gj
+
+    import fuzz
+    import robust_benchmark as rb
 
     out = {}
 
@@ -47,6 +55,7 @@ def _record(path, problems, trials):
         out[f"{name}/inputs"] = np.frombuffer(h.digest(), np.uint8)
         out[f"{name}/R"] = np.asarray(est.R, np.float64)
         out[f"{name}/t"] = np.asarray(est.t, np.float64)
+        # The code's value, not gem_jax.result_names: a recorded commit may predate it.
         out[f"{name}/code"] = np.asarray(est.result._value)
         if hasattr(est, "inliers"):
             out[f"{name}/inliers"] = np.asarray(est.inliers)
@@ -118,8 +127,7 @@ def main(argv=None):
     g.add_argument("--compare", nargs=2, metavar=("BEFORE", "AFTER"))
     ap.add_argument("--problems", type=int, default=64, help="problems per fuzz configuration")
     ap.add_argument("--trials", type=int, default=256, help="robust problems per outlier level")
-    ap.add_argument("--out", default=os.path.join(ROOT, "results", "regression"),
-                    help="folder of the recordings of --before")
+    add_out_argument(ap, "regression", "the recordings of --before")
     args = ap.parse_args(argv)
     if args.record:
         _record(args.record, args.problems, args.trials)

@@ -90,7 +90,8 @@ def render(text, block):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true")
+    ap.add_argument("--check", action=argparse.BooleanOptionalAction, default=False,
+                    help="exit 1 where a table differs from the pages, rewriting none")
     args = ap.parse_args(argv)
     stale = []
     for target, link in TARGETS.items():

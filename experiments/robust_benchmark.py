@@ -10,7 +10,7 @@ error < 1°. Inlier F1 against the true inlier set. Time: gem_jax per problem fr
 batched call on all problems (both cores, compile excluded); PoseLib and pycolmap per
 call, one core.
 
-    python experiments/robust_benchmark.py                       # 10/25/50/70 %
+    python experiments/robust_benchmark.py       # 10/25/50/70 %: results/robust_benchmark/run.json
     python experiments/robust_benchmark.py --trials 100 --fractions 0.25 --mode cross_camera
 """
 
@@ -25,20 +25,25 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _report import parse, add_page_argument, atomic_write, versions, write_page  # noqa: E402
-from _common import (  # noqa: E402
-    add_distributed_arguments, agree, camera_bearings, init_distributed, inlier_f1,
-    loss_kwargs, loss_name, on_processes, outputs_written, poselib_available, poselib_robust_pairs,
-    pycolmap_robust_pairs, use_all_cpu_cores,
-)
+from _common import use_all_cpu_cores  # noqa: E402
 
-use_all_cpu_cores()
+use_all_cpu_cores()  # before JAX starts its backend
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
+
+from _checkpoint import Checkpoint, add_resume_argument  # noqa: E402
+from _common import (  # noqa: E402
+    add_distributed_arguments, camera_bearings, init_distributed, inlier_f1, loss_kwargs,
+    loss_name, on_processes, outputs_written, poselib_available, poselib_robust_pairs,
+    pycolmap_robust_pairs,
+)
+from _report import (  # noqa: E402
+    parse, add_out_argument, add_page_argument, atomic_write, versions, write_page,
+)
 
 FOCAL = 800.0
 
@@ -70,11 +75,8 @@ def parse_args(argv=None):
     ap.add_argument("--loss-scale", type=float, default=None,
                     help="their scale in thresholds (default: the estimator's)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(HERE), "results",
-                                                  "robust_benchmark.json"))
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the outlier levels that an earlier run with the same arguments "
-                         "wrote to <--out>.d/ (each level is written there as it finishes)")
+    add_out_argument(ap, "robust_benchmark")
+    add_resume_argument(ap, "outlier levels")
     add_distributed_arguments(ap)
     add_page_argument(ap)
     return parse(ap, argv)
@@ -183,20 +185,13 @@ def main(argv=None):
           f"{args.points} points, {args.noise_px} px noise, threshold {args.threshold_px} px"
           + ("" if args.straight is None else f", straight motion of {args.straight} m")
           + (f", rotation {args.rotation_rad} rad" if args.rotation_rad else ""))
-    run_key = {k: v for k, v in sorted(vars(args).items())
-               if k not in ("resume", "page_dir", "out", "argv", "coordinator",
-                            "num_processes", "process_id")}
+    ckpt = Checkpoint(args)  # unit li: outlier level li
     for li, frac in enumerate(args.fractions):
-        level_file = os.path.join(args.out + ".d", f"{li:03d}.json")
-        saved = None
-        if lead and args.resume and os.path.exists(level_file):
-            with open(level_file) as fh:
-                saved = json.load(fh)
-            saved = saved if saved.get("key") == run_key else None
-        if agree(saved is not None):  # every process skips what process 0 has
+        found, saved = ckpt.load(li)
+        if found:
             if lead:
-                rows += saved["rows"]
-                print(f"  {frac:4.2f}: kept from {level_file}", flush=True)
+                rows += saved
+                print(f"  {frac:4.2f}: kept from {ckpt.path(li)}", flush=True)
             continue
         first_row = len(rows)
         probs, skeys = level_problems(args, li, frac, dtype)
@@ -219,7 +214,7 @@ def main(argv=None):
                          args.trials, from_floor=np.zeros(args.trials)))
         for loss in list(ests)[1:]:  # the other losses: gem_jax's figures only
             est, dt, _ = ests[loss]
-            solved = np.asarray(est.result._value) == 0
+            solved = gj.result_names(est.result) == "successful"
             re = np.asarray(angle(est.R, probs.R))
             rows.append(_row(loss_name(loss), frac, re[solved],
                              np.asarray(jnp.linalg.norm(est.t - probs.t, axis=1))[solved],
@@ -232,7 +227,7 @@ def main(argv=None):
         td = np.asarray([_direction_deg(a, b) for a, b in zip(np.asarray(est.t), np.asarray(probs.t))])
         gt = np.asarray(probs.inliers)
         inl = np.asarray(est.inliers)
-        solved = np.asarray(est.result._value) == 0
+        solved = gj.result_names(est.result) == "successful"
         f1 = [inlier_f1(inl[i], gt[i]) for i in range(args.trials)]
         ff = np.asarray(angle(est.R, floor.R))
         name = loss_name(args.losses[0])
@@ -269,7 +264,7 @@ def main(argv=None):
                 fl.append(float(sim.rotation_error_deg(jnp.asarray(R), floor.R[i])))
                 times.append(sec)
             rows.append(_row(name, frac, rr, tt, np.asarray(ffp), times, n_peer, tdp, fl))
-        atomic_write(level_file, json.dumps(dict(key=run_key, rows=rows[first_row:])))
+        ckpt.save(li, rows[first_row:])
         for r in rows[-4:]:
             if r["outliers"] == frac:
                 print(f"  {frac:4.2f} {r['method']:>22s}: success {r['success']:.3f}, median rot "
@@ -297,9 +292,10 @@ def main(argv=None):
         outputs_written()
         return
     print("\n" + table)
-    atomic_write(args.out, json.dumps(dict(args=vars(args), versions=versions(),
+    out_file = os.path.join(args.out, "run.json")
+    atomic_write(out_file, json.dumps(dict(args=vars(args), versions=versions(),
                                            devices=str(jax.devices()), rows=rows), indent=1))
-    print(f"wrote {args.out}")
+    print(f"wrote {out_file}")
     intro = (
         f"LO-RANSAC with wrong matches: `gem_jax.estimate_relative_pose_robust` against "
         f"PoseLib's `estimate_generalized_relative_pose` (5+1 minimal solver, default "

@@ -34,6 +34,7 @@ _ONE = r"""
 import json, resource, sys, time
 sys.path.insert(0, {here!r})
 import _common as C
+C.use_all_cpu_cores()
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
 import gem_jax as gj
@@ -54,7 +55,8 @@ ts = []
 for _ in range(repeats):
     t0 = time.perf_counter(); est = jax.block_until_ready(f()); ts.append(time.perf_counter() - t0)
 out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=min(ts) * 1e3,
-           code=int(est.result._value), rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
+           result=str(gj.result_names(est.result)),
+           rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
            samples=int(getattr(est, "samples", 0)),
            camera_pairs=len(set(zip(np.asarray(p.cam1).tolist(), np.asarray(p.cam2).tolist()))))
 out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -139,13 +141,14 @@ def main(argv=None):
                                         "refined_geometric robust --outlier-fraction 0.3",
                     help="arguments of the noise sweep timed on 1 and 2 processes "
                          "(one string: --sweep='--trials 64 --noise-levels 1')")
-    ap.add_argument("--no-processes", action="store_true")
+    ap.add_argument("--processes", action=argparse.BooleanOptionalAction, default=True,
+                    help="time the noise sweep on one and on two processes")
     add_page_argument(ap)
     args = parse(ap, argv)
     args.sweep = shlex.split(args.sweep)
     sections, results = [], {}
 
-    if not args.no_processes:
+    if args.processes:
         runs = {}
         with tempfile.TemporaryDirectory() as tmp:
             for p in (1, 2):
@@ -228,7 +231,7 @@ def main(argv=None):
         "| matches | camera pairs | gem_jax (ms) | gem_jax result | samples | PoseLib (ms) |",
         "|---|---|---|---|---|---|"] + [
         f"| {h['n']} | {h['camera_pairs']} ({h['mode'].replace('_', ' ')}) "
-        f"| {h['best_ms']:.1f} | code {h['code']} ({'failure' if h['code'] else 'success'}) "
+        f"| {h['best_ms']:.1f} | {h['result']} "
         f"| {h['samples']} | {ms(h.get('poselib_best_ms'))} |" for h in hope])))
     for h, body in sections:
         print(f"\n## {h}\n\n{body}")

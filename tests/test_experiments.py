@@ -95,7 +95,7 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     # The resumed run finds the killed run's programs in JAX's persistent cache.
     env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax_cache")
-    first = os.path.join(out, "levels", "000.json")
+    first = os.path.join(out, "checkpoints", "000.json")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
     while not os.path.exists(first) and proc.poll() is None and time.time() - t0 < 300:
@@ -105,7 +105,7 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
     assert os.path.exists(first), proc.stderr.read().decode()[-2000:]
     assert not os.path.exists(os.path.join(out, "trials.csv"))  # killed before the end
     with open(first) as fh:
-        kept = json.load(fh)["rows"]
+        kept = json.load(fh)["value"]
     _run(cmd + ["--resume"], {"XLA_FLAGS": env["XLA_FLAGS"],
                               "JAX_COMPILATION_CACHE_DIR": env["JAX_COMPILATION_CACHE_DIR"]})
     rows2, meta2 = _read(out)
@@ -126,26 +126,27 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
 
 def test_failed_trial_is_counted_not_fatal(tmp_path):
     """Axial rig, locally central: the linear system is rank deficient (rank 14); every
-    trial fails with a result code and the sweep still completes."""
+    trial fails with that result code (``rank_deficient`` in ``trials.csv``) and the
+    sweep still completes."""
     out = str(tmp_path / "sweep_fail")
     meta = noise_sweep.run(noise_sweep.parse_args(
         SWEEP_ARGS + ["--rig", "axial", "--methods", "linear", "--out", out, "--page-dir", ""]))
     rows, _ = _read(out)
-    assert len(rows) == 12 and all(int(r["result"]) != 0 for r in rows)
+    assert len(rows) == 12 and all(r["result"] == "rank_deficient" for r in rows)
     assert [r["failures"] for r in meta["summary"]] == [6, 6]
     with open(os.path.join(out, "summary.md")) as fh:
         assert "6/6" in fh.read()
 
 
 def test_benchmark_small(tmp_path):
-    out = str(tmp_path / "bench.json")
+    out = str(tmp_path / "bench")
     # Two of the four stages, each one compilation (the constrained one also gives the
     # refine stage its starts); the sweep above runs the other estimators.
     benchmark.main(["--batch-sizes", "4", "--points", "30", "--repeats", "1",
                     "--dtypes", "float64", "--stages", "linear", "constrained", "--no-poselib",
                     "--no-backends", "--latency-options", "gem_jax", "--latency-calls", "3",
-                    "--json", out, "--page-dir", str(tmp_path)])
-    with open(out) as fh:
+                    "--out", out, "--page-dir", str(tmp_path)])
+    with open(os.path.join(out, "run.json")) as fh:
         data = json.load(fh)
     assert {r["stage"] for r in data["rows"]} == {"linear", "constrained"}
     with open(tmp_path / "benchmark.md") as fh:
@@ -155,15 +156,20 @@ def test_benchmark_small(tmp_path):
 
 
 def test_poselib_conventions_noise_free():
+    """PoseLib's refinement (``_common.poselib_refine``) on a noise-free problem, started
+    about 2° and 1.7 cm off the true pose, returns the true pose: its rig and pose
+    conventions are gem_jax's."""
     pytest.importorskip("poselib")
     import jax
 
     import _common as C
+    import gem_jax as gj
     from gem_jax import sim
 
     p = sim.make_problem(jax.random.key(0), num_points=30, fov_deg=90.0)
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
-    R0 = np.asarray(p.R) @ np.asarray(jax.numpy.eye(3))
+    R0 = np.asarray(p.R) @ np.asarray(gj.so3_exp(jax.numpy.array([0.03, -0.02, 0.01])))
+    assert float(sim.rotation_error_deg(jax.numpy.asarray(R0), p.R)) > 1.5
     R, t, _ = C.poselib_refine(host, R0, np.asarray(p.t) + 0.01)
     np.testing.assert_allclose(R, np.asarray(p.R), atol=1e-8)
     np.testing.assert_allclose(t, np.asarray(p.t), atol=1e-8)
@@ -221,7 +227,7 @@ def test_colmap_database_to_poses(tmp_path):
     rec.write(str(model))
     out = tmp_path / "out"
     colmap_rig.main(["--database", db_path, "--reconstruction", str(model), "--out", str(out),
-                     "--page-dir", "", "--poselib", "0", "--colmap-max-trials", "0"])
+                     "--page-dir", "", "--no-poselib", "--colmap-max-trials", "0"])
     poses = json.loads((out / "poses.json").read_text())
     assert len(poses) == 3 and all(p["result"] == "successful" for p in poses)
     for p in poses:

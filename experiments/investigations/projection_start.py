@@ -17,7 +17,8 @@ import numpy as np  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 from gem_jax._constrained import constrained_core  # noqa: E402
-from gem_jax._linear import is_central, linear_core  # noqa: E402
+from gem_jax._conditioning import is_central  # noqa: E402
+from gem_jax._linear import linear_core  # noqa: E402
 from gem_jax._estimate import prepare_lines  # noqa: E402
 
 

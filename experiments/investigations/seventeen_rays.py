@@ -67,17 +67,18 @@ def main():
     run = jax.jit(jax.vmap(lambda a, b, o: gj.estimate_relative_pose(
         a, b, origins1=o, origins2=o, method=args.method, throw=False)))
     est = run(jnp.asarray(p["l1"]), jnp.asarray(p["l2"]), jnp.asarray(p["c"]))
-    code = np.asarray(est.result._value)
+    names = gj.result_names(est.result)
+    ok = names == "successful"
     err = np.asarray(jax.vmap(gj.sim.rotation_error_deg)(
         jnp.nan_to_num(est.R), jnp.asarray(p["R"])))
     tol = 1e-4 if args.noise_px == 0 else 1.0  # degrees
-    wrong = (code == 0) & (err > tol)
-    print(f"{args.problems} problems: {int((code != 0).sum())} failures "
-          f"{ {int(k): int((code == k).sum()) for k in np.unique(code) if k} }, "
+    wrong = ok & (err > tol)
+    failures = {str(k): int(n) for k, n in zip(*np.unique(names[~ok], return_counts=True))}
+    print(f"{args.problems} problems: {int((~ok).sum())} failures {failures}, "
           f"{int(wrong.sum())} successes more than {tol}° off")
-    for i in np.nonzero((code != 0) | wrong)[0][:20]:
+    for i in np.nonzero(~ok | wrong)[0][:20]:
         counts, rows, off = structure(p["c"][i])
-        what = f"code {code[i]}" if code[i] else f"success {err[i]:.3g}° off"
+        what = names[i] if not ok[i] else f"success {err[i]:.3g}° off"
         print(f"  problem {i}: {what}; rays per camera {counts}, "
               f"Σ min(n, 8) = {rows}, fewest rays off a two-camera line {off}")
 
