@@ -97,8 +97,9 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         return jax.shard_map(functools.partial(lambda *a, s: _chunked(fn, s, a), s=size),
                              mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2), compiler_options=COMPILER_OPTIONS)
-    def one_device(n, dev, size, args):
+    # The device is the caller's `jax.default_device` (part of jit's cache key).
+    @functools.partial(jax.jit, static_argnums=(0,), compiler_options=COMPILER_OPTIONS)
+    def one_device(size, args):
         return _chunked(fn, size, args)
 
     @functools.partial(jax.jit, static_argnums=(0, 1, 2), compiler_options=COMPILER_OPTIONS)
@@ -142,7 +143,7 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
             if traced:
                 return _chunked(fn, min(batch_size, n), args)
             with jax.default_device(devs[0]):
-                return one_device(n, devs[0], min(batch_size, n), args)
+                return one_device(min(batch_size, n), args)
         size = min(batch_size, -(-n // d))
         if traced:
             return sharded(args, devs[:d], size)

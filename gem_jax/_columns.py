@@ -28,12 +28,6 @@ def mv(R, v):
     return tuple(E[i][0] * v[0] + E[i][1] * v[1] + E[i][2] * v[2] for i in range(3))
 
 
-def mtv(R, v):
-    """``Rᵀ v``."""
-    E = entries(R)
-    return tuple(E[0][i] * v[0] + E[1][i] * v[1] + E[2][i] * v[2] for i in range(3))
-
-
 def cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 

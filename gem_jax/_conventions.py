@@ -50,17 +50,32 @@ def _check_order(order):
 
 
 def rotation_from_quaternion(q: Float[Array, "4"], order: QuatOrder = "wxyz"):
-    """The rotation matrix of a (normalized here) Hamilton quaternion in PoseLib's
-    ``(w, x, y, z)`` or COLMAP's ``(x, y, z, w)`` order."""
+    """The rotation matrix of a Hamilton quaternion (active rotation).
+
+    **Arguments:**
+
+    - `q`: a quaternion (4,), floating point, of any nonzero norm (normalized here).
+    - `order`: `"wxyz"` (PoseLib's order) or `"xyzw"` (COLMAP's).
+
+    **Returns:**
+
+    The rotation matrix (3, 3), of the dtype of `q`.
+    """
     _check_order(order)
     q = check_array(q, "q", (4,))
     q = q / jnp.linalg.norm(q)
-    w, x, y, z = (q[0], q[1], q[2], q[3]) if order == "wxyz" else (q[3], q[0], q[1], q[2])
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
-    ])
+    if order == "wxyz":
+        w, x, y, z = q
+    else:
+        x, y, z, w = q
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ],
+        q.dtype,
+    )
 
 
 def quaternion_from_rotation(R: Float[Array, "3 3"], order: QuatOrder = "wxyz"):

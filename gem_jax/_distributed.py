@@ -31,11 +31,16 @@ def process_indices(n: int) -> np.ndarray:
 
 
 def _client():
-    # The coordination service's client of ``jax.distributed.initialize`` (the one that
-    # orbax uses for the same purpose); None before ``initialize``.
+    """The coordination service's client of ``jax.distributed.initialize`` (the one
+    that orbax uses for the same purpose). Raises ``ValueError`` where there is none:
+    several processes that did not call ``jax.distributed.initialize``."""
     from jax._src import distributed
 
-    return distributed.global_state.client
+    client = distributed.global_state.client
+    if client is None:
+        raise ValueError("several processes but no jax.distributed client: call "
+                         "jax.distributed.initialize first.")
+    return client
 
 
 def _to_bytes(leaves):
@@ -50,16 +55,26 @@ def _from_bytes(data):
 
 
 def gather_to_process_zero(tree, n: int, *, timeout_s: float = 86400.0):
-    """Assemble a batch that the processes computed in shares.
+    """Assemble on process 0 a batch that the processes computed in shares, through
+    ``jax.distributed``'s key-value store (no XLA collective). Every process calls this
+    in the same order.
 
-    ``tree``: this process's results for the problems :func:`process_indices` ``(n)``
-    (a pytree of arrays whose leading axis is that share). Every process calls this in
-    the same order. Returns, on process 0, the whole batch as NumPy arrays in problem
-    order (``n`` rows, the structure of ``tree``), and ``None`` on the others. With one
-    process: ``tree`` as NumPy arrays.
+    **Arguments:**
 
-    No XLA collective is involved: the shares travel through ``jax.distributed``'s
-    key-value store, where process 0 waits up to ``timeout_s`` seconds for each."""
+    - `tree`: this process's results for the problems :func:`process_indices` ``(n)``:
+      a pytree of arrays whose leading axis is that share.
+    - `n`: the size of the whole batch (int).
+    - `timeout_s`: how long (seconds) process 0 waits for each other process's share.
+
+    **Returns:**
+
+    On process 0 the whole batch as NumPy arrays in problem order (``n`` rows, the
+    structure of `tree`), ``None`` on the others; with one process, `tree` as NumPy
+    arrays. The store keeps no copy of a gathered share.
+
+    Raises ``ValueError`` where a leaf of `tree` lacks this process's rows, or with
+    several processes but no ``jax.distributed`` client.
+    """
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     leaves = [np.asarray(x) for x in leaves]
     idx = process_indices(n)
@@ -69,9 +84,6 @@ def gather_to_process_zero(tree, n: int, *, timeout_s: float = 86400.0):
     if count == 1:
         return jax.tree_util.tree_unflatten(treedef, leaves)
     client = _client()
-    if client is None:
-        raise ValueError("several processes but no jax.distributed client: call "
-                         "jax.distributed.initialize first.")
     key = f"gem_jax/gather/{next(_calls)}"
     me = jax.process_index()
     if me != 0:
@@ -93,14 +105,39 @@ def gather_to_process_zero(tree, n: int, *, timeout_s: float = 86400.0):
 
 
 def broadcast_from_process_zero(value: bytes | None, *, timeout_s: float = 86400.0) -> bytes:
-    """``value`` as process 0 gave it, on every process (every process calls this in the
-    same order; the others pass anything, e.g. None). Through ``jax.distributed``'s
-    key-value store; with one process, ``value`` itself."""
-    if jax.process_count() == 1:
+    """Process 0's ``value`` on every process, through ``jax.distributed``'s key-value
+    store. Every process calls this in the same order.
+
+    **Arguments:**
+
+    - `value`: on process 0 the bytes to send; on the others anything (e.g. None).
+    - `timeout_s`: how long (seconds) a process other than 0 waits for the value.
+
+    **Returns:**
+
+    Process 0's `value` (bytes); with one process, `value` itself. The store keeps no
+    copy once every process has read it.
+
+    Raises ``ValueError`` with several processes but no ``jax.distributed`` client.
+    """
+    count = jax.process_count()
+    if count == 1:
         return value
     client = _client()
     key = f"gem_jax/broadcast/{next(_calls)}"
-    if jax.process_index() == 0:
-        client.key_value_set_bytes(key, value)
-        return value
-    return client.blocking_key_value_get_bytes(key, int(timeout_s * 1000))
+    ms = int(timeout_s * 1000)
+    me = jax.process_index()
+    if me == 0:
+        client.key_value_set_bytes(f"{key}/value", value)
+    else:
+        value = client.blocking_key_value_get_bytes(f"{key}/value", ms)
+    if hasattr(client, "key_value_increment"):
+        # Each reader counts itself in; the last one deletes (process 0 never waits).
+        if me != 0 and client.key_value_increment(f"{key}/reads", 1) == count - 1:
+            client.key_value_delete(f"{key}/value")
+            client.key_value_delete(f"{key}/reads")
+    else:  # a client without counters: process 0 deletes once every process has read
+        client.wait_at_barrier(f"{key}/read", ms)
+        if me == 0:
+            client.key_value_delete(f"{key}/value")
+    return value

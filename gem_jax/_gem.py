@@ -69,6 +69,11 @@ def sigma_plus(t: Float[Array, "3"]) -> Float[Array, ""]:
     eq. 13: ``σ+² = 1 + τ²/2 + √(τ⁴ + 4τ²)/2``), ``τ = ‖t‖``. Finite gradient at 0."""
     t = check_array(t, "t", (3,))
     _, tau = safe_normalize(t, jnp.zeros_like(t))
+    return sigma_plus_of_norm(tau)
+
+
+def sigma_plus_of_norm(tau):
+    """``σ+ = (τ + √(τ² + 4)) / 2`` of ``τ = ‖t‖`` (a scalar array)."""
     return 0.5 * (tau + jnp.sqrt(tau * tau + 4.0))
 
 
@@ -132,7 +137,7 @@ def translation_frame(t: Float[Array, "3"]):
     t = check_array(t, "t", (3,))
     e1 = jnp.zeros_like(t).at[0].set(1.0)
     n, tau = safe_normalize(t, e1)
-    return frame_from_direction(n), 0.5 * (tau + jnp.sqrt(tau * tau + 4.0))
+    return frame_from_direction(n), sigma_plus_of_norm(tau)
 
 
 def gem_eigh(t: Float[Array, "3"]):

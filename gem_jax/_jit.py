@@ -26,6 +26,18 @@ import equinox as eqx
 import jax
 import jaxlib
 
+# JAX's trace stack, to tell the outermost call from one staged into a jit (no public
+# API says so). Where a JAX version moves these, every call takes the nested path:
+# the same results, compiled with the caller's options.
+try:
+    from jax._src import core as jax_core
+    from jax._src.interpreters import ad, batching
+
+    _PASS_ON = (ad.JVPTrace, ad.LinearizeTrace, batching.BatchTrace)
+    _EVAL = jax_core.EvalTrace
+except (ImportError, AttributeError):  # pragma: no cover
+    jax_core = None
+
 
 def _has_fusion_emitters_option(version: str) -> bool:
     """Whether jaxlib ``version`` still has ``xla_cpu_use_fusion_emitters``."""
@@ -56,17 +68,46 @@ if _has_kernel_options(jaxlib.__version__):
     XLA_FLAGS += " --xla_cpu_experimental_ynn_fusion_type= --xla_cpu_multi_thread_eigen=false"
 
 
-def filter_jit(fn):
-    """``eqx.filter_jit(fn)``, with :data:`COMPILER_OPTIONS` where it is the outermost
-    ``jit`` (called on concrete arrays, outside any trace).
+def _outermost() -> bool:
+    """Whether a ``jit`` called now, on arguments that no trace holds, is the outermost
+    one, where JAX takes compiler options. A ``vmap``, ``grad`` or ``jvp`` trace passes
+    such a call on to the trace below it: the call is outermost where that chain ends
+    at the eager one, and not where it meets any other trace (a ``jit``'s, which
+    stages the call into its program, or ``shard_map``'s)."""
+    if jax_core is None:  # pragma: no cover
+        return False
+    try:
+        trace = jax_core.trace_ctx.trace
+        while isinstance(trace, _PASS_ON):
+            trace = trace.parent_trace
+    except AttributeError:  # pragma: no cover
+        return False
+    return isinstance(trace, _EVAL)
 
-    There ``fn``'s keyword-only ``throw`` is checked on the host instead of in the
-    program: ``fn`` runs with ``throw=False`` and a failure code in the result's
-    ``result`` then raises ``equinox.EquinoxRuntimeError`` with the code's message, as
+
+def filter_jit(fn):
+    """``eqx.filter_jit(fn)``, compiled with :data:`COMPILER_OPTIONS` where it is the
+    outermost ``jit``.
+
+    There (called on concrete arrays under no ``jit``: :func:`_outermost`) ``fn``'s
+    keyword-only ``throw`` is checked on the host instead of in the program: ``fn``
+    runs with ``throw=False`` and a failure code in the result's ``result`` then
+    raises ``equinox.EquinoxRuntimeError`` with the code's message, as
     ``eqx.error_if`` would. One compiled program serves both values of ``throw``, and
     it holds no host callback, so JAX's persistent compilation cache keeps it (JAX
-    never caches a program with a callback, as ``eqx.error_if`` makes). Inside a trace
-    ``throw=True`` raises through ``eqx.error_if`` as before."""
+    never caches a program with a callback, as ``eqx.error_if`` makes). Inside a
+    ``jit`` or on traced arguments ``fn`` is ``eqx.filter_jit(fn)`` with the caller's
+    options, and ``throw=True`` raises through ``eqx.error_if``.
+
+    **Arguments:**
+
+    - `fn`: a function returning a result with a ``result`` code (``RESULTS``) where
+      it takes a keyword-only ``throw``.
+
+    **Returns:**
+
+    The wrapped function, with the signature of `fn`.
+    """
     from ._errors import RESULTS
 
     top = eqx.filter_jit(fn, compiler_options=COMPILER_OPTIONS)
@@ -78,15 +119,11 @@ def filter_jit(fn):
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+        leaves = jax.tree_util.tree_leaves((args, kwargs))
+        if any(isinstance(x, jax.core.Tracer) for x in leaves) or not _outermost():
             return nested(*args, **kwargs)
         throw = param is not None and kwargs.get("throw", default)
-        try:
-            out = top(*args, **(dict(kwargs, throw=False) if param is not None else kwargs))
-        except ValueError as e:  # inside a trace that none of the arguments shows
-            if "compiler_options" not in str(e):
-                raise
-            return nested(*args, **kwargs)
+        out = top(*args, **(dict(kwargs, throw=False) if param is not None else kwargs))
         if throw and bool(out.result != RESULTS.successful):
             raise eqx.EquinoxRuntimeError(RESULTS[out.result])
         return out

@@ -85,6 +85,8 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapo
     # is traced, compiled and launched from one place: from H = I and g = 0 that pass
     # steps by exactly zero (``exp(0) = I``, ``t + Γ·0 = t``) and takes what it finds.
     inf = jnp.asarray(jnp.inf, dtype)
+    # Levenberg-Marquardt's first damping, relative to diag H: small, as the starts
+    # are closed-form estimates near the optimum, where the undamped step is right.
     lam0 = jnp.asarray(1e-4 if damped else 0.0, dtype)
     s0 = _State(jnp.asarray(-1), R0, t0, inf, jnp.eye(6, dtype=dtype), jnp.zeros(6, dtype),
                 lam0, jnp.asarray(False), jnp.zeros(6, dtype))
@@ -97,6 +99,8 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapo
             n, n0 = jnp.linalg.norm(dx), jnp.linalg.norm(s.dx)
             rho = n / jnp.where(n0 > 0, n0, jnp.inf)
             cos = (dx @ s.dx) / jnp.where(n * n0 > 0, n * n0, jnp.inf)
+            # Within ~8° (cosine 0.99) of the last step's direction; ρ > 0.3 leaves
+            # quadratic convergence alone; ρ < 0.95 stretches a step at most 20×.
             line = (cos > 0.99) & (rho > 0.3) & (rho < 0.95)
             step = jnp.where(line, dx / (1 - jnp.where(line, rho, 0.0)), dx)
         R1, t1 = pose_retract(s.R, s.t, Gamma, step)
@@ -108,9 +112,14 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapo
         )
         pick = lambda a, b: jnp.where(keep, a, b)
         if damped:
+            # Marquardt's factors: λ ÷ 10 after a kept step, × 10 after a rejected one.
+            # The floor 1e-9 (a negligible damping) keeps a run of kept steps from
+            # shrinking λ so far that a rejection needs many ×10 to recover: nine to 1.
             lam = jnp.where(first, s.lam,
                             jnp.where(keep, jnp.maximum(s.lam * 0.1, 1e-9), s.lam * 10.0))
-            stuck = s.lam > 1e8  # no decrease even for a gradient-descent sized step
+            # Above 1e8 a step is ~1e-8 of a gradient step scaled by diag H: no
+            # decrease even for that is a minimum within rounding.
+            stuck = s.lam > 1e8
         else:
             lam, stuck = s.lam, ~finite
         flat = jnp.abs(s.cost - c1) <= ftol * s.cost

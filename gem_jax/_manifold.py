@@ -18,14 +18,13 @@ gauge never drifts.
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float
 
 from ._errors import check_array
-from ._gem import gem_matrix, pose_from_svd_params, svd_params
-from ._so3 import _align, nearest_rotation, safe_normalize, so3_exp, so3_log, vee
+from ._gem import gem_matrix, pose_from_svd_params, sigma_plus_of_norm, svd_params
+from ._so3 import nearest_rotation, rotation_between, safe_normalize, so3_exp, so3_log, vee
 from ._linalg import mm
 
 
@@ -63,11 +62,11 @@ def retract(point: GEMPoint, xi: Float[Array, "6"]) -> GEMPoint:
     sgn = jnp.where(w[0] >= 0, 1.0, -1.0).astype(w.dtype)
     e1 = jnp.zeros_like(w).at[0].set(1.0)
     u, tau_new = safe_normalize(sgn * w, e1)
-    Gamma = point.Gamma @ _align(e1, u)  # u[0] >= 0: well conditioned
+    Gamma = point.Gamma @ rotation_between(e1, u)  # u[0] >= 0: well conditioned
     # Where t passed through the origin, the first axis flips: rotate Γ by π about γ3.
     flip = jnp.stack([sgn, sgn, jnp.ones_like(sgn)])
     Gamma = Gamma * flip
-    sp = 0.5 * (tau_new + jnp.sqrt(tau_new * tau_new + 4.0))
+    sp = sigma_plus_of_norm(tau_new)
     return GEMPoint(sp, Gamma, point.Delta @ so3_exp(xi_R))
 
 
@@ -153,6 +152,9 @@ def project_to_gem(M: Float[Array, "6 6"], *, max_steps: int = 20) -> GEMProject
     Gamma0 = svd_params(R0, t0)[1]
     s_naive, E_naive = _best_scale(M, R0, t0)
     naive = jnp.sqrt(jnp.sum((M - s_naive * E_naive) ** 2))
+    # Tolerances at float64's rounding, where Gauss-Newton converges in a few steps;
+    # float32 never meets them and runs all `max_steps` (the result is still kept only
+    # where it beats the naive projection).
     sol = optx.least_squares(
         _projection_residual,
         optx.GaussNewton(rtol=1e-10, atol=1e-12),

@@ -71,12 +71,6 @@ def transform_lines(
     return jnp.concatenate([d, m], axis=-1)
 
 
-def closest_point_to_origin(lines: Float[Array, "n 6"]) -> Float[Array, "n 3"]:
-    """The point ``d × m / ‖d‖²`` of each line nearest to the origin."""
-    d, m = lines[:, :3], lines[:, 3:]
-    return jnp.cross(d, m) / jnp.sum(d * d, axis=-1, keepdims=True)
-
-
 def line_points_near_each_other(
     lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"]
 ) -> tuple[Float[Array, "n 3"], Float[Array, "n 3"]]:
@@ -90,6 +84,10 @@ def line_points_near_each_other(
     b11, b12, b22 = V.dot(d1, d1), V.dot(d1, d2), V.dot(d2, d2)
     w = V.add(p1, V.scale(-1.0, p2))
     det = b11 * b22 - b12 * b12
+    # det = b11 b22 sin²θ (θ: the angle between the directions). Below sin²θ = 1e-8
+    # (θ < 1e-4 rad) the pair counts as parallel: a and b are ratios of quantities of
+    # order sin²θ, whose cancellation leaves them a relative error of about ε / sin²θ
+    # (2e-8 in float64; in float32, ε = 1.2e-7, det is rounding noise at that size).
     ok = det > 1e-8 * b11 * b22
     dets = jnp.where(ok, det, 1.0)
     a = jnp.where(ok, (b12 * V.dot(d2, w) - b22 * V.dot(d1, w)) / dets, 0.0)

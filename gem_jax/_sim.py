@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from ._conventions import rotation_from_quaternion
 from ._plucker import rays_from_rig
 from ._so3 import rotation_angle, so3_exp
 
@@ -67,17 +68,18 @@ def _in_cone(key, shape, half, dtype):
 
 
 def random_rotation(key: PRNGKeyArray, dtype=jnp.float64) -> Float[Array, "3 3"]:
-    """A rotation uniform on SO(3) (normalized Gaussian quaternion)."""
-    q = jax.random.normal(key, (4,), dtype)
-    w, x, y, z = q / jnp.linalg.norm(q)
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ],
-        dtype,
-    )
+    """A rotation uniform on SO(3), from a normalized Gaussian quaternion.
+
+    **Arguments:**
+
+    - `key`: a PRNG key.
+    - `dtype`: the floating-point dtype of the result.
+
+    **Returns:**
+
+    A rotation matrix (3, 3) of `dtype`.
+    """
+    return rotation_from_quaternion(jax.random.normal(key, (4,), dtype))
 
 
 def rotation_from_rpy(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -129,6 +131,8 @@ def make_rig(
 def _tangent_noise(key, f, noise_px, focal, noise):
     """Perturb bearings ``f`` (n, 3) along two tangent axes by ``noise_px / focal``."""
     a = jnp.cross(f, jnp.array([0.0, 0.0, 1.0], f.dtype) + 0 * f)
+    # Within 1e-6 rad of ±z, f × z vanishes or carries a relative rounding error of
+    # ε / 1e-6 or more: take f × y there.
     a = jnp.where(jnp.linalg.norm(a, axis=-1, keepdims=True) < 1e-6,
                   jnp.cross(f, jnp.array([0.0, 1.0, 0.0], f.dtype) + 0 * f), a)
     a = a / jnp.linalg.norm(a, axis=-1, keepdims=True)
@@ -164,21 +168,45 @@ def make_problem(
     translation: Float[Array, "3"] | None = None,
     dtype=jnp.float64,
 ) -> Problem:
-    """One synthetic problem; defaults follow OpenGV's non-central protocol.
+    """One synthetic problem with its ground truth; the defaults follow OpenGV's
+    non-central protocol.
 
-    The pose: roll/pitch/yaw uniform in ``±max_rotation`` rad, ``t`` uniform in
-    ``[−max_translation, max_translation]³`` (metres). Points at distance
-    ``depth_range`` (m) from the rig origin in frame 1 (OpenGV's shell); with
-    ``fov_deg`` they are instead drawn inside the viewing cone (full angle ``fov_deg``)
-    of their frame-1 camera, at that distance from the camera, and redrawn (up to 8
-    tries) until they also lie in the cone of their frame-2 camera. Bearings get noise
-    of ``noise_px`` pixels (uniform in ``[−n, n]`` or Gaussian of standard deviation
-    ``n``) along two tangent axes. ``mode``: each point seen by the same camera in both
-    frames (``"locally_central"``), by another camera (``"cross_camera"``), or each
-    half (``"mixed"``). A fraction ``outlier_fraction`` of frame-2 bearings is replaced
-    by random directions (``inliers`` is False there): uniform on the sphere, or with
-    ``fov_deg`` uniform in the frame-2 camera's viewing cone (a wrong match is still a
-    pixel of that camera). ``rotation``/``translation`` override the random pose.
+    **Arguments:**
+
+    - `key`: a PRNG key; the same key gives the same problem.
+    - `num_points`: the number of correspondences `n` (int).
+    - `noise_px`: bearing noise in pixels (scalar, float or array), applied along two
+      tangent axes of each bearing, as an angle of `noise_px / focal` radians.
+    - `noise`: `"uniform"` (each tangent coordinate uniform in `[−noise_px, noise_px]`)
+      or `"gaussian"` (standard deviation `noise_px`).
+    - `focal`: the cameras' focal length in pixels (float), converting `noise_px`.
+    - `fov_deg`: the cameras' full viewing angle in degrees, or `None` (all directions).
+      With it, each point is drawn inside the viewing cone of its frame-1 camera at a
+      distance in `depth_range` from that camera, and redrawn (up to 8 tries) until it
+      also lies in the cone of its frame-2 camera.
+    - `rig`: a rig kind for :func:`make_rig` (`"multi"`, `"axial"`, `"central"`,
+      `"generic"`: every ray with its own origin) or a :class:`Rig`.
+    - `num_cameras`, `offset`: passed to :func:`make_rig` (`offset` in metres; for
+      `"generic"` also the standard deviation of each coordinate of a ray's origin).
+    - `mode`: which camera sees a point in frame 2: the same one as in frame 1
+      (`"locally_central"`), another one (`"cross_camera"`), or each for half the
+      points (`"mixed"`).
+    - `outlier_fraction`: the probability that a correspondence is a wrong match
+      (float in [0, 1]): its frame-2 bearing is replaced by a random direction of its
+      frame-2 camera (without noise), uniform on the sphere, or with `fov_deg` uniform
+      in that camera's viewing cone (a wrong match is still a pixel of that camera);
+      `inliers` is False there.
+    - `max_rotation`: roll, pitch and yaw are uniform in `±max_rotation` (radians).
+    - `max_translation`: `t` is uniform in `[−max_translation, max_translation]³`
+      (metres).
+    - `depth_range`: `(lo, hi)`, the points' distance in metres from the rig origin in
+      frame 1 (OpenGV's shell), or with `fov_deg` from their frame-1 camera.
+    - `rotation`, `translation`: a pose (3, 3) and (3,) in place of the random one.
+    - `dtype`: the floating-point dtype of every array.
+
+    **Returns:**
+
+    A :class:`Problem` (module docstring for the frames).
     """
     dtype = jnp.dtype(dtype)
     k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
@@ -259,7 +287,11 @@ def make_problem(
         d2 = d2 / jnp.linalg.norm(d2, axis=-1, keepdims=True)
         d1 = _tangent_noise(k_n1, d1, noise_px, focal, noise)
         d2 = _tangent_noise(k_n2, d2, noise_px, focal, noise)
-        d2 = jnp.where(outlier[:, None], _unit(ko2, (n,), dtype), d2)
+        # The wrong matches' bearings above, in the frame-2 camera's frame, written in
+        # the rig frame (uniform on the sphere, without `fov_deg`, in either frame).
+        if fov_deg is not None:
+            wrong = jnp.einsum("nij,nj->ni", rig.rotations[cam2], wrong)
+        d2 = jnp.where(outlier[:, None], wrong, d2)
         lines1 = jnp.concatenate([d1, jnp.cross(o1, d1)], -1)
         lines2 = jnp.concatenate([d2, jnp.cross(o2, d2)], -1)
     return Problem(lines1, lines2, R, t, ~outlier, rig, cam1, cam2, X1, o1, o2)

@@ -110,9 +110,20 @@ def nearest_rotation(M: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ Vt
 
 
-def _align(a, b):
-    """Minimal rotation taking unit ``a`` to unit ``b``: ``I + [v]× + [v]×² / (1 + a·b)``,
-    ``v = a × b`` (well conditioned for ``a·b ≥ −1/2``)."""
+def rotation_between(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """The minimal rotation taking the unit vector ``a`` to the unit vector ``b``.
+
+    ``I + [v]× + [v]×² / (1 + a·b)`` with ``v = a × b``: well conditioned for
+    ``a·b ≥ −1/2``, singular at ``a·b = −1``.
+
+    **Arguments:**
+
+    - `a`, `b`: unit vectors (3,), in one frame.
+
+    **Returns:**
+
+    The rotation matrix (3, 3) with ``R a = b`` about the axis ``a × b``.
+    """
     K = skew(jnp.cross(a, b))
     return jnp.eye(3, dtype=a.dtype) + K + (K @ K) / (1.0 + a @ b)
 
@@ -130,7 +141,7 @@ def frame_from_direction(n: Float[Array, "3"]) -> Float[Array, "3 3"]:
     e1 = jnp.zeros_like(n).at[0].set(1.0)
     near = n[0] >= -0.5
     a = jnp.where(near, e1, -e1)
-    G = _align(a, n)
+    G = rotation_between(a, n)
     flip = jnp.where(near, 1.0, -1.0).astype(n.dtype)
     return G * jnp.stack([flip, flip, jnp.ones_like(flip)])
 
