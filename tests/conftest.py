@@ -18,6 +18,9 @@ os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# Not yet optimistix's `jax.config.update("jax_numpy_rank_promotion", "raise")`: gem_jax
+# still broadcasts arrays of different ranks implicitly in places (e.g. a (3, 3) times
+# a (3,) in `gem_jax.frame_from_direction`); the test code itself no longer does.
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -76,7 +79,9 @@ def errors(est, probs):
 
 
 def codes(est):
-    return np.asarray(est.result._value)
+    """The names of an estimate's result codes (``"successful"``, ...), of its batch's
+    shape: :func:`gem_jax.result_names`."""
+    return gj.result_names(est.result)
 
 
 def direction_error_deg(t, t_true):

@@ -49,7 +49,7 @@ def test_pinhole_bearings():
     f = jnp.array([[0.1, -0.2, 1.0], [0.0, 0.0, 1.0], [-0.5, 0.4, 1.0]])
     f = f / jnp.linalg.norm(f, axis=1, keepdims=True)
     focal, pp = jnp.array([800.0, 810.0]), jnp.array([320.0, 240.0])
-    px = f[:, :2] / f[:, 2:] * focal + pp
+    px = f[:, :2] / f[:, 2:] * focal[None] + pp[None]
     np.testing.assert_allclose(gj.pinhole_bearings(px, focal, pp), f, atol=1e-12)
 
 

@@ -41,8 +41,9 @@ def _scalar_fn(w, t):
     rng = np.random.default_rng(0)
     P = jnp.asarray(rng.normal(size=(6, 6)))
     sp, G, D = gj.svd_params(R, t)
-    return (jnp.sum(P * (U * S) @ Vt) + jnp.sum(S**3) + jnp.sum(P * gj.from_svd_params(sp, G, D))
-            + jnp.sum(P[:3, :3] * G) + jnp.sum(P * U) + gj.so3_log(R) @ P[0, :3])
+    return (jnp.sum(P * (U * S[None]) @ Vt) + jnp.sum(S**3)
+            + jnp.sum(P * gj.from_svd_params(sp, G, D)) + jnp.sum(P[:3, :3] * G)
+            + jnp.sum(P * U) + gj.so3_log(R) @ P[0, :3])
 
 
 _grad = jax.jit(jax.grad(_scalar_fn, argnums=(0, 1)))
@@ -120,6 +121,23 @@ def test_bad_shapes_raise_value_error(jit):
         wrap(gj.project_to_gem)(jnp.zeros((6, 5)))
     with pytest.raises(ValueError, match="`lines`"):
         wrap(gj.transform_lines)(R, t, jnp.zeros((4, 5)))
+
+
+def test_result_names():
+    """``gj.result_names``: the names of a batch of codes (here vmapped twice), of its
+    shape; a 0-d array for one code; ``ValueError`` for anything but a RESULTS item."""
+    R = gj.RESULTS
+    pick = lambda c: R.where(c == 0, R.successful, R.where(
+        c == 1, R.rank_deficient, R.nonlinear_max_steps_reached))
+    names = gj.result_names(jax.vmap(jax.vmap(pick))(jnp.array([[0, 1, 2], [2, 0, 0]])))
+    np.testing.assert_array_equal(names, [
+        ["successful", "rank_deficient", "nonlinear_max_steps_reached"],
+        ["nonlinear_max_steps_reached", "successful", "successful"]])
+    assert names.shape == (2, 3) and names.dtype.kind == "U"
+    one = gj.result_names(R.too_few_inliers)
+    assert one.shape == () and one == "too_few_inliers"
+    with pytest.raises(ValueError, match="RESULTS"):
+        gj.result_names(jnp.zeros(3, jnp.int32))
 
 
 def test_nonfinite_input_propagates():

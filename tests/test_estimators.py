@@ -42,7 +42,7 @@ def test_noise_free_recovery(mode):
     probs = problems(B, num_points=N, **MODES[mode])
     for i, est in enumerate(pipeline(probs.lines1, probs.lines2)):
         re, te = errors(est, probs)
-        assert np.all(codes(est) == 0)
+        assert np.all(codes(est) == "successful")
         assert np.all(est.scale_observable)
         tnorm = np.linalg.norm(np.asarray(probs.t), axis=1)
         # At ‖t‖ = 100 m frame-2 rays are nearly parallel: the linear least-squares t
@@ -56,7 +56,7 @@ def test_noise_free_recovery(mode):
 def test_central_rig_reports_unobservable_scale():
     probs = problems(B, num_points=N, rig="central")
     for est in pipeline(probs.lines1, probs.lines2):
-        assert np.all(codes(est) == 0)
+        assert np.all(codes(est) == "successful")
         assert not np.any(est.scale_observable)
         re, _ = errors(est, probs)
         assert re.max() < 1e-8
@@ -72,7 +72,7 @@ def test_exactly_17_points():
     w = jnp.asarray(np.broadcast_to(np.r_[np.ones(17), np.zeros(83)], (4, 100)))
     est = linear_batch(probs.lines1[:, rows], probs.lines2[:, rows], w)
     re, te = errors(est, probs)
-    assert np.all(codes(est) == 0) and re.max() < 1e-8 and te.max() < 1e-8
+    assert np.all(codes(est) == "successful") and re.max() < 1e-8 and te.max() < 1e-8
 
 
 linear_batch = jax.jit(jax.vmap(lambda a, b, w: gj.linear_17pt(a, b, w, throw=False)))
@@ -98,11 +98,11 @@ def test_rank_test_in_float32_as_in_float64():
     for dtype in (jnp.float32, jnp.float64):
         est = linear_batch(weak.lines1.astype(dtype), weak.lines2.astype(dtype),
                            jnp.ones((4, 100), dtype))
-        assert np.all(codes(est) == 0)
+        assert np.all(codes(est) == "successful")
         assert errors(est, weak)[0].max() < 1.0
         est = linear_batch(dup.lines1[:, rows].astype(dtype), dup.lines2[:, rows].astype(dtype),
                            jnp.asarray(w_dup, dtype))
-        assert np.all(codes(est) == gj.RESULTS.rank_deficient._value)
+        assert np.all(codes(est) == "rank_deficient")
         assert np.all(np.isnan(np.asarray(est.R)))
 
 
@@ -115,7 +115,7 @@ def test_accuracy_under_noise_constrained_beats_linear():
         ests.append((probs, pipeline(probs.lines1, probs.lines2)))
     med = [np.median(np.concatenate([errors(e[i], p)[0] for p, e in ests])) for i in range(3)]
     lin, con, ref = ests[0][1]
-    assert all(np.all(codes(e) == 0) for e in (lin, con, ref))
+    assert all(np.all(codes(e) == "successful") for e in (lin, con, ref))
     assert med[1] < med[0] and med[2] < med[1]
 
 
@@ -129,7 +129,7 @@ def test_float32_iterations_settle():
                       dtype=jnp.float32)
     lin, con, ref = pipeline(probs.lines1, probs.lines2)
     for est in (con, ref):
-        assert est.R.dtype == jnp.float32 and np.all(codes(est) == 0)
+        assert est.R.dtype == jnp.float32 and np.all(codes(est) == "successful")
         assert np.max(est.steps) <= 8
     assert np.median(errors(ref, probs)[0]) < 0.05
 
@@ -149,7 +149,7 @@ def test_constrained_normalized_objective_is_not_pulled_toward_identity():
         gj.algebraic_residuals(jnp.eye(3), jnp.zeros(3), a, b) ** 2))(probs.lines1, probs.lines2)
     plain = plain_constrained(probs.lines1, probs.lines2)
     lin, norm, _ = pipeline(probs.lines1, probs.lines2)
-    assert np.all(codes(plain) == 0) and np.all(codes(norm) == 0)
+    assert np.all(codes(plain) == "successful") and np.all(codes(norm) == "successful")
     assert np.all(np.asarray(at_identity) < 1e-20 * np.asarray(plain.cost))
     tn = np.linalg.norm(np.asarray(probs.t), axis=1)
     shrink = {k: np.median(np.linalg.norm(np.asarray(e.t), axis=1) / tn)
@@ -165,7 +165,7 @@ def test_constrained_normalized_objective_is_not_pulled_toward_identity():
     plain = plain_constrained(probs.lines1, probs.lines2)
     _, norm, _ = pipeline(probs.lines1, probs.lines2)
     # (one of these 8 needs 43 Gauss-Newton steps, more than the default 30)
-    assert np.sum(codes(norm) == 0) >= 7 and np.all(np.isfinite(np.asarray(norm.t)))
+    assert np.sum(codes(norm) == "successful") >= 7 and np.all(np.isfinite(np.asarray(norm.t)))
     assert np.median(errors(norm, probs)[0]) < 1.2 * np.median(errors(plain, probs)[0])
     assert np.median(errors(norm, probs)[1]) < 0.05
 
@@ -200,9 +200,9 @@ def test_nearly_central_rig_gives_the_rotation_and_the_direction_of_t():
     with ``scale_observable`` False."""
     probs = problems(B, seed=6, num_points=N, noise_px=1.0, offset=1e-3)
     _, con, ref = pipeline(probs.lines1, probs.lines2)
-    assert np.sum(codes(con) == gj.RESULTS.scale_diverged._value) == 2
-    assert np.sum((codes(con) == 0) & (direction_error_deg(con.t, probs.t) > 90)) == 4
-    assert np.all(codes(ref) == 0)
+    assert np.sum(codes(con) == "scale_diverged") == 2
+    assert np.sum((codes(con) == "successful") & (direction_error_deg(con.t, probs.t) > 90)) == 4
+    assert np.all(codes(ref) == "successful")
     re, _ = errors(ref, probs)
     assert re.max() < 0.5 and direction_error_deg(ref.t, probs.t).max() < 2.0
     unobservable = ~np.asarray(ref.scale_observable)
@@ -235,9 +235,8 @@ def test_bad_values_give_result_codes_and_do_not_abort_a_batch():
     l2 = probs.lines2
     for est in pipeline(l1, l2):
         c = codes(est)
-        assert c[0] == 0 and np.all(c[3:] == 0)
-        assert c[1] == gj.RESULTS.nonfinite_input._value
-        assert c[2] == gj.RESULTS.degenerate_lines._value
+        assert c[0] == "successful" and np.all(c[3:] == "successful")
+        assert c[1] == "nonfinite_input" and c[2] == "degenerate_lines"
         assert np.all(np.isnan(np.asarray(est.R[1:3])))
         re, _ = errors(est, probs)
         assert re[[0, 3, 4, 5, 6, 7]].max() < 1e-8
@@ -253,12 +252,11 @@ def test_throw_is_checked_on_the_host_by_one_program(caplog):
     l1, l2 = probs.lines1[1], probs.lines2[1]
     bad = l1.at[3, 2].set(jnp.nan)
     with jax.log_compiles():
-        assert int(gj.linear_17pt(l1, l2, throw=False).result._value) == 0
+        assert codes(gj.linear_17pt(l1, l2, throw=False)) == "successful"
         caplog.clear()
         with pytest.raises(eqx.EquinoxRuntimeError, match="NaN or inf"):
             gj.linear_17pt(bad, l2)
-        assert int(gj.linear_17pt(bad, l2, throw=False).result._value) == (
-            gj.RESULTS.nonfinite_input._value)
+        assert codes(gj.linear_17pt(bad, l2, throw=False)) == "nonfinite_input"
     assert not [r for r in caplog.records if "linear_17pt" in r.getMessage()
                 and "ompil" in r.getMessage()]
     def jaxpr(throw):
@@ -271,7 +269,7 @@ def test_rank_deficient_axial_locally_central_is_reported():
     probs = problems(B, seed=7, num_points=N, rig="axial", noise_px=1.0)
     lin, con, ref = pipeline(probs.lines1, probs.lines2)
     for est in (lin, con, ref):
-        assert np.all(codes(est) == gj.RESULTS.rank_deficient._value)
+        assert np.all(codes(est) == "rank_deficient")
 
 
 def _two_camera_problem(rng, counts):
@@ -324,8 +322,8 @@ def test_all_but_one_ray_on_two_cameras_admit_two_poses_and_are_reported():
     run = jax.jit(jax.vmap(lambda a, b, o: gj.estimate_relative_pose(
         a, b, origins1=o, origins2=o, method="linear", throw=False)))
     stack = lambda ps: [jnp.asarray(np.stack(x)) for x in zip(*ps)]
-    assert np.all(codes(run(*stack(ambiguous))) == gj.RESULTS.rank_deficient._value)
-    assert np.all(codes(run(*stack(determined))) == 0)
+    assert np.all(codes(run(*stack(ambiguous))) == "rank_deficient")
+    assert np.all(codes(run(*stack(determined))) == "successful")
 
 
 def test_rank_deficient_identical_frame1_rows_is_reported():
@@ -337,7 +335,7 @@ def test_rank_deficient_identical_frame1_rows_is_reported():
     l1 = jnp.broadcast_to(probs.lines1[:, :1], probs.lines1.shape)
     lin, con, ref = pipeline(l1, probs.lines2)
     for est in (lin, con, ref):
-        assert np.all(codes(est) == gj.RESULTS.rank_deficient._value)
+        assert np.all(codes(est) == "rank_deficient")
         assert np.all(np.isnan(est.R))
 
 
@@ -357,7 +355,7 @@ def test_max_steps_reached_is_reported():
     p = sim.make_problem(jax.random.key(8), num_points=N, noise_px=2.0)
     est = gj.refine(p.lines1, p.lines2, p.R @ gj.so3_exp(jnp.array([0.05, 0.0, 0.0])),
                     p.t + 0.3, max_steps=1, throw=False)
-    assert int(est.result._value) != 0
+    assert codes(est) == "nonlinear_max_steps_reached"
 
 
 def test_batched_matches_vmap_with_padding():

@@ -159,7 +159,7 @@ def test_proposition_7():
         S2 = jnp.stack([sp, sp, 1.0, 1.0, 1 / sp, 1 / sp]) ** 2
         EEt = gj.gem_matrix(jnp.eye(3), t) @ gj.gem_matrix(jnp.eye(3), t).T
         return (
-            jnp.abs((U * S2) @ U.T - EEt).max() / (1 + jnp.abs(EEt).max()),
+            jnp.abs((U * S2[None]) @ U.T - EEt).max() / (1 + jnp.abs(EEt).max()),
             jnp.abs(U.T @ U - jnp.eye(6)).max(),
             (t @ t - (sp**2 - 1) ** 2 / sp**2) / (1 + t @ t),
         )
@@ -201,7 +201,7 @@ def _paper_product(sp, G, D, sign):
     A = (K.T / S[:, None]) @ jnp.block([[M @ G.T, G.T], [G.T, Z]])
     Vt = A @ jnp.block([[D, Z], [Z, D]])
     U = jnp.block([[G, Z], [Z, G]]) @ K
-    return (U * S) @ Vt, Vt
+    return (U * S[None]) @ Vt, Vt
 
 
 def test_theorem_3(poses):

@@ -22,6 +22,8 @@ from hypothesis import example, given, settings, strategies as st
 import gem_jax as gj
 from gem_jax import sim
 
+from .conftest import codes
+
 N = 30
 SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=None)
 
@@ -29,7 +31,7 @@ SETTINGS = settings(max_examples=30, deadline=None, derandomize=True, database=N
 def _similar(lines, origins, off, s):
     """Lines and origins in coordinates ``X' = s (X + off)``."""
     d, m = lines[:, :3], lines[:, 3:]
-    return (jnp.concatenate([d, s * (m + jnp.cross(off, d))], -1), s * (origins + off))
+    return (jnp.concatenate([d, s * (m + jnp.cross(off, d))], -1), s * (origins + off[None]))
 
 
 def _estimates(l1, l2, o1, o2):
@@ -66,12 +68,12 @@ def _angle(Ra, Rb):
 
 def _check_codes(est):
     """Success: finite orthonormal R, finite t. Failure: NaN unless max steps."""
-    code = int(est.result._value)
+    code = codes(est)
     R, t = np.asarray(est.R), np.asarray(est.t)
-    if code == gj.RESULTS.successful._value:
+    if code == "successful":
         assert np.all(np.isfinite(R)) and np.all(np.isfinite(t))
         assert np.abs(R.T @ R - np.eye(3)).max() < 1e-9 and abs(np.linalg.det(R) - 1) < 1e-9
-    elif code != gj.RESULTS.nonlinear_max_steps_reached._value:
+    elif code != "nonlinear_max_steps_reached":
         assert np.all(np.isnan(R)) and np.all(np.isnan(t))
     return code
 
@@ -117,7 +119,7 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # long).
         if noisy or t_norm < 1e-3:
             return
-        assert _check_codes(ref) == 0
+        assert _check_codes(ref) == "successful"
         assert _angle(ref.R, R_true) < 1e-9
         tn = float(np.linalg.norm(t_true))
         if angle == 0.0:
@@ -138,7 +140,7 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # not checked here (docs/reliability.md).
         if mixed and not noisy and angle == 0.0 and t_norm == 0.0:
             for est in (ref, out["similar"][2], out["swapped"]):
-                assert _check_codes(est) == 0
+                assert _check_codes(est) == "successful"
                 assert _angle(est.R, np.eye(3)) < 1e-9
                 assert np.linalg.norm(np.asarray(est.t)) < 1e-9 * float(s) * (
                     1 + float(np.linalg.norm(off)))
@@ -150,7 +152,7 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
         # minima are `rays_behind` or turned back, but the copies can still reach
         # different minima: an open finding (docs/reliability.md), left out here.
         return
-    assert _check_codes(ref) == 0 and _check_codes(out["swapped"]) == 0
+    assert _check_codes(ref) == "successful" and _check_codes(out["swapped"]) == "successful"
     tn = float(np.linalg.norm(t_true))
     if not noisy:  # noise-free and well posed: exact
         assert _angle(ref.R, R_true) < 1e-9
@@ -160,11 +162,11 @@ def test_pose_properties(seed, axis, angle, t_dir, t_norm, off_dir, off_norm, lo
     # ill-conditioned: their minima are determined to ~1e-6 only)
     scale_t = float(s) * (1 + tn + float(np.linalg.norm(off)) * 2)
     for a, b in zip(out["plain"], out["similar"]):
-        if int(a.result._value) == 0 and int(b.result._value) == 0:
+        if codes(a) == "successful" and codes(b) == "successful":
             assert _angle(a.R, b.R) < 1e-6
             t_mapped = float(s) * (np.asarray(a.t) + np.asarray(off) - np.asarray(a.R) @ np.asarray(off))
             assert np.linalg.norm(np.asarray(b.t) - t_mapped) < 1e-5 * scale_t
-    assert int(out["similar"][2].result._value) == 0
+    assert codes(out["similar"][2]) == "successful"
     # Swapping the frames: the inverse pose.
     sw = out["swapped"]
     assert _angle(sw.R, np.asarray(ref.R).T) < 1e-6
@@ -194,13 +196,13 @@ def _corrupted(key, kind, row, value):
        row=st.integers(0, N - 1), value=st.sampled_from([1e30, 1e150, 1e300, -1e300]))
 def test_corrupted_input_gives_codes_not_crashes(seed, kind, row, value):
     ests, ref = _corrupted(jax.random.key(seed), kind, row, value)
-    codes = [_check_codes(e) for e in (*ests, ref)]
+    got = [_check_codes(e) for e in (*ests, ref)]
     name = CORRUPTIONS[kind]
-    expected = {"nan": gj.RESULTS.nonfinite_input, "inf": gj.RESULTS.nonfinite_input,
-                "zero_direction": gj.RESULTS.degenerate_lines}.get(name)
+    expected = {"nan": "nonfinite_input", "inf": "nonfinite_input",
+                "zero_direction": "degenerate_lines"}.get(name)
     if expected is not None:
-        assert all(c == expected._value for c in codes), (name, codes)
+        assert all(c == expected for c in got), (name, got)
     elif name == "duplicate_all":  # one line repeated: nothing is determined
-        assert all(c != 0 for c in codes[:3]), codes
+        assert all(c != "successful" for c in got[:3]), got
     elif name == "zero_weight_all":
-        assert codes[3] != 0
+        assert got[3] != "successful"

@@ -14,7 +14,7 @@ import pytest
 import gem_jax as gj
 from gem_jax import sim
 
-from .conftest import N, direction_error_deg
+from .conftest import N, codes, direction_error_deg
 
 
 def _near_truth(seed, num_points=N):
@@ -30,7 +30,7 @@ def test_levenberg_marquardt_reaches_the_same_minimum():
                 static_argnums=4)
     gn = f(p.lines1, p.lines2, con.R, con.t, "gauss_newton")
     lm = f(p.lines1, p.lines2, con.R, con.t, "levenberg_marquardt")
-    assert int(gn.result._value) == 0
+    assert codes(gn) == "successful"
     np.testing.assert_allclose(lm.R, gn.R, atol=1e-7)
     np.testing.assert_allclose(lm.t, gn.t, atol=1e-6)
     np.testing.assert_allclose(lm.cost, gn.cost, rtol=1e-6)
@@ -61,7 +61,7 @@ def test_optimistix_solvers_reach_the_same_minimum():
         if isinstance(solver, optx.Dogleg):
             continue
         ox = lowered.compile()(p.lines1, p.lines2)  # the same code, run
-        assert int(ox.result._value) == 0
+        assert codes(ox) == "successful"
         np.testing.assert_allclose(ox.R, gn.R, atol=1e-7)
         np.testing.assert_allclose(ox.t, gn.t, atol=1e-6)
         np.testing.assert_allclose(ox.cost, gn.cost, rtol=1e-6)
@@ -93,7 +93,7 @@ def test_sampson_closed_form_and_jacobian():
         """(ours, reference) pairs to compare."""
         p1, p2 = line_points_near_each_other(l1, l2)
         d1, d2 = l1[:, :3], l2[:, :3]
-        F = gj.skew(t) @ R + R @ jax.vmap(gj.skew)(p1) - jax.vmap(gj.skew)(p2) @ R
+        F = (gj.skew(t) @ R)[None] + R @ jax.vmap(gj.skew)(p1) - jax.vmap(gj.skew)(p2) @ R
         Fd1 = jnp.einsum("nij,nj->ni", F, d1)
         Ftd2 = jnp.einsum("nji,nj->ni", F, d2)
         proj = lambda d, v: v - d * jnp.sum(d * v, -1, keepdims=True)
@@ -306,13 +306,13 @@ def test_rig_at_rest_with_origins():
 def test_robust_losses_weights_are_their_derivatives():
     """``ρ'(r²)`` (the reweighting) is the derivative of ``ρ``, ``ρ ≈ r²`` near zero,
     and ``ρ`` bounds the pull of a large residual (all but least squares)."""
-    from gem_jax._costs import LOSSES, robust_loss
+    from gem_jax._losses import LOSSES
 
     s2 = 0.7**2
     r2 = jnp.array([1e-6, 0.1, 0.45, 0.5, 2.0, 30.0])
-    for loss in LOSSES:
-        rho, w = robust_loss(loss, r2, s2)
-        drho = jax.vmap(jax.grad(lambda x: robust_loss(loss, x, s2)[0]))(r2)
+    for loss, obj in LOSSES.items():
+        rho, w = obj.loss(r2, s2), obj.weight(r2, s2)
+        drho = jax.vmap(jax.grad(lambda x: obj.loss(x, s2)))(r2)
         np.testing.assert_allclose(w, drho, rtol=1e-12, err_msg=loss)
         np.testing.assert_allclose(rho[0], r2[0], rtol=1e-5, err_msg=loss)
         assert (float(w[-1]) < 0.2) == (loss != "squared"), loss
@@ -357,7 +357,7 @@ def test_robust_loss_ignores_wrong_matches_inside_the_threshold():
     move = {}
     for loss in ("squared", "tls", "cauchy"):
         on_all, on_clean = f(L2, jnp.ones(L2.shape[0]), loss), f(p.lines2, clean, loss)
-        assert int(on_all.result._value) == 0 and int(on_clean.result._value) == 0
+        assert codes(on_all) == "successful" and codes(on_clean) == "successful"
         move[loss] = float(gj.rotation_angle(on_all.R @ on_clean.R.T))
     assert move["squared"] > 1e-5  # about 0.01° at 1.8 px
     assert move["tls"] < 1e-9 * max(1.0, move["squared"] * 1e4)

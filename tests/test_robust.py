@@ -9,6 +9,8 @@ import pytest
 import gem_jax as gj
 from gem_jax import sim
 
+from .conftest import codes
+
 N = 120
 B = 4
 
@@ -16,7 +18,7 @@ B = 4
 def _robust(l1, l2, o1, o2, w, key, thr):
     return gj.estimate_relative_pose_robust(
         l1, l2, w, threshold=thr, origins1=o1, origins2=o2, key=key, throw=False,
-        max_samples=2048)  # the cap: the hopeless problem runs to it
+        max_samples=2000)  # the cap (not a multiple of the chunk): the hopeless problem runs to it
 
 
 # One compilation (N, B fixed) for every float64 test: `gem_jax.batched` in chunks of
@@ -83,7 +85,7 @@ def test_refine_reports_a_length_of_t_that_the_data_leave_open():
             k, num_points=N, fov_deg=120.0, rotation=R, translation=tv))(keys, dirs)
         for est in _refine_both(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
                                 probs.R, probs.t):
-            assert np.all(np.asarray(est.result._value) == 0)
+            assert np.all(codes(est) == "successful")
             assert _rot_err(est, probs).max() < 1e-9
             np.testing.assert_array_equal(np.asarray(est.scale_observable), not flat)
             np.testing.assert_allclose(est.t, probs.t, atol=1e-9)  # ‖t_true‖ = 1
@@ -109,20 +111,20 @@ def test_refine_from_the_twisted_pair_fails_or_turns_back():
     probs = jax.vmap(family)(jax.random.split(jax.random.key(1), 32))
     probs = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, a]), probs)  # 64, two signs
     u = probs.t / jnp.linalg.norm(probs.t, axis=1, keepdims=True)
-    H = 2.0 * u[:, :, None] * u[:, None, :] - jnp.eye(3)
+    H = 2.0 * u[:, :, None] * u[:, None, :] - jnp.eye(3)[None]
     sign = jnp.repeat(jnp.array([1.0, -1.0]), 32)[:, None]
     x = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
     # Without and with origins (without them the cameras' stand-ins sign the depths).
     for est in _refine_both(*x, H @ probs.R, sign * probs.t):
-        code = np.asarray(est.result._value)
-        behind = code == gj.RESULTS.rays_behind._value
-        ok = code == 0
+        code = codes(est)
+        behind = code == "rays_behind"
+        ok = code == "successful"
         assert np.all(behind | ok) and behind.sum() >= 8 and ok.sum() >= 8, code
         assert np.all(np.isnan(np.asarray(est.R)[behind]))
         assert not np.any(np.asarray(est.scale_observable)[ok])
         assert _rot_err(est, probs)[ok].max() < 10.0
     for truth in _refine_both(*x, probs.R, probs.t):
-        assert np.all(np.asarray(truth.result._value) == 0)
+        assert np.all(codes(truth) == "successful")
         assert _rot_err(truth, probs).max() < 10.0
 
 
@@ -145,15 +147,16 @@ def test_five_point_solver():
     def one(k):
         k1, k2, k3 = jax.random.split(k, 3)
         R, t = sim.random_rotation(k1), jax.random.normal(k2, (3,))
-        X = jax.random.normal(k3, (5, 3)) + jnp.array([0.0, 0.0, 6.0])
-        X2 = X @ R.T + t
+        X = jax.random.normal(k3, (5, 3)) + jnp.array([[0.0, 0.0, 6.0]])
+        X2 = X @ R.T + t[None]
         d1 = X / jnp.linalg.norm(X, axis=1, keepdims=True)
         d2 = X2 / jnp.linalg.norm(X2, axis=1, keepdims=True)
         E = gj.skew(t) @ R
         E = E / jnp.linalg.norm(E)
         Es, valid = essentials(d1, d2)
         res = jnp.abs(jnp.einsum("ni,kij,nj->kn", d2, Es, d1)).max(-1)
-        err = jnp.minimum(jnp.linalg.norm(Es - E, axis=(1, 2)), jnp.linalg.norm(Es + E, axis=(1, 2)))
+        err = jnp.minimum(jnp.linalg.norm(Es - E[None], axis=(1, 2)),
+                          jnp.linalg.norm(Es + E[None], axis=(1, 2)))
         return jnp.min(jnp.where(valid, err, jnp.inf)), jnp.max(jnp.where(valid, res, 0.0))
 
     err, res = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(0), 500))
@@ -196,7 +199,7 @@ def test_robust_noise_free_half_outliers_exact():
     """Noise-free data with 50 % outliers: the exact pose and the exact inlier set."""
     probs = _problems(B, seed=7, outlier_fraction=0.5, num_cameras=2, fov_deg=120.0)
     est = _run(probs, 1e-7)
-    assert np.all(np.asarray(est.result._value) == 0)
+    assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 1e-8
     np.testing.assert_allclose(est.t, probs.t, atol=1e-8)
     np.testing.assert_array_equal(est.inliers, probs.inliers)
@@ -226,14 +229,14 @@ def test_robust_straight_motion_leaves_the_scale_open():
     problems)."""
     probs = _straight(11, outlier_fraction=0.25)
     est = _run(probs, 1e-7)
-    assert np.all(np.asarray(est.result._value) == 0)
+    assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 1e-8
     assert not np.any(est.scale_observable)
     np.testing.assert_allclose(est.t, probs.t / 0.1, atol=1e-8)
     np.testing.assert_array_equal(est.inliers, probs.inliers)
     probs = _straight(12, outlier_fraction=0.25, noise_px=1.0)
     est = _run(probs, 2.0 / 800)
-    assert np.all(np.asarray(est.result._value) == 0)
+    assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 0.5
     cos = np.sum(np.asarray(est.t) * np.asarray(probs.t), 1) / np.linalg.norm(
         np.asarray(est.t), axis=1) / 0.1
@@ -243,7 +246,7 @@ def test_robust_straight_motion_leaves_the_scale_open():
     assert f1.min() > 0.95, f1
     probs = _straight(13, length=0.0, outlier_fraction=0.25)
     est = _run(probs, 1e-7)
-    assert np.all(np.asarray(est.result._value) == 0)
+    assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 1e-8
     np.testing.assert_allclose(est.t, 0.0, atol=1e-8)
     np.testing.assert_array_equal(est.inliers, probs.inliers)
@@ -256,13 +259,14 @@ def test_robust_straight_motion_leaves_the_scale_open():
     shift = lambda l: l.at[..., 3:].add(jnp.cross(jnp.broadcast_to(o, l[..., :3].shape),
                                                   l[..., :3]))
     far = probs.__class__(**{**probs.__dict__, "lines1": shift(probs.lines1),
-                             "lines2": shift(probs.lines2), "origins1": probs.origins1 + o,
-                             "origins2": probs.origins2 + o})
+                             "lines2": shift(probs.lines2),
+                             "origins1": probs.origins1 + o[None, None],
+                             "origins2": probs.origins2 + o[None, None]})
     est, est_far = _run(probs, 2.0 / 800), _run(far, 2.0 / 800)
     rest = np.asarray(est.scale_observable & est_far.scale_observable)
     assert rest.sum() >= B // 2, rest
     np.testing.assert_allclose(np.asarray(est_far.R)[rest], np.asarray(est.R)[rest], atol=1e-9)
-    expected = est.t + o - jnp.einsum("bij,j->bi", est.R, o)
+    expected = est.t + o[None] - jnp.einsum("bij,j->bi", est.R, o)
     np.testing.assert_allclose(np.asarray(est_far.t)[rest], np.asarray(expected)[rest],
                                atol=1e-5)
     assert _rot_err(est, probs).max() < 0.1
@@ -280,10 +284,11 @@ def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
     padded = probs.__class__(**{**probs.__dict__, "lines1": zero(probs.lines1),
                                 "lines2": zero(probs.lines2)})
     est = _run(padded, 2.0 / 800, w)
-    codes = np.asarray(est.result._value)
-    assert codes[0] == gj.RESULTS.too_few_inliers._value
+    c = codes(est)
+    assert c[0] == "too_few_inliers"
+    assert int(est.samples[0]) == 2000  # the cap exactly, the last chunk drawing what is left
     assert np.all(np.isnan(np.asarray(est.R[0]))) and not np.any(est.inliers[0])
-    assert np.all(codes[1:] == 0)
+    assert np.all(c[1:] == "successful")
     assert _rot_err(est, probs)[1:].max() < 0.2
     gt = np.asarray(probs.inliers[1:]) & ~np.asarray(pad)
     inl = np.asarray(est.inliers[1:])
@@ -324,18 +329,25 @@ def test_robust_nearly_central_rig():
     False), and a runaway scale comes back as a unit `t` with `scale_observable`
     False. Without the cheirality test two of these twelve are silent twisted pairs,
     180° off with a success code."""
+    n_kept = 0
     for seed in (4, 5, 6):
         probs = _problems(B, seed=seed, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
                           offset=1e-3)
         est = _run(probs, 2.0 / 800)
-        assert np.all(np.asarray(est.result._value) == 0)
+        assert np.all(codes(est) == "successful")
         assert _rot_err(est, probs).max() < 0.5
         tn = np.linalg.norm(np.asarray(est.t), axis=1)
+        tn_true = np.linalg.norm(np.asarray(probs.t), axis=1)
         unobservable = ~np.asarray(est.scale_observable)
         np.testing.assert_allclose(tn[unobservable], 1.0, rtol=1e-12)
-        assert np.all(tn < 100 * np.linalg.norm(np.asarray(probs.t), axis=1))
-        assert np.all(np.asarray(est.refined) | unobservable | (tn < 1e3))
+        assert np.all(tn < 100 * tn_true)
+        # Not refined yet metric: the LO-RANSAC pose (or the last iterate) kept, whose
+        # scale did not run off: ‖t‖ of the truth's order (within 3x), no runaway.
+        kept = ~np.asarray(est.refined) & ~unobservable
+        assert np.all((tn[kept] < 3 * tn_true[kept]) & (tn[kept] > tn_true[kept] / 3))
+        n_kept += kept.sum()
         assert np.all(np.isfinite(np.asarray(est.cost)))
+    assert n_kept >= 1  # problem 2 of seed 5 (‖t‖ 1.36 against 2.13): the check ran
 
 
 def test_robust_bad_input():
@@ -353,14 +365,13 @@ def test_robust_bad_input():
     probs = _problems(B, seed=1)
     bad = probs.lines1.at[0, 3, 2].set(jnp.nan)
     est = _run(probs.__class__(**{**probs.__dict__, "lines1": bad}), 1e-3)
-    assert int(est.result._value[0]) == gj.RESULTS.nonfinite_input._value
+    assert codes(est)[0] == "nonfinite_input"
     assert np.all(np.isnan(np.asarray(est.R[0])))
     keys = jax.random.split(jax.random.key(0), B)
     w = jnp.ones((B, N))
     est = robust(probs.lines1, probs.lines2, probs.origins1, probs.origins2, w, keys,
                  jnp.array([-1.0, 1e-3, 1e-3, 1e-3]))
-    assert int(est.result._value[0]) == gj.RESULTS.bad_threshold._value
-    assert int(est.result._value[1]) == 0
+    assert codes(est)[0] == "bad_threshold" and codes(est)[1] == "successful"
 
 
 def test_robust_float32_vmapped_and_its_gradient():
@@ -377,7 +388,7 @@ def test_robust_float32_vmapped_and_its_gradient():
     g, est = jax.jit(jax.vmap(jax.grad(loss, has_aux=True)))(
         probs.lines1, probs.lines2, probs.origins1, probs.origins2)
     assert est.R.dtype == jnp.float32 and g.dtype == jnp.float32
-    assert np.all(np.asarray(est.result._value) == 0)
+    assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 0.5
     assert np.all(np.isfinite(np.asarray(g)))
     assert np.all(np.abs(np.asarray(g)).reshape(2, -1).max(1) > 0)
@@ -393,6 +404,6 @@ def test_a_frame_pair_with_no_true_match_is_rejected_early():
     est = gj.estimate_relative_pose_robust(p.lines1, p.lines2, threshold=2.0 / 800,
                                            origins1=p.origins1, origins2=p.origins2,
                                            throw=False)
-    assert int(est.result._value) == gj.RESULTS.too_few_inliers._value
+    assert codes(est) == "too_few_inliers"
     assert np.all(np.isnan(np.asarray(est.R))) and not np.any(est.inliers)
     assert int(est.samples) < 65536 // 2
