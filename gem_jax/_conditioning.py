@@ -60,7 +60,7 @@ class Conditioning(eqx.Module):
 
     def points(self, X):
         """Points (N, 3) in conditioned coordinates."""
-        return self.k * (X - self.c)
+        return self.k * (X - self.c[None, :])
 
     def line_transform(self):
         """``T`` with ``l' = T l`` (6, 6)."""

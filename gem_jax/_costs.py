@@ -41,7 +41,7 @@ def _coplanarity(R, t, d1, d2, p1, p2):
         a, u = V.mv(R, d1), V.mv(R, p1)
         return d2, a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
     a, u = d1 @ R.T, p1 @ R.T
-    return d2, a, u, t + u - p2
+    return d2, a, u, t[None, :] + u - p2
 
 
 def _dot(x, y):
@@ -138,10 +138,11 @@ def geometric_residuals(
 
 
 def _foot(lines, c):
-    """The point of each (unit-direction) line nearest to ``c`` (N, 3)."""
+    """The point (N, 3) of each (unit-direction) line nearest to ``c``, one point (3,)
+    or one per line (N, 3)."""
     d, m = lines[:, :3], lines[:, 3:]
     f = jnp.cross(d, m)
-    return f + d * jnp.sum((c - f) * d, -1, keepdims=True)
+    return f + d * jnp.sum((jnp.broadcast_to(c, f.shape) - f) * d, -1, keepdims=True)
 
 
 def pivots(lines1, lines2, origins=None):
@@ -204,7 +205,7 @@ def mean_baseline2(R, t, moments):
     for locally central pairs is the baseline of their camera between the frames,
     ``t + R c − c``. Zero exactly at the spurious ``(I, 0)`` of locally central data."""
     s, m1, m2, C = moments
-    return t @ t + 2 * t @ (jnp.sum(R * m1, -1) - m2) + s - 2 * jnp.sum(R * C.T)
+    return t @ t + 2 * t @ (jnp.sum(R * m1[None, :], -1) - m2) + s - 2 * jnp.sum(R * C.T)
 
 
 def _rsqrt_pos(x):

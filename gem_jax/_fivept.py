@@ -192,8 +192,8 @@ def essentials(d1, d2):
     v = [jnp.where(pick1, b, a) for a, b in zip(xs[0], xs[1])]
     pick2 = n2[2] > jnp.maximum(n2[0], n2[1])
     v = [jnp.where(pick2, b, a) for a, b in zip(v, xs[2])]
-    Es = (v[0][:, None, None] * X + v[1][:, None, None] * Y
-          + v[2][:, None, None] * (z[:, None, None] * Z + W))
+    Es = (v[0][:, None, None] * X[None] + v[1][:, None, None] * Y[None]
+          + v[2][:, None, None] * (z[:, None, None] * Z[None] + W[None]))
     Es = Es * jax.lax.rsqrt(jnp.sum(Es * Es, axis=(1, 2)))[:, None, None]
     valid = valid & jnp.all(jnp.isfinite(Es), axis=(1, 2))
     return Es, valid

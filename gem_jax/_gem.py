@@ -204,7 +204,7 @@ def from_svd_params(
     S = _spectrum(sigma_plus)
     A = (K.T / S[:, None]) @ _block(Gt, Gamma.T, Gamma.T, jnp.zeros_like(Gamma))
     U = _blockdiag(Gamma) @ K
-    return (U * S) @ (A @ _blockdiag(Delta))
+    return (U * S[None, :]) @ (A @ _blockdiag(Delta))
 
 
 def design_matrix(lines1, lines2):

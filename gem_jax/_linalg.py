@@ -84,7 +84,7 @@ def first_true(mask, size):
     words = -(-n // 32)
     m = jnp.zeros(words * 32, bool).at[:n].set(mask) if n % 32 else mask
     shifts = jnp.arange(32, dtype=jnp.uint32)
-    w = jnp.sum(m.reshape(words, 32).astype(jnp.uint32) << shifts, axis=1, dtype=jnp.uint32)
+    w = jnp.sum(m.reshape(words, 32).astype(jnp.uint32) << shifts[None, :], axis=1, dtype=jnp.uint32)
     count = jax.lax.population_count(w).astype(jnp.int32)
     upto = jnp.cumsum(count) if words > 1 else count
     r = jnp.arange(size, dtype=jnp.int32)

@@ -135,7 +135,7 @@ def _essential_candidates(E1, E2):
     Vinv = np.linalg.inv(lam[:, None] ** np.arange(4)[None, :])
     coef = jnp.asarray(Vinv, E1.dtype) @ dets
     roots = _real_cubic_roots(coef)
-    Es = jnp.concatenate([E1[None], E1 + roots[:, None, None] * E2], 0)
+    Es = jnp.concatenate([E1[None], E1[None] + roots[:, None, None] * E2[None]], 0)
     Es = Es / jnp.linalg.norm(Es, axis=(1, 2), keepdims=True)
     return jnp.where(jnp.all(jnp.isfinite(Es), axis=(1, 2), keepdims=True), Es, E1)
 

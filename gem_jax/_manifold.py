@@ -65,7 +65,7 @@ def retract(point: GEMPoint, xi: Float[Array, "6"]) -> GEMPoint:
     Gamma = point.Gamma @ rotation_between(e1, u)  # u[0] >= 0: well conditioned
     # Where t passed through the origin, the first axis flips: rotate Γ by π about γ3.
     flip = jnp.stack([sgn, sgn, jnp.ones_like(sgn)])
-    Gamma = Gamma * flip
+    Gamma = Gamma * flip[None, :]
     sp = sigma_plus_of_norm(tau_new)
     return GEMPoint(sp, Gamma, point.Delta @ so3_exp(xi_R))
 
@@ -84,7 +84,7 @@ def pose_retract(R, t, Gamma, xi):
     rebuilding ``Γ'``: the chart the solvers differentiate. (Differentiating through
     a :class:`GEMPoint` at exactly ``σ+ = 1`` loses the derivative of ``t``, whose
     norm/direction split is singular there; this form is linear in ``xi_t``.)"""
-    return mm(R, so3_exp(xi[3:])), t + jnp.sum(Gamma * xi[:3], -1)
+    return mm(R, so3_exp(xi[3:])), t + jnp.sum(Gamma * xi[None, :3], -1)
 
 
 class GEMProjection(eqx.Module):

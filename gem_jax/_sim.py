@@ -117,7 +117,7 @@ def make_rig(
     elif kind == "axial":
         axis = _unit(ka, (), dtype)
         s = jax.random.uniform(kc, (num_cameras,), dtype, -1.0, 1.0)
-        centers = offset * s[:, None] * axis
+        centers = offset * s[:, None] * axis[None, :]
     elif kind == "central":
         centers = jnp.zeros((num_cameras, 3), dtype)
     else:
@@ -130,11 +130,11 @@ def make_rig(
 
 def _tangent_noise(key, f, noise_px, focal, noise):
     """Perturb bearings ``f`` (n, 3) along two tangent axes by ``noise_px / focal``."""
-    a = jnp.cross(f, jnp.array([0.0, 0.0, 1.0], f.dtype) + 0 * f)
+    a = jnp.cross(f, jnp.array([[0.0, 0.0, 1.0]], f.dtype) + 0 * f)
     # Within 1e-6 rad of ±z, f × z vanishes or carries a relative rounding error of
     # ε / 1e-6 or more: take f × y there.
     a = jnp.where(jnp.linalg.norm(a, axis=-1, keepdims=True) < 1e-6,
-                  jnp.cross(f, jnp.array([0.0, 1.0, 0.0], f.dtype) + 0 * f), a)
+                  jnp.cross(f, jnp.array([[0.0, 1.0, 0.0]], f.dtype) + 0 * f), a)
     a = a / jnp.linalg.norm(a, axis=-1, keepdims=True)
     b = jnp.cross(f, a)
     if noise == "uniform":
@@ -249,10 +249,10 @@ def make_problem(
         # Uniform in the cone of half-angle fov/2 about each frame-1 camera's z axis.
         local = _in_cone(kd, (tries, n), jnp.deg2rad(fov_deg) / 2, dtype)
         world = jnp.einsum("nij,tnj->tni", rig.rotations[cam1], local)
-        cand = rig.centers[cam1] + dist[..., None] * world
-    cand2 = jnp.einsum("ij,tnj->tni", R, cand) + t
-    f1 = jnp.einsum("nji,tnj->tni", rig.rotations[cam1], cand - rig.centers[cam1])
-    f2 = jnp.einsum("nji,tnj->tni", rig.rotations[cam2], cand2 - rig.centers[cam2])
+        cand = rig.centers[cam1][None] + dist[..., None] * world
+    cand2 = jnp.einsum("ij,tnj->tni", R, cand) + t[None, None, :]
+    f1 = jnp.einsum("nji,tnj->tni", rig.rotations[cam1], cand - rig.centers[cam1][None])
+    f2 = jnp.einsum("nji,tnj->tni", rig.rotations[cam2], cand2 - rig.centers[cam2][None])
     f1 = f1 / jnp.linalg.norm(f1, axis=-1, keepdims=True)
     f2 = f2 / jnp.linalg.norm(f2, axis=-1, keepdims=True)
     if fov_deg is not None:
@@ -279,7 +279,7 @@ def make_problem(
         # Every ray gets its own origin: slide the camera centre off the ray.
         kg1, kg2 = jax.random.split(k_cross)
         o1 = offset * jax.random.normal(kg1, (n, 3), dtype)
-        X2 = X1 @ R.T + t
+        X2 = X1 @ R.T + t[None, :]
         o2 = offset * jax.random.normal(kg2, (n, 3), dtype)
         d1 = X1 - o1
         d2 = X2 - o2

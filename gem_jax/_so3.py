@@ -107,7 +107,7 @@ def nearest_rotation(M: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     U, _, Vt = jnp.linalg.svd(M)
     d = jnp.sign(jnp.linalg.det(U @ Vt))
     d = jnp.where(d == 0, 1.0, d)
-    return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])) @ Vt
+    return (U * jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])[None, :]) @ Vt
 
 
 def rotation_between(a: Float[Array, "3"], b: Float[Array, "3"]) -> Float[Array, "3 3"]:
@@ -143,7 +143,7 @@ def frame_from_direction(n: Float[Array, "3"]) -> Float[Array, "3 3"]:
     a = jnp.where(near, e1, -e1)
     G = rotation_between(a, n)
     flip = jnp.where(near, 1.0, -1.0).astype(n.dtype)
-    return G * jnp.stack([flip, flip, jnp.ones_like(flip)])
+    return G * jnp.stack([flip, flip, jnp.ones_like(flip)])[None, :]
 
 
 def safe_normalize(v: Float[Array, "3"], fallback: Float[Array, "3"]):

@@ -18,9 +18,9 @@ os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-# Not yet optimistix's `jax.config.update("jax_numpy_rank_promotion", "raise")`: gem_jax
-# still broadcasts arrays of different ranks implicitly in places (e.g. a (3, 3) times
-# a (3,) in `gem_jax.frame_from_direction`); the test code itself no longer does.
+# As optimistix's tests: broadcasting between arrays of different ranks raises, so that
+# a (3, 3) times a (3,) is written out where it is meant.
+jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

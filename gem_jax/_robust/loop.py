@@ -174,7 +174,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
         # both sides run, as selects).
         R, t, score, inliers = jax.lax.cond(better | long_run, improve,
                                             lambda _: (s.R, s.t, s.score, s.inliers), None)
-        k = jnp.minimum(s.k + chunk, max_samples)
+        k = s.k + chunk if max_samples % chunk == 0 else jnp.minimum(s.k + chunk, max_samples)
         chance = good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
                              central, scales)
         miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))

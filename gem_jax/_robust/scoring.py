@@ -6,12 +6,10 @@ import jax.numpy as jnp
 
 from .._costs import geometric_normal_eq, sampson
 from .._gem import translation_frame
-from .._losses import TruncatedLoss
 from .._lsq import minimize_pose
 
 
 PARALLAX = 4.0  # the cheirality test's smallest crossing angle, in thresholds
-MSAC = TruncatedLoss()
 
 
 def gather(cols, idx):
@@ -39,7 +37,7 @@ def scores(R, t, cols, w, c2, parallax):
     """MSAC score ``Σ w min(r², c²)`` (the truncated loss at the threshold) and inlier
     mask of one pose, by the squared errors of :func:`errors2`."""
     r2 = errors2(R, t, cols, parallax)
-    return jnp.sum(w * MSAC.loss(r2, c2)), (w > 0) & (r2 < c2)
+    return jnp.sum(w * jnp.minimum(r2, c2)), (w > 0) & (r2 < c2)
 
 
 def lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, gauge):
