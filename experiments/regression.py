@@ -1,6 +1,7 @@
-"""Results before and after a change of the code: every fuzz configuration (through
-``estimate_relative_pose``) and the robust benchmark's problems (through
-``estimate_relative_pose_robust``), recorded at two commits and compared.
+"""Results before and after a change of the code: every fuzz configuration and two
+generic-rig problems of the simulator (through ``estimate_relative_pose``) and the robust
+benchmark's problems (through ``estimate_relative_pose_robust``), recorded at two commits
+and compared.
 
     python experiments/regression.py --before main~3          # record both, compare
     python experiments/regression.py --record results/regression/now.npz
@@ -42,6 +43,7 @@ def _record(path, problems, trials):
 
     jax.config.update("jax_enable_x64", True)
     import gem_jax as gj
+    from gem_jax import sim
 
     import fuzz
     import robust_benchmark as rb
@@ -68,6 +70,16 @@ def _record(path, problems, trials):
         a = tuple(x.astype(dtype) for x in (l1, l2, o1, o2))
         put(f"fuzz/{name}", a, jax.block_until_ready(pipe(*a)))
         print(f"recorded fuzz/{name}", flush=True)
+    # The simulator's rigs beyond the fuzz's: the generic rig (every ray its own origin)
+    # with and without a field of view, with wrong matches.
+    for name, kw in (("generic_fov_outliers", dict(rig="generic", fov_deg=120.0)),
+                     ("generic_outliers", dict(rig="generic"))):
+        keys = jax.random.split(jax.random.key(0), problems)
+        p = jax.jit(jax.vmap(lambda k: sim.make_problem(
+            k, num_points=100, noise_px=1.0, outlier_fraction=0.3, **kw)))(keys)
+        a = (p.lines1, p.lines2, p.origins1, p.origins2)
+        put(f"sim/{name}", a, jax.block_until_ready(pipe(*a)))
+        print(f"recorded sim/{name}", flush=True)
     args = rb.parse_args([])
     args.trials = trials
     thr = args.threshold_px / rb.FOCAL
