@@ -29,10 +29,22 @@ from ._linalg import mm
 
 
 class GEMPoint(eqx.Module):
-    """A generalized essential matrix given by its SVD parameters (Theorem 3).
+    """A GEM given by its SVD parameters ``(σ+, Γ, Δ)`` (Theorem 3).
 
-    ``sigma_plus`` (scalar, ≥ 1), ``Gamma`` and ``Delta`` (3, 3) rotations:
-    ``R = Δ`` and ``t = (σ+ − 1/σ+) γ1`` with ``X2 = R X1 + t``.
+    The pose is ``R = Δ`` and ``t = (σ+ − 1/σ+) γ1`` with ``X2 = R X1 + t`` (frame 1 to
+    frame 2), ``γ1`` the first column of ``Γ``. Seven parameters for six degrees of
+    freedom: rotating ``Γ`` about ``γ1`` (the gauge ``φ`` of eq. 44) leaves the GEM
+    unchanged. [`gem_jax.retract`][] and [`gem_jax.local`][] give the points a
+    gauge-free 6-dof chart. Made by ``GEMPoint.from_pose(R, t)``; an equinox module, so
+    it passes through ``jax.jit`` and ``jax.vmap``.
+
+    **Fields:**
+
+    - `sigma_plus`: () float, ``σ+ ≥ 1``, the largest singular value of the GEM
+      ([`gem_jax.sigma_plus`][]).
+    - `Gamma`: (3, 3) float rotation ``Γ = [γ1, γ2, γ3]``, ``γ1`` the direction of ``t``
+      in frame 2.
+    - `Delta`: (3, 3) float rotation ``Δ = R``, frame 1 to frame 2.
     """
 
     sigma_plus: Float[Array, ""]
@@ -41,20 +53,77 @@ class GEMPoint(eqx.Module):
 
     @classmethod
     def from_pose(cls, R: Float[Array, "3 3"], t: Float[Array, "3"]) -> "GEMPoint":
-        """The point of the pose ``(R, t)`` (``X2 = R X1 + t``)."""
+        """The point of the pose ``(R, t)``, ``X2 = R X1 + t``.
+
+        Its parameters are those of [`gem_jax.svd_params`][].
+
+        **Arguments:**
+
+        - `R`: (3, 3) float rotation, frame 1 to frame 2.
+        - `t`: (3,) float translation, the origin of frame 1 in frame 2, in any length
+          unit.
+
+        **Returns:**
+
+        A [`gem_jax.GEMPoint`][].
+
+        Raises ``ValueError``, naming the argument, where `R` is not (3, 3) or `t` not
+        (3,) (``check_array``).
+        """
         return cls(*svd_params(R, t))
 
     def to_pose(self):
-        """``(R, t)`` with ``X2 = R X1 + t``."""
+        """The pose ``(R, t)`` of the point, ``X2 = R X1 + t``.
+
+        Computed by [`gem_jax.pose_from_svd_params`][].
+
+        **Returns:**
+
+        A tuple ``(R, t)``: ``R`` (3, 3), frame 1 to frame 2, and ``t`` (3,), the origin
+        of frame 1 in frame 2.
+        """
         return pose_from_svd_params(self.sigma_plus, self.Gamma, self.Delta)
 
     def to_matrix(self) -> Float[Array, "6 6"]:
-        """The 6×6 GEM (equal to ``from_svd_params(σ+, Γ, Δ)``, computed directly)."""
+        """The 6×6 GEM of the point: ``gem_matrix(R, t)`` of its pose.
+
+        Equal to ``from_svd_params(σ+, Γ, Δ)`` ([`gem_jax.from_svd_params`][]), computed
+        directly with [`gem_jax.gem_matrix`][].
+
+        **Returns:**
+
+        The GEM (6, 6) float.
+        """
         return gem_matrix(*self.to_pose())
 
 
 def retract(point: GEMPoint, xi: Float[Array, "6"]) -> GEMPoint:
-    """Move ``point`` along the tangent vector ``xi = (xi_t, xi_R)`` (module docstring)."""
+    """Move ``point`` along the tangent vector ``xi`` in the gauge-free chart.
+
+    ``xi_t`` is a displacement of ``t = τ γ1`` written in the frame ``Γ`` (its first
+    coordinate changes ``τ``, hence ``σ+``; the other two move ``γ1`` on the sphere) and
+    ``xi_R`` a rotation vector applied on the right of ``Δ``: ``t' = t + Γ xi_t`` and
+    ``Δ' = Δ exp(xi_R)``. The new ``Γ'`` is the parallel transport of ``Γ`` (the minimal
+    rotation taking ``γ1`` to ``γ1'``, and a half-turn about its third axis where ``t``
+    passed through the origin), so the gauge never drifts. The chart is smooth and of
+    full rank through ``t = 0`` (a polar chart ``(ρ, angles)`` is smooth there too but
+    loses rank 2, which breaks Gauss-Newton on pure rotations). The inverse is
+    [`gem_jax.local`][].
+
+    **Arguments:**
+
+    - `point`: the [`gem_jax.GEMPoint`][] to move from.
+    - `xi`: (6,) float tangent vector: ``xi_t = xi[:3]`` in the length unit of ``t``, in
+      the frame ``Γ``, and ``xi_R = xi[3:]`` in radians, a rotation vector in frame 1
+      (``R' = R exp([xi_R]×)``).
+
+    **Returns:**
+
+    The moved [`gem_jax.GEMPoint`][].
+
+    Raises ``ValueError``, naming the argument, where `xi` is not (6,) or not floating
+    point (``check_array``).
+    """
     xi = check_array(xi, "xi", (6,))
     xi_t, xi_R = xi[:3], xi[3:]
     tau = point.sigma_plus - 1.0 / point.sigma_plus
@@ -71,8 +140,27 @@ def retract(point: GEMPoint, xi: Float[Array, "6"]) -> GEMPoint:
 
 
 def local(point: GEMPoint, other: GEMPoint) -> Float[Array, "6"]:
-    """Inverse of :func:`retract`: ``retract(point, local(point, other)) == other``
-    (as matrices), for rotations ``ΔᵀΔ'`` of angle below π."""
+    """The tangent vector from ``point`` to ``other``, the inverse of ``retract``.
+
+    The inverse of [`gem_jax.retract`][]: ``xi_t = Γᵀ (t' − t)``, the change of
+    translation in the frame ``Γ`` of ``point``, and ``xi_R = log(ΔᵀΔ')``
+    ([`gem_jax.so3_log`][]), so that ``retract(point, local(point, other)) == other``
+    (as matrices: their ``Γ`` may differ by the gauge), for rotations ``ΔᵀΔ'`` of angle
+    below π.
+
+    **Arguments:**
+
+    - `point`: the [`gem_jax.GEMPoint`][] at which the chart is taken.
+    - `other`: the [`gem_jax.GEMPoint`][] to reach.
+
+    **Returns:**
+
+    ``xi`` (6,) float, ``(xi_t, xi_R)`` as in [`gem_jax.retract`][]: ``xi_t`` in the
+    length unit of ``t``, ``xi_R`` in radians.
+
+    Raises ``ValueError``, naming the field (`sigma_plus`, `Gamma`, `Delta`), where a
+    field of either point has the wrong shape (``check_array``).
+    """
     _, t = point.to_pose()
     _, t2 = other.to_pose()
     xi_t = point.Gamma.T @ (t2 - t)
@@ -80,15 +168,46 @@ def local(point: GEMPoint, other: GEMPoint) -> Float[Array, "6"]:
 
 
 def pose_retract(R, t, Gamma, xi):
-    """``(R', t')`` of ``retract`` at the pose ``(R, t)`` with frame ``Γ``, without
-    rebuilding ``Γ'``: the chart the solvers differentiate. (Differentiating through
-    a :class:`GEMPoint` at exactly ``σ+ = 1`` loses the derivative of ``t``, whose
-    norm/direction split is singular there; this form is linear in ``xi_t``.)"""
+    """The pose of [`gem_jax.retract`][] at ``(R, t)``, without rebuilding ``Γ'``.
+
+    ``R' = R exp([xi_R]×)`` and ``t' = t + Γ xi_t`` with the frame ``Γ``: the chart the
+    solvers differentiate. Differentiating through a [`gem_jax.GEMPoint`][] at exactly
+    ``σ+ = 1`` loses the derivative of ``t``, whose norm/direction split is singular
+    there; this form is linear in ``xi_t``.
+
+    **Arguments:**
+
+    - `R`: (3, 3) float rotation, frame 1 to frame 2.
+    - `t`: (3,) float translation, the origin of frame 1 in frame 2.
+    - `Gamma`: (3, 3) float frame in which ``xi_t`` is written, its columns in frame 2,
+      e.g. ``Γ`` of [`gem_jax.translation_frame`][]`(t)`.
+    - `xi`: (6,) float tangent vector: ``xi_t = xi[:3]`` in the length unit of `t`,
+      ``xi_R = xi[3:]`` in radians (a rotation vector in frame 1).
+
+    **Returns:**
+
+    A tuple ``(R', t')``: (3, 3) and (3,) float.
+
+    The shapes are not checked here.
+    """
     return mm(R, so3_exp(xi[3:])), t + jnp.sum(Gamma * xi[None, :3], -1)
 
 
 class GEMProjection(eqx.Module):
-    """Result of :func:`project_to_gem`: ``scale * gem_matrix(R, t) ≈ M``."""
+    """The result of [`gem_jax.project_to_gem`][]: ``scale * gem_matrix(R, t) ≈ M``.
+
+    Unpacks as ``R, t, scale = project_to_gem(M)``.
+
+    **Fields:**
+
+    - `R`: (3, 3) float rotation of the nearest GEM, frame 1 to frame 2.
+    - `t`: (3,) float translation of the nearest GEM, the origin of frame 1 in frame 2,
+      in the length unit of the lines ``M`` was estimated from.
+    - `scale`: () float, the scale ``s`` (of either sign) with ``M ≈ s 𝓔(R, t)``.
+    - `distance`: () float, ``‖M − scale 𝓔(R, t)‖_F``.
+    - `naive_distance`: () float, the same distance for the naive block projection, the
+      start of the refinement; ``distance ≤ naive_distance``.
+    """
 
     R: Float[Array, "3 3"]
     t: Float[Array, "3"]
@@ -128,24 +247,41 @@ def _projection_residual(xi, args):
 
 
 def project_to_gem(M: Float[Array, "6 6"], *, max_steps: int = 20) -> GEMProjection:
-    """Nearest scaled GEM to a 6×6 matrix in the Frobenius norm.
+    """The nearest scaled GEM to a 6×6 matrix in the Frobenius norm.
 
     Minimizes ``‖M − s 𝓔(R, t)‖_F`` over the scale ``s`` (either sign) and the pose,
     i.e. over the 6-dof manifold of Theorem 3 times a scale. The scale is eliminated in
     closed form (variable projection, with ``‖𝓔‖² = 6 + 2τ²`` from the spectrum of
-    Theorem 2); the pose starts from the naive block projection and is refined by
-    Gauss-Newton (optimistix) in the gauge-free chart of :func:`retract`. The better of
-    the refined and the naive projection is returned, so the result is never farther
-    from ``M`` than the naive block projection; on an exact scaled GEM it is exact.
-
-    Compared with Miraldo & Cardoso (JMIV 2020), who pose the closest-GEM problem with
+    Theorem 2); the pose starts from the naive block projection (the rotation nearest to
+    ``±(M12 + M21)``, ``t`` from the skew part of ``M11 Rᵀ``) and is refined by
+    Gauss-Newton (optimistix) in the gauge-free chart of [`gem_jax.retract`][]. The
+    better of the refined and the naive projection is returned, so the result is never
+    farther from ``M`` than the naive block projection; on an exact scaled GEM it is
+    exact. Unlike Miraldo & Cardoso (JMIV 2020), who pose the closest-GEM problem with
     the 33 quadratic constraints of the GEM recast as orthogonality constraints on
-    Stiefel-type variables, this works in 6 unconstrained coordinates and also frees
-    the scale, since a linear 17-point estimate is only defined up to scale.
+    Stiefel-type variables, this works in 6 unconstrained coordinates and also frees the
+    scale, since a linear 17-point estimate ([`gem_jax.linear_17pt`][]) is only defined
+    up to scale.
 
-    Note: for estimation from lines, projecting a linear estimate this way was
-    measured to *hurt* accuracy (``experiments/investigations/projection_start.py``);
-    use :func:`gem_jax.constrained_17pt` instead.
+    To estimate a pose from lines, use [`gem_jax.constrained_17pt`][] rather than this
+    projection of a linear estimate (the design notes give the reasons). Unlike the
+    estimators, this calls ``jnp.linalg.svd`` (through [`gem_jax.nearest_rotation`][]).
+
+    **Arguments:**
+
+    - `M`: (6, 6) float matrix, e.g. a linear estimate of the GEM, of any scale and
+      sign, rows and columns ordered ``(d, m)`` as in [`gem_jax.gem_matrix`][].
+    - `max_steps`: keyword-only int, the most Gauss-Newton iterations (default 20). The
+      tolerances are at float64's rounding, so float32 runs all of them.
+
+    **Returns:**
+
+    A [`gem_jax.GEMProjection`][].
+
+    Raises ``ValueError``, naming the argument, where `M` is not (6, 6) or not floating
+    point (``check_array``). There is no result code: where Gauss-Newton does not
+    converge, or ends farther from ``M`` or non-finite, the naive projection is
+    returned.
     """
     M = check_array(M, "M", (6, 6))
     R0, t0 = _naive_block_projection(M)

@@ -17,7 +17,22 @@ _SMALL_SQ = 1e-4
 
 
 def skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """Cross-product matrix ``[v]x`` with ``[v]x w = v x w`` (paper's ``s(t)``, eq. 1)."""
+    """The cross-product matrix ``[v]×``: ``[v]× w = v × w`` (the paper's ``s``, eq. 1).
+
+    ``[v]× = [[0, −v3, v2], [v3, 0, −v1], [−v2, v1, 0]]``, skew-symmetric; the inverse
+    is [`gem_jax.vee`][].
+
+    **Arguments:**
+
+    - `v`: (3,) float vector, in any frame and unit.
+
+    **Returns:**
+
+    ``[v]×`` (3, 3) float.
+
+    Raises ``ValueError``, naming the argument, where `v` is not (3,) or not floating
+    point (``check_array``).
+    """
     v = check_array(v, "v", (3,))
     x, y, z = v[0], v[1], v[2]
     o = jnp.zeros_like(x)
@@ -27,7 +42,22 @@ def skew(v: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def vee(S: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """Inverse of :func:`skew` applied to the skew part of ``S``: ``vee(skew(v)) = v``."""
+    """The vector of a matrix's skew-symmetric part: the inverse of [`gem_jax.skew`][].
+
+    ``vee(S) = v`` with ``[v]× = (S − Sᵀ) / 2``, so that ``vee(skew(v)) = v``; for a
+    rotation of angle ``θ`` about the unit axis ``n``, ``vee(R) = sin θ n``.
+
+    **Arguments:**
+
+    - `S`: (3, 3) float matrix.
+
+    **Returns:**
+
+    ``v`` (3,) float.
+
+    Raises ``ValueError``, naming the argument, where `S` is not (3, 3) or not floating
+    point (``check_array``).
+    """
     S = check_array(S, "S", (3, 3))
     return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
 
@@ -39,11 +69,24 @@ def _safe_sqrt(x2):
 
 
 def so3_exp(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """Rotation matrix ``exp([w]x)`` of the rotation vector ``w`` (axis * angle, rad).
+    """The rotation matrix ``exp([w]×)`` of a rotation vector ``w`` (axis times angle).
 
-    Rodrigues' formula ``I + A [w]x + B [w]x^2`` with ``A = sin θ / θ`` and
-    ``B = (1 - cos θ) / θ² = 2 sin²(θ/2) / θ²`` (no cancellation); Taylor series near
-    ``θ = 0`` keep values and gradients finite at the identity.
+    Rodrigues' formula ``I + A [w]× + B [w]×²`` with ``θ = ‖w‖``, ``A = sin θ / θ`` and
+    ``B = (1 − cos θ) / θ² = 2 sin²(θ/2) / θ²`` (no cancellation); below ``θ² = 10⁻⁴``,
+    Taylor series of ``A`` and ``B`` (the "double where" pattern) keep values and
+    gradients finite at the identity. The inverse is [`gem_jax.so3_log`][].
+
+    **Arguments:**
+
+    - `w`: (3,) float rotation vector: the unit axis times the angle in radians
+      (right-handed about the axis).
+
+    **Returns:**
+
+    The rotation matrix (3, 3) float.
+
+    Raises ``ValueError``, naming the argument, where `w` is not (3,) or not floating
+    point (``check_array``).
     """
     w = check_array(w, "w", (3,))
     th2 = w @ w
@@ -59,13 +102,26 @@ def so3_exp(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 
 def so3_log(R: Float[Array, "3 3"]) -> Float[Array, "3"]:
-    """Rotation vector ``w`` with ``so3_exp(w) = R`` and angle ``‖w‖ ∈ [0, π]``.
+    """The rotation vector ``w`` with ``so3_exp(w) = R`` and angle ``‖w‖ ∈ [0, π]``.
 
     The angle comes from ``atan2(sin θ, cos θ)`` (accurate everywhere). For
     ``cos θ > 0`` the axis is the skew part scaled by ``θ / sin θ`` (Taylor near 0);
     otherwise (towards π, where the skew part vanishes) the axis is read from the
-    symmetric part ``(R + Rᵀ)/2 - cos θ I = (1 - cos θ) n nᵀ`` and its sign from the
-    skew part. Values and gradients are finite at the identity and near π.
+    symmetric part ``(R + Rᵀ)/2 − cos θ I = (1 − cos θ) n nᵀ`` and its sign from the
+    skew part. Values and gradients are finite at the identity and near π; at exactly π,
+    ``w`` and ``−w`` are the same rotation and either may come back. The inverse of
+    [`gem_jax.so3_exp`][].
+
+    **Arguments:**
+
+    - `R`: (3, 3) float rotation matrix (not checked to be orthogonal).
+
+    **Returns:**
+
+    ``w`` (3,) float: the unit axis times the angle in radians.
+
+    Raises ``ValueError``, naming the argument, where `R` is not (3, 3) or not floating
+    point (``check_array``).
     """
     R = check_array(R, "R", (3, 3))
     v = vee(R)  # sin θ n
@@ -91,17 +147,45 @@ def so3_log(R: Float[Array, "3 3"]) -> Float[Array, "3"]:
 
 
 def rotation_angle(R: Float[Array, "3 3"]) -> Float[Array, ""]:
-    """Angle (rad, in [0, π]) of the rotation ``R``, computed as ``atan2`` (accurate)."""
+    """The angle of a rotation, in radians in [0, π].
+
+    ``atan2(‖vee(R)‖, (tr R − 1) / 2) = atan2(sin θ, cos θ)``: accurate at every angle,
+    unlike ``arccos`` near 0 and π. For the angle between two rotations pass ``R1ᵀ R2``.
+    The gradient is NaN at exactly the identity, where the angle has a kink.
+
+    **Arguments:**
+
+    - `R`: (3, 3) float rotation matrix.
+
+    **Returns:**
+
+    The angle, a float scalar ``()`` in radians.
+
+    Raises ``ValueError``, naming the argument, where `R` is not (3, 3) or not floating
+    point (``check_array``).
+    """
     R = check_array(R, "R", (3, 3))
     v = vee(R)
     return jnp.arctan2(jnp.sqrt(v @ v), 0.5 * (jnp.trace(R) - 1.0))
 
 
 def nearest_rotation(M: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """The rotation closest to ``M`` in the Frobenius norm: ``U diag(1, 1, det UVᵀ) Vᵀ``.
+    """The rotation closest to ``M`` (Frobenius norm): ``U diag(1, 1, det UVᵀ) Vᵀ``.
 
-    Uses ``jnp.linalg.svd``; its derivative is undefined where ``M`` has repeated
-    singular values, so do not differentiate through this function there.
+    From the SVD ``M = U S Vᵀ`` (``jnp.linalg.svd``, a LAPACK call on CPU); the result
+    has determinant +1 also where ``det M < 0``. Its derivative is undefined where ``M``
+    has repeated singular values, so do not differentiate through this function there.
+
+    **Arguments:**
+
+    - `M`: (3, 3) float matrix.
+
+    **Returns:**
+
+    The rotation matrix (3, 3) float.
+
+    Raises ``ValueError``, naming the argument, where `M` is not (3, 3) or not floating
+    point (``check_array``).
     """
     M = check_array(M, "M", (3, 3))
     U, _, Vt = jnp.linalg.svd(M)
@@ -135,7 +219,19 @@ def frame_from_direction(n: Float[Array, "3"]) -> Float[Array, "3 3"]:
     minimal rotation taking ``−e1`` to ``n`` composed with a half-turn about ``e3``
     elsewhere; it is smooth except on the circle ``n1 = −1/2`` (some discontinuity is
     unavoidable, by the hairy-ball theorem) and exactly ``I`` at ``n = e1``. This fixes
-    the gauge ``φ`` of the paper's eq. (44) for a given direction.
+    the gauge ``φ`` of the paper's eq. (44) for a given direction;
+    [`gem_jax.translation_frame`][] applies it to ``t / ‖t‖``.
+
+    **Arguments:**
+
+    - `n`: (3,) float unit vector, in any frame (not normalized here).
+
+    **Returns:**
+
+    ``Γ`` (3, 3) float rotation, its columns in the frame of `n`.
+
+    Raises ``ValueError``, naming the argument, where `n` is not (3,) or not floating
+    point (``check_array``).
     """
     n = check_array(n, "n", (3,))
     e1 = jnp.zeros_like(n).at[0].set(1.0)
