@@ -43,8 +43,9 @@ plugins:
             show_source: false
             members_order: source
             docstring_style: google
-            show_signature_annotations: false
+            show_signature_annotations: true
             separate_signature: true
+            signature_crossrefs: true
             heading_level: 3
 
 nav:

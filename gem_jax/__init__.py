@@ -59,6 +59,8 @@ from ._so3 import (
 )
 
 __version__ = "0.4.0"
+"""The version of gem_jax: a string ``"major.minor.patch"``, the version in
+``pyproject.toml``. Cite it with the paper (``CITATION.cff``)."""
 from ._linear import linear_17pt as linear_17pt
 from ._costs import (
     algebraic_residuals as algebraic_residuals,

@@ -37,56 +37,71 @@ def _is_traced(leaves):
 
 
 def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
-    """``fn`` (one problem) mapped over the leading axis of all its array arguments:
-    the same values as ``jax.vmap(fn)``, computed faster for large batches and spread
-    over several devices.
+    """Map a function of one problem over a batch: ``jax.vmap(fn)`` in chunks, over devices.
 
-    Each device's share runs as ``jax.lax.map`` over chunks of ``batch_size`` problems,
-    each chunk vmapped (``batch_size=1``: no vmap, so each ``lax.cond`` runs one branch
-    and each loop stops when its problem does; the choice for RANSAC-like estimators,
-    whose loops vary most). Chunks keep the per-correspondence intermediates in cache,
-    and a solver loop runs only as long as the slowest problem *of its chunk* (a
-    vmapped ``while_loop`` runs to the slowest of the batch): on a 2-core CPU the whole
-    estimation pipeline ran 5× faster per problem than one vmap over 4096 problems on
-    one device (104 against 512 µs, ``experiments/benchmark.py``).
+    The returned function takes the arguments of `fn`, each with a leading batch axis
+    of the same length ``n``, and gives the values of ``jax.vmap(fn)``. Each device's
+    share runs as ``jax.lax.map`` over chunks of `batch_size` problems, each chunk
+    vmapped: a solver loop then runs only as long as the slowest problem of its
+    *chunk* (a vmapped ``while_loop`` runs to the slowest of the whole batch), and the
+    chunk's per-correspondence intermediates stay in cache. A share that is not a
+    whole number of chunks is padded with copies of its last problem, whose results
+    are dropped (one compiled chunk shape for any ``n``). With ``batch_size=1`` no
+    vmap is applied: each ``lax.cond`` runs one branch and each loop stops when its own
+    problem does.
 
-    Devices (default ``jax.local_devices()``: this process's; on CPU start Python with
-    ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` to get one per core). No
-    device ever waits inside a compiled program for another device's share: XLA:CPU
-    aborts the whole process when a collective waits longer than its timeout (40 s),
-    and work is uneven (a robust estimate with no true match runs to its sample cap).
-    So the shares are computed by a ``jax.shard_map`` with no collective in it, and
-    moved only after every device has finished:
+    **Choosing `batch_size`.** ``1`` for
+    [`gem_jax.estimate_relative_pose_robust`][] and other RANSAC-like functions, whose
+    loop lengths vary most from problem to problem; the default ``32`` for the other
+    estimators on a CPU; on a GPU chunks that fill the device (hundreds to thousands,
+    or a plain ``jax.vmap``): measure on yours. See
+    [Batching and devices](../batching.md).
+
+    **Devices.** No device ever waits inside a compiled program for another device's
+    share (XLA:CPU aborts the process when a collective waits past its timeout, and
+    robust estimation is uneven work): the shares are computed by a ``jax.shard_map``
+    without a collective and moved only once every device has finished.
 
     - Called directly (not under ``jax.jit`` or another transformation), the problems
-      are dealt round-robin (device ``k`` gets problems ``k, k + D, …``), so that a
-      batch sorted by difficulty still balances; every device's share is padded
-      locally; the compiled program is cached by ``batched``'s returned function; the
-      results are gathered back into the input order once all devices are done.
-      Compiled with :data:`gem_jax.COMPILER_OPTIONS`.
-    - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …), the program must hand
-      back one array of ``n`` rows, and an array that is not split evenly over the
-      devices would be moved between them *inside* the program (a collective waiting
-      for the slowest device). The batch is then split in contiguous blocks over the
-      largest number of devices that divides ``n`` (``n`` a multiple of the device
-      count: all of them; a prime ``n``: one device). Pad the batch to a multiple of
-      the device count to use them all under an outer ``jit``.
+      are dealt round-robin (device ``d`` of ``D`` gets problems ``d, d + D, …``, so
+      that a batch sorted by difficulty still balances), each share is padded
+      locally, and the results are gathered back in input order. The program is
+      compiled with [`gem_jax.COMPILER_OPTIONS`][] and cached by the returned
+      function: keep it (a new ``batched(fn)`` compiles anew).
+    - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …), the batch is split in
+      contiguous blocks over the largest number of devices that divides ``n`` (a
+      prime ``n`` runs on one device): pad the batch to a multiple of the device count
+      to use them all. The outer ``jit`` compiles with its own options: pass
+      ``compiler_options=gem_jax.COMPILER_OPTIONS`` to it.
 
-    ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices
-    (its steps use :class:`gem_jax._lineax.NormalEquations`; lineax's default QR
-    solver failed inside ``jax.shard_map`` and its LAPACK call could deadlock).
+    ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices (its
+    linear solves use the LAPACK-free ``NormalEquations``). For batches over several
+    processes and hosts, each process runs its share ([`gem_jax.process_indices`][])
+    and [`gem_jax.gather_to_process_zero`][] assembles the batch.
 
     **Arguments:**
 
-    - `fn`: a function of one problem's arrays, returning a pytree of arrays.
-    - `batch_size`: problems per vmapped chunk (a positive int).
-    - `devices`: the devices to split the batch over (default: all of
-      ``jax.local_devices()``). Across processes and hosts, each process runs its own
-      share (:func:`gem_jax.process_indices`) and
-      :func:`gem_jax.gather_to_process_zero` assembles the batch.
+    - `fn`: a function of one problem's arrays (positional arguments, pytrees of
+      arrays), returning a pytree of arrays. Close over anything that is not batched
+      (static options, shared arrays).
+    - `batch_size`: the number of problems per vmapped chunk (a positive int, default
+      32).
+    - `devices`: a sequence of the devices to split the batch over (default ``None``:
+      ``jax.local_devices()``, this process's). On a CPU, JAX has one device unless
+      asked for more before it starts (``jax.config.update("jax_num_cpu_devices", N)``
+      or ``XLA_FLAGS=--xla_force_host_platform_device_count=N``).
 
-    Raises ``ValueError`` for a bad ``batch_size``, no array argument, or arguments
-    without a common leading (batch) axis.
+    **Returns:**
+
+    A function of the same positional arguments as `fn`, each leaf with a leading
+    batch axis of length ``n``, returning the pytree of `fn` with a leading axis ``n``
+    on every leaf, in input order.
+
+    **Raises:**
+
+    ``ValueError`` if `batch_size` is not a positive int; the returned function raises
+    ``ValueError`` if it gets no array argument, if its arguments' leaves do not share
+    a leading (batch) axis, or if `devices` is empty.
     """
     if not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")

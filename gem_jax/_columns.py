@@ -2,10 +2,10 @@
 
 Per-correspondence arithmetic written this way stays elementwise under ``jax.vmap``.
 With XLA:CPU's YNNPACK and Eigen dots, ``(N, 3) @ (3, 3)`` products became thousands of
-tiny library calls under ``vmap`` (measured 2-4× slower per problem); with
-:data:`gem_jax.COMPILER_OPTIONS` (XLA's own loops for dots) the Sampson normal
-equations on (N, 3) arrays measured 2× faster than these tuples, so that hot path
-(:func:`gem_jax._costs.sampson`) uses arrays."""
+tiny library calls under ``vmap``; with [`gem_jax.COMPILER_OPTIONS`][] (XLA's own loops
+for dots) arrays are the faster form on the Sampson normal equations, so that hot path
+(``_costs.sampson``) uses arrays (``docs/design.md``, "Dots where they replace
+kernels")."""
 
 import jax.numpy as jnp
 

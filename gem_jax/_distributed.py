@@ -1,7 +1,7 @@
 """Batches over several processes and hosts with ``jax.distributed``.
 
 Each process computes its own share of a batch on its local devices (with
-:func:`gem_jax.batched`), and the shares meet on process 0 through the key-value store
+[`gem_jax.batched`][]), and the shares meet on process 0 through the key-value store
 of ``jax.distributed``'s coordination service, *not* through an XLA collective: a
 collective waits for every process inside a compiled program, and XLA gives up on it
 after a timeout (CPU: 40 s for devices of one process; gloo across processes: 30 s),
@@ -20,11 +20,27 @@ _calls = itertools.count()
 
 
 def process_indices(n: int) -> np.ndarray:
-    """The problems of a batch of ``n`` that this process computes: every
-    ``jax.process_count()``-th one from ``jax.process_index()`` (round-robin, so that a
-    batch sorted by difficulty stays balanced). ``np.arange(n)`` for one process.
+    """The indices of the problems of a batch that this process computes.
 
-    Raises ``ValueError`` unless ``n`` is a non-negative int."""
+    Round-robin over processes: process ``p`` of ``P`` (``jax.process_index()`` of
+    ``jax.process_count()``) gets problems ``p, p + P, p + 2P, …`` below `n`, so that a
+    batch sorted by difficulty stays balanced. Each process needs only these
+    problems' inputs; [`gem_jax.gather_to_process_zero`][] puts the results back in
+    problem order. With one process, every problem.
+
+    **Arguments:**
+
+    - `n`: the size of the whole batch (a non-negative int).
+
+    **Returns:**
+
+    A 1-D NumPy integer array of this process's problem indices, increasing
+    (``np.arange(n)`` for one process).
+
+    **Raises:**
+
+    ``ValueError`` if `n` is not a non-negative int.
+    """
     if not (isinstance(n, (int, np.integer)) and n >= 0):
         raise ValueError(f"`n` must be a non-negative int, got {n!r}.")
     return np.arange(jax.process_index(), int(n), jax.process_count())
@@ -55,25 +71,36 @@ def _from_bytes(data):
 
 
 def gather_to_process_zero(tree, n: int, *, timeout_s: float = 86400.0):
-    """Assemble on process 0 a batch that the processes computed in shares, through
-    ``jax.distributed``'s key-value store (no XLA collective). Every process calls this
-    in the same order.
+    """Assemble on process 0 a batch that the processes computed in shares.
+
+    Each process passes its results for its own problems (those of
+    [`gem_jax.process_indices`][] for `n`); process 0 collects the other processes'
+    shares through the key-value store of ``jax.distributed``'s coordination service
+    (not an XLA collective, which would time out on uneven work) and interleaves them
+    back into problem order. Every process calls this, in the same order as its other
+    calls of it and of [`gem_jax.broadcast_from_process_zero`][]. The store keeps no
+    copy of a gathered share.
 
     **Arguments:**
 
-    - `tree`: this process's results for the problems :func:`process_indices` ``(n)``:
-      a pytree of arrays whose leading axis is that share.
-    - `n`: the size of the whole batch (int).
-    - `timeout_s`: how long (seconds) process 0 waits for each other process's share.
+    - `tree`: a pytree of arrays (JAX or NumPy), each with a leading axis of this
+      process's ``len(process_indices(n))`` problems, in that order.
+    - `n`: the size of the whole batch (a non-negative int), the same on every process.
+    - `timeout_s`: how long, in seconds, process 0 waits for each other process's
+      share (float, default 86400: one day).
 
     **Returns:**
 
-    On process 0 the whole batch as NumPy arrays in problem order (``n`` rows, the
-    structure of `tree`), ``None`` on the others; with one process, `tree` as NumPy
-    arrays. The store keeps no copy of a gathered share.
+    On process 0, the whole batch: the structure of `tree` with NumPy arrays of ``n``
+    rows, in problem order; ``None`` on the other processes. With one process, `tree`
+    with its leaves as NumPy arrays.
 
-    Raises ``ValueError`` where a leaf of `tree` lacks this process's rows, or with
-    several processes but no ``jax.distributed`` client.
+    **Raises:**
+
+    ``ValueError`` if `n` is not a non-negative int, if a leaf of `tree` lacks this
+    process's rows, or with several processes but no ``jax.distributed`` client
+    (``jax.distributed.initialize`` not called). On process 0 a share that does not
+    arrive within `timeout_s` raises the coordination service's error.
     """
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     leaves = [np.asarray(x) for x in leaves]
@@ -105,20 +132,31 @@ def gather_to_process_zero(tree, n: int, *, timeout_s: float = 86400.0):
 
 
 def broadcast_from_process_zero(value: bytes | None, *, timeout_s: float = 86400.0) -> bytes:
-    """Process 0's ``value`` on every process, through ``jax.distributed``'s key-value
-    store. Every process calls this in the same order.
+    """Send bytes from process 0 to every process.
+
+    Through the key-value store of ``jax.distributed``'s coordination service, like
+    [`gem_jax.gather_to_process_zero`][]: process 0 writes and returns at once, the
+    others wait for the value. Every process calls this, in the same order as its
+    other calls of it and of [`gem_jax.gather_to_process_zero`][]. The store keeps no
+    copy once every process has read it.
 
     **Arguments:**
 
-    - `value`: on process 0 the bytes to send; on the others anything (e.g. None).
-    - `timeout_s`: how long (seconds) a process other than 0 waits for the value.
+    - `value`: on process 0, the ``bytes`` to send; on the others anything (e.g.
+      ``None``), unused.
+    - `timeout_s`: how long, in seconds, a process other than 0 waits for the value
+      (float, default 86400: one day).
 
     **Returns:**
 
-    Process 0's `value` (bytes); with one process, `value` itself. The store keeps no
-    copy once every process has read it.
+    Process 0's `value` (``bytes``) on every process; with one process, `value` as
+    it was passed.
 
-    Raises ``ValueError`` with several processes but no ``jax.distributed`` client.
+    **Raises:**
+
+    ``ValueError`` with several processes but no ``jax.distributed`` client
+    (``jax.distributed.initialize`` not called). A process that does not get the value
+    within `timeout_s` raises the coordination service's error.
     """
     count = jax.process_count()
     if count == 1:

@@ -1,21 +1,19 @@
-"""XLA compiler options for the estimators.
+"""XLA compiler options for the estimators, and the ``jit`` that applies them.
 
-``COMPILER_OPTIONS`` turns off XLA:CPU's newer MLIR fusion emitters
-(``xla_cpu_use_fusion_emitters``), which on this code (about a thousand small fusions:
-unrolled 3×3..18×18 linear algebra and the solver loops) took longer to compile and
-ran no faster: ``jax.jit(estimate_relative_pose)`` for one problem compiled in 8.2 s
-of XLA time with them and 5.4 s without, with the same results and batched speed
-(``docs/design.md``). The public estimators are compiled with these options when
-called directly; called inside a ``jax.jit`` of yours they compile with *your*
-options (JAX accepts compiler options on the outermost ``jit`` only), so pass them
-on: ``jax.jit(f, compiler_options=gem_jax.COMPILER_OPTIONS)``. Other backends ignore
-the option (it is an XLA:CPU debug option).
+``COMPILER_OPTIONS`` (documented at its assignment) turns off XLA:CPU's MLIR fusion
+emitters (``xla_cpu_use_fusion_emitters``), which on this code (about a thousand
+small fusions: unrolled 3×3..18×18 linear algebra and the solver loops) compile more
+slowly and run no faster, and keeps XLA's own loops for small dots; ``docs/design.md``
+has the measurements. ``XLA_FLAGS`` holds the same options as flags for the
+``XLA_FLAGS`` environment variable, for scripts that set the environment. ``filter_jit`` compiles
+the public estimators with ``COMPILER_OPTIONS`` where they are the outermost ``jit``
+(JAX takes compiler options there only).
 
-jaxlib 0.11.1 removed the option: there an unknown compiler option is an error
-(``No such compile option``) and an unknown flag in ``XLA_FLAGS`` aborts the process,
-so ``COMPILER_OPTIONS`` is empty and :data:`XLA_FLAGS` (for scripts that set the
-environment) is ``""`` from that version on (checked: 0.10.2 and 0.11.0 have it,
-0.11.1, 0.11.2, 0.12.0 and 0.12.1 do not).
+jaxlib 0.11.1 removed ``xla_cpu_use_fusion_emitters``: there an unknown compiler
+option is an error (``No such compile option``) and an unknown flag in ``XLA_FLAGS``
+aborts the process, so ``COMPILER_OPTIONS`` is empty and ``XLA_FLAGS`` is ``""``
+from that version on (checked: 0.10.2 and 0.11.0 have the option; 0.11.1, 0.11.2,
+0.12.0 and 0.12.1 do not).
 """
 
 import functools
@@ -49,7 +47,7 @@ def _version(version: str) -> tuple:
 
 
 def _has_kernel_options(version: str) -> bool:
-    """Whether jaxlib ``version`` is one where the options of :data:`_KERNEL_OPTIONS`
+    """Whether jaxlib ``version`` is one where the options of ``_KERNEL_OPTIONS``
     were checked to exist (0.10.2; an unknown one is an error)."""
     return (0, 10, 2) <= _version(version) < (0, 11, 1)
 
@@ -62,6 +60,33 @@ _OPTION = _has_fusion_emitters_option(jaxlib.__version__)
 # 13 % less time per problem at a batch of 4096 (docs/design.md).
 _KERNEL_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False} if _OPTION else {}
+"""XLA:CPU compiler options for programs that contain gem_jax's estimators.
+
+A ``dict`` from option name to value, for the ``compiler_options`` argument of
+``jax.jit`` (or ``equinox.filter_jit``). The estimators are several hundred small
+fusions (3×3 to 18×18 linear algebra and solver loops), which XLA:CPU's defaults
+compile slowly and, for small dots, run slowly under ``jax.vmap``
+([design notes](../design.md#the-xlacpu-cost-model)). The options:
+
+- ``"xla_cpu_use_fusion_emitters": False``: no MLIR fusion emitters, which compile
+  this code more slowly and run it no faster (jaxlib older than 0.11.1);
+- ``"xla_cpu_experimental_ynn_fusion_type": ""`` and
+  ``"xla_cpu_multi_thread_eigen": False``: small dots as XLA's own single-threaded
+  loops instead of YNNPACK and multi-threaded Eigen library calls, which the
+  estimators' (N, 3) products need to be fast under ``jax.vmap`` (jaxlib 0.10.2 up
+  to, not including, 0.11.1: the versions where they were checked to exist).
+
+From jaxlib 0.11.1 on it is empty (``{}``): that version removed the first option,
+and an unknown compiler option is an error there. Other backends (GPU) ignore these
+XLA:CPU options.
+
+The public estimators apply it themselves when called directly. JAX takes compiler
+options on the outermost ``jit`` only, so inside a ``jit`` of yours they compile
+with your options: pass these on,
+``jax.jit(f, compiler_options=gem_jax.COMPILER_OPTIONS)``, or a copy with options of
+your own added, ``dict(gem_jax.COMPILER_OPTIONS, **mine)`` (do not modify it in
+place: the estimators use the same dict).
+"""
 XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false" if _OPTION else ""
 if _has_kernel_options(jaxlib.__version__):
     COMPILER_OPTIONS.update(_KERNEL_OPTIONS)
@@ -86,10 +111,10 @@ def _outermost() -> bool:
 
 
 def filter_jit(fn):
-    """``eqx.filter_jit(fn)``, compiled with :data:`COMPILER_OPTIONS` where it is the
-    outermost ``jit``.
+    """``eqx.filter_jit(fn)``, compiled with [`gem_jax.COMPILER_OPTIONS`][] where it is
+    the outermost ``jit``.
 
-    There (called on concrete arrays under no ``jit``: :func:`_outermost`) ``fn``'s
+    There (called on concrete arrays under no ``jit``: ``_outermost``) ``fn``'s
     keyword-only ``throw`` is checked on the host instead of in the program: ``fn``
     runs with ``throw=False`` and a failure code in the result's ``result`` then
     raises ``equinox.EquinoxRuntimeError`` with the code's message, as

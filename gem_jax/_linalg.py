@@ -5,8 +5,8 @@ Why: under ``jax.vmap`` on CPU, ``jnp.linalg.eigh``/``solve``/``det`` of a batch
 3×3..9×9 matrices are LAPACK custom calls that cost far more than their arithmetic,
 and jaxlib 0.10's CPU LAPACK kernels split a batch over XLA's intra-op thread pool and
 block waiting for the pieces: when as many independent batched LAPACK calls run at
-once as the pool has threads, every thread waits and the process hangs (measured
-on 2 cores: ``docs/design.md``). Everything in the estimators' path uses these
+once as the pool has threads, every thread waits and the process hangs
+(``docs/design.md``, "No LAPACK inside the estimators"). Everything in the estimators' path uses these
 instead.
 """
 
@@ -18,8 +18,8 @@ import numpy as np
 def rsqrt(x):
     """``1/√x``; in float64 as ``√(1/x)`` (equal to within an ulp): XLA:CPU's float64
     ``rsqrt``, which its simplifier also makes of ``1/√x`` and ``y/√x``, is not
-    vectorized and measured 4× slower than a square root and a division on 18,432
-    elements (its float32 ``rsqrt`` is the faster)."""
+    vectorized and is slower than a square root and a division (``docs/design.md``;
+    its float32 ``rsqrt`` is the faster)."""
     if x.dtype == jnp.float64:
         return jnp.sqrt(1.0 / x)
     return jax.lax.rsqrt(x)
@@ -116,7 +116,7 @@ def rounding_floor(D):
 
 def factored(dtype):
     """Whether the algebraic stages work on QR factors instead of formed moment
-    matrices: float32 and narrower (see :func:`qr_r`)."""
+    matrices: float32 and narrower (see ``qr_r``)."""
     return jnp.finfo(dtype).eps > 1e-10
 
 
@@ -124,7 +124,7 @@ def qr_r(M):
     """The triangular factor ``R`` (n, n) of a QR factorization of ``M`` (m, n)
     (``RᵀR = MᵀM``; zero rows are appended when m < n), by n Householder
     reflections on whole columns, unrolled (as one loop of masked steps it compiled
-    a third faster but ran 20 % slower batched: ``docs/design.md``). Unlike forming
+    faster but ran slower batched: ``docs/design.md``). Unlike forming
     ``MᵀM``, ``‖R x‖`` is computed without cancellation: with ``MᵀM`` nearly singular
     (the linear system of noisy correspondences: smallest eigenvalue ~1e-6 of the
     largest) ``xᵀ MᵀM x`` loses ~6 digits to rounding, all of float32's."""
@@ -142,7 +142,7 @@ def qr_r(M):
 
 
 def inverse(A):
-    """``A⁻¹`` for a small square ``A`` (n, n) (:func:`gauss_jordan`). Used as
+    """``A⁻¹`` for a small square ``A`` (n, n) (``gauss_jordan``). Used as
     ``inverse(A) @ b`` where ``b`` carries tangents, so that the result is linear in
     them (transposable)."""
     return gauss_jordan(jnp.concatenate([A, jnp.eye(A.shape[0], dtype=A.dtype)], 1))
@@ -184,8 +184,8 @@ def eigh(A, sweeps=None):
     so a round is a few elementwise operations and gathers. Jacobi computes the small
     eigenvalues of a positive semi-definite matrix to high relative accuracy, which
     is what the near-null spaces of the linear estimate need. ``sweeps`` defaults to
-    enough for float64 at n ≤ 10 (convergence is quadratic; 6 sweeps measured to
-    reach the rounding floor at n = 9)."""
+    enough for float64 at n ≤ 10 (5 up to n = 3, else 7; convergence is
+    quadratic)."""
     n = A.shape[0]
     dtype = A.dtype
     if sweeps is None:
@@ -262,7 +262,7 @@ def smallest_eigh(A, k, iters=3, factor=None):
     value is never below its eigenvalue, so a rank test ``λ_i ≤ tol`` on them never
     reports a large eigenvalue as null. ``δ = 100 n ε trace(A)`` keeps the
     elimination positive definite; one n×n inverse and ``iters`` n×n×k products, no
-    iteration to convergence (cf. :func:`eigh`'s 7 Jacobi sweeps).
+    iteration to convergence (cf. ``eigh``'s 7 Jacobi sweeps).
 
     ``factor``: an upper triangular ``F`` with ``FᵀF = A`` (a QR factor). Then the
     iteration solves with ``F`` (two triangular solves, its diagonal moved away

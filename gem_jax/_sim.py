@@ -24,20 +24,59 @@ from ._so3 import rotation_angle, so3_exp
 
 
 class Rig(eqx.Module):
-    """Cameras of a rig: centres (k, 3) and camera-to-rig rotations (k, 3, 3)."""
+    """The cameras of a rig: their centres and orientations in the rig frame.
+
+    The rig is rigid: its cameras sit at the same place in frame 1 and in frame 2.
+    Camera ``j`` maps a point from its own frame to the rig frame by
+    ``X_rig = rotations[j] @ X_cam + centers[j]``, the convention of
+    [`gem_jax.lines_from_rig`][] and [`gem_jax.rays_from_rig`][]. Made by
+    [`gem_jax.sim.make_rig`][]; an equinox module, so it can be passed through
+    ``jax.jit`` and ``jax.vmap``.
+
+    **Fields:**
+
+    - `centers`: (k, 3) float, metres, rig frame: the centre of each of the `k`
+      cameras.
+    - `rotations`: (k, 3, 3) float: each camera's rotation, camera-to-rig (camera-frame
+      vectors to rig-frame vectors).
+    """
 
     centers: Float[Array, "k 3"]
     rotations: Float[Array, "k 3 3"]
 
 
 class Problem(eqx.Module):
-    """A relative-pose problem with its ground truth.
+    """A synthetic relative-pose problem of `n` correspondences, with its ground truth.
 
-    ``lines1[i]`` (frame 1) and ``lines2[i]`` (frame 2) are Plücker lines of the same
-    point when ``inliers[i]``; ``R, t`` is the true pose (``X2 = R X1 + t``);
-    ``cam1``/``cam2`` the camera indices; ``points1`` the points in frame 1;
-    ``origins1``/``origins2`` each ray's camera centre in its frame (the estimators'
-    ``origins1``/``origins2``).
+    Made by [`gem_jax.sim.make_problem`][]. Frame 1 and frame 2 are the rig frame at the
+    two times, related by the true pose: ``X2 = R @ X1 + t``. Lines are Plücker lines
+    ``(d, m)`` with unit direction ``d`` and moment ``m = o × d`` for the ray's origin
+    ``o``; lengths are in metres. Pass ``lines1``, ``lines2``, ``origins1`` and
+    ``origins2`` to the estimators (e.g. [`gem_jax.estimate_relative_pose`][]) and
+    compare their pose with ``R`` and ``t`` ([`gem_jax.sim.rotation_error_deg`][],
+    [`gem_jax.sim.translation_errors`][]). An equinox module: ``jax.vmap`` over keys
+    gives a batch of problems, every field with a leading batch axis.
+
+    **Fields:**
+
+    - `lines1`: (n, 6) float, frame 1: the ray of each correspondence at time 1.
+    - `lines2`: (n, 6) float, frame 2: the ray of each correspondence at time 2; for an
+      inlier it passes through the same point as `lines1[i]` (up to the bearing
+      noise).
+    - `R`: (3, 3) float: the true rotation, frame 1 to frame 2.
+    - `t`: (3,) float, metres, frame 2: the true translation.
+    - `inliers`: (n,) bool: True for a true match, False for a wrong one (an outlier:
+      `lines2[i]` is a random ray of its camera).
+    - `rig`: the [`gem_jax.sim.Rig`][] of `k` cameras that took the pictures.
+    - `cam1`: (n,) int: the camera (an index into `rig`) that sees each point in frame 1.
+    - `cam2`: (n,) int: the camera that sees each point in frame 2.
+    - `points1`: (n, 3) float, metres, frame 1: the point that each correspondence
+      observes (for an outlier, the point of `lines1[i]`).
+    - `origins1`: (n, 3) float, metres, frame 1: each ray's origin, its camera's
+      centre (for the `"generic"` rig, a random point of its own), the estimators'
+      `origins1`.
+    - `origins2`: (n, 3) float, metres, frame 2: the same for `lines2`, the
+      estimators' `origins2`.
     """
 
     lines1: Float[Array, "n 6"]
@@ -68,22 +107,40 @@ def _in_cone(key, shape, half, dtype):
 
 
 def random_rotation(key: PRNGKeyArray, dtype=jnp.float64) -> Float[Array, "3 3"]:
-    """A rotation uniform on SO(3), from a normalized Gaussian quaternion.
+    """A random rotation, uniform on SO(3).
+
+    A quaternion with four independent standard normal entries, normalized, is uniform
+    on the unit sphere of quaternions, and so its rotation is uniform on SO(3) (the
+    Haar measure). The same key gives the same rotation.
 
     **Arguments:**
 
-    - `key`: a PRNG key.
-    - `dtype`: the floating-point dtype of the result.
+    - `key`: a PRNG key (``jax.random.key``).
+    - `dtype`: the floating-point dtype of the result (default ``jnp.float64``, which
+      needs ``jax_enable_x64``).
 
     **Returns:**
 
-    A rotation matrix (3, 3) of `dtype`.
+    A rotation matrix, shape (3, 3), of `dtype`.
     """
     return rotation_from_quaternion(jax.random.normal(key, (4,), dtype))
 
 
 def rotation_from_rpy(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """``Rz(yaw) Ry(pitch) Rx(roll)`` for ``rpy = (roll, pitch, yaw)`` in radians."""
+    """The rotation of roll, pitch and yaw angles: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
+
+    Each factor is an active right-handed rotation about a fixed axis (``x``, ``y``,
+    ``z``), so a vector is rolled about ``x`` first, then pitched about ``y``, then
+    yawed about ``z``. [`gem_jax.sim.make_problem`][] draws its poses this way.
+
+    **Arguments:**
+
+    - `rpy`: (3,) float, radians: ``(roll, pitch, yaw)``.
+
+    **Returns:**
+
+    The rotation matrix, shape (3, 3), of the dtype of `rpy`.
+    """
     o = jnp.zeros_like(rpy)
     return (
         so3_exp(jnp.stack([o[0], o[0], rpy[2]]))
@@ -102,14 +159,35 @@ def make_rig(
     offset: float = 0.5,
     dtype=jnp.float64,
 ) -> Rig:
-    """A rig of ``num_cameras`` cameras with random orientations.
+    """A random rig of cameras, of one of four kinds.
 
-    - ``"multi"``: centres at distance ``offset`` from the rig origin in random
-      directions (OpenGV's ``generateRandomCameraSystem``);
-    - ``"axial"``: centres on one random line through the origin, within ``offset``;
-    - ``"central"``: all centres at the origin (scale of ``t`` unobservable);
-    - ``"generic"``: like ``"multi"``; :func:`make_problem` then gives every ray its
-      own origin (a generic non-central camera).
+    Every camera gets a rotation (camera-to-rig) uniform on SO(3)
+    ([`gem_jax.sim.random_rotation`][]); where the centres go depends on `kind`. Lengths
+    are in metres, in the rig frame.
+
+    **Arguments:**
+
+    - `key`: a PRNG key; the same key gives the same rig.
+    - `kind`: where the centres go (default ``"multi"``):
+        - ``"multi"``: each at distance `offset` from the rig origin, in a random
+          direction (OpenGV's ``generateRandomCameraSystem``);
+        - ``"axial"``: on one random line through the origin, each at a distance
+          uniform in ``[0, offset]`` on either side;
+        - ``"central"``: all at the origin (a central camera: the scale of ``t`` is
+          then unobservable);
+        - ``"generic"``: as ``"multi"``; [`gem_jax.sim.make_problem`][] then gives
+          every ray an origin of its own (a generic non-central camera).
+    - `num_cameras`: the number of cameras `k` (int, default 4).
+    - `offset`: the size of the rig in metres (float, default 0.5), as above.
+    - `dtype`: the floating-point dtype of the arrays (default ``jnp.float64``).
+
+    **Returns:**
+
+    A [`gem_jax.sim.Rig`][] of `num_cameras` cameras.
+
+    **Raises:**
+
+    ``ValueError`` if `kind` is not one of the four above.
     """
     kc, kr, ka = jax.random.split(key, 3)
     if kind in ("multi", "generic"):
@@ -168,45 +246,79 @@ def make_problem(
     translation: Float[Array, "3"] | None = None,
     dtype=jnp.float64,
 ) -> Problem:
-    """One synthetic problem with its ground truth; the defaults follow OpenGV's
-    non-central protocol.
+    """One synthetic relative-pose problem with its ground truth.
+
+    The defaults follow OpenGV's non-central benchmark protocol. A random pose
+    ``X2 = R @ X1 + t`` relates the rig frame at time 1 (frame 1) and at time 2
+    (frame 2); `num_points` points are drawn in frame 1, each seen by one camera of the
+    rig at each time; the bearings get noise of `noise_px` pixels of a camera of focal
+    length `focal` (an angle of ``noise_px / focal`` radians), and a fraction of the
+    correspondences are made wrong matches. Lengths are in metres, angles in radians
+    (`fov_deg` in degrees). For a batch, ``jax.vmap`` over keys with the other
+    arguments closed over (see the module's example); `noise_px`, `rotation` and
+    `translation` may be traced, while `num_points`, `noise`, `rig` (as a kind),
+    `num_cameras`, `mode`, `dtype` and whether `fov_deg`, `rotation` and
+    `translation` are ``None`` must be Python values.
 
     **Arguments:**
 
-    - `key`: a PRNG key; the same key gives the same problem.
-    - `num_points`: the number of correspondences `n` (int).
-    - `noise_px`: bearing noise in pixels (scalar, float or array), applied along two
-      tangent axes of each bearing, as an angle of `noise_px / focal` radians.
-    - `noise`: `"uniform"` (each tangent coordinate uniform in `[−noise_px, noise_px]`)
-      or `"gaussian"` (standard deviation `noise_px`).
-    - `focal`: the cameras' focal length in pixels (float), converting `noise_px`.
-    - `fov_deg`: the cameras' full viewing angle in degrees, or `None` (all directions).
-      With it, each point is drawn inside the viewing cone of its frame-1 camera at a
-      distance in `depth_range` from that camera, and redrawn (up to 8 tries) until it
-      also lies in the cone of its frame-2 camera.
-    - `rig`: a rig kind for :func:`make_rig` (`"multi"`, `"axial"`, `"central"`,
-      `"generic"`: every ray with its own origin) or a :class:`Rig`.
-    - `num_cameras`, `offset`: passed to :func:`make_rig` (`offset` in metres; for
-      `"generic"` also the standard deviation of each coordinate of a ray's origin).
-    - `mode`: which camera sees a point in frame 2: the same one as in frame 1
-      (`"locally_central"`), another one (`"cross_camera"`), or each for half the
-      points (`"mixed"`).
+    - `key`: a PRNG key; the same key (and arguments) gives the same problem.
+    - `num_points`: the number of correspondences `n` (int, default 100). Point ``i``
+      is seen in frame 1 by camera ``i mod k``.
+    - `noise_px`: the bearing noise in pixels (float or scalar array, default 0),
+      applied in both frames along two tangent axes of each bearing, scaled by
+      ``1 / focal``; the bearing is then normalized.
+    - `noise`: the distribution of each tangent coordinate of the noise: ``"uniform"``
+      in ``[-noise_px, noise_px]`` (default) or ``"gaussian"`` with standard deviation
+      `noise_px`.
+    - `focal`: the cameras' focal length in pixels (float, default 800), converting
+      `noise_px` to an angle.
+    - `fov_deg`: the cameras' full viewing angle in degrees, or ``None`` (default: they
+      see in every direction). With it, each point is drawn in the viewing cone of its
+      frame-1 camera (about the camera's ``z`` axis) at a distance in `depth_range`
+      from that camera, and redrawn (up to 8 draws) until it also lies in the cone of
+      its frame-2 camera (if none does, the first draw is kept).
+    - `rig`: a kind of rig for [`gem_jax.sim.make_rig`][] (``"multi"``, default;
+      ``"axial"``; ``"central"``; ``"generic"``: every ray with an origin of its own)
+      or a [`gem_jax.sim.Rig`][] to use as it is.
+    - `num_cameras`: the number of cameras `k` for [`gem_jax.sim.make_rig`][] (int,
+      default 4; unused when `rig` is a [`gem_jax.sim.Rig`][]).
+    - `offset`: the rig's size in metres for [`gem_jax.sim.make_rig`][] (float,
+      default 0.5); for ``"generic"`` also the standard deviation of each coordinate of
+      a ray's origin.
+    - `mode`: which camera sees a point in frame 2: the one that sees it in frame 1
+      (``"locally_central"``, default), another one chosen at random
+      (``"cross_camera"``), or the same one for even ``i`` and another for odd ``i``
+      (``"mixed"``). With one camera, always the same one.
     - `outlier_fraction`: the probability that a correspondence is a wrong match
-      (float in [0, 1]): its frame-2 bearing is replaced by a random direction of its
-      frame-2 camera (without noise), uniform on the sphere, or with `fov_deg` uniform
-      in that camera's viewing cone (a wrong match is still a pixel of that camera);
-      `inliers` is False there.
-    - `max_rotation`: roll, pitch and yaw are uniform in `±max_rotation` (radians).
-    - `max_translation`: `t` is uniform in `[−max_translation, max_translation]³`
-      (metres).
-    - `depth_range`: `(lo, hi)`, the points' distance in metres from the rig origin in
-      frame 1 (OpenGV's shell), or with `fov_deg` from their frame-1 camera.
-    - `rotation`, `translation`: a pose (3, 3) and (3,) in place of the random one.
-    - `dtype`: the floating-point dtype of every array.
+      (float in ``[0, 1]``, default 0): its frame-2 bearing is replaced by a random
+      direction of its frame-2 camera, without noise, uniform on the sphere or, with
+      `fov_deg`, uniform in that camera's viewing cone (a wrong match is still a pixel
+      of that camera); ``inliers`` is False there.
+    - `max_rotation`: roll, pitch and yaw are uniform in ``[-max_rotation,
+      max_rotation]`` (radians, default 0.5), composed by
+      [`gem_jax.sim.rotation_from_rpy`][].
+    - `max_translation`: each coordinate of ``t`` is uniform in ``[-max_translation,
+      max_translation]`` (metres, default 2).
+    - `depth_range`: ``(lo, hi)`` in metres (default ``(4, 8)``): each point's distance
+      is uniform in it, measured from the rig origin in frame 1 (OpenGV's shell) or,
+      with `fov_deg`, from its frame-1 camera.
+    - `rotation`: a rotation (3, 3), frame 1 to frame 2, in place of the random one
+      (default ``None``).
+    - `translation`: a translation (3,) in metres in place of the random one (default
+      ``None``).
+    - `dtype`: the floating-point dtype of every array (default ``jnp.float64``, which
+      needs ``jax_enable_x64``).
 
     **Returns:**
 
-    A :class:`Problem` (module docstring for the frames).
+    A [`gem_jax.sim.Problem`][] of `num_points` correspondences (its docstring lists
+    the fields and their frames).
+
+    **Raises:**
+
+    ``ValueError`` if `rig` is a string but not a kind of rig, `mode` is not one of the
+    three above, or `noise` is neither ``"uniform"`` nor ``"gaussian"``.
     """
     dtype = jnp.dtype(dtype)
     k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
@@ -298,13 +410,45 @@ def make_problem(
 
 
 def rotation_error_deg(R_est: Float[Array, "3 3"], R_true: Float[Array, "3 3"]):
-    """Angle of ``R_trueᵀ R_est`` in degrees."""
+    """The angle between an estimated and a true rotation, in degrees.
+
+    The angle of the rotation ``R_trueᵀ R_est`` (the geodesic distance on SO(3)),
+    computed with ``atan2``, accurate for small and large errors alike.
+
+    **Arguments:**
+
+    - `R_est`: (3, 3) float: the estimated rotation.
+    - `R_true`: (3, 3) float: the true rotation (e.g. ``Problem.R``).
+
+    **Returns:**
+
+    A float scalar array: the angle in degrees, in ``[0, 180]``.
+    """
     return jnp.rad2deg(rotation_angle(R_true.T @ R_est))
 
 
 def translation_errors(t_est: Float[Array, "3"], t_true: Float[Array, "3"]):
-    """``(absolute, relative, angular_deg)``: ``‖t_true − t‖`` (m),
-    ``‖t_true − t‖ / ‖t_true‖`` and the angle between the two directions (deg)."""
+    """The errors of an estimated translation: absolute, relative and of direction.
+
+    Both translations are in the same frame and units (for a
+    [`gem_jax.sim.Problem`][], frame 2 and metres). The direction error is the one to
+    use where the scale is unobservable (a central rig).
+
+    **Arguments:**
+
+    - `t_est`: (3,) float: the estimated translation.
+    - `t_true`: (3,) float: the true translation (e.g. ``Problem.t``).
+
+    **Returns:**
+
+    A tuple ``(absolute, relative, angular_deg)`` of float scalar arrays:
+
+    - `absolute`: ``‖t_true − t_est‖``, in the units of the translations (metres);
+    - `relative`: ``‖t_true − t_est‖ / ‖t_true‖`` (unitless; not finite where
+      `t_true` is zero);
+    - `angular_deg`: the angle between the directions of `t_est` and `t_true`, in
+      degrees, in ``[0, 180]`` (``atan2``, accurate at small angles).
+    """
     err = jnp.linalg.norm(t_true - t_est)
     nt = jnp.linalg.norm(t_true)
     ang = jnp.rad2deg(jnp.arctan2(jnp.linalg.norm(jnp.cross(t_est, t_true)), t_est @ t_true))
