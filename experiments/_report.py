@@ -1,11 +1,15 @@
 """Benchmark pages written by the scripts that measure them.
 
-Every experiment script ends with :func:`write_page`: a markdown page for the
-documentation site (``docs/benchmarks/<name>.md``) and, beside it, the same results as
-JSON (``<name>.json``), both stamped with the exact command, the date, the machine, the
-versions and the git commit of the code that measured them. ``experiments/report.py``
-fills the README's headline table from those JSON files. Writes are atomic (a temporary
-file renamed over the target), so a killed run never leaves half a page.
+The experiment scripts write their own files under ``--out`` (default
+``results/<name>/``, not tracked) and end with :func:`write_page`, which writes a
+markdown page for the documentation site and, beside it, the same results as JSON
+(``<name>.md``, ``<name>.json``) only when asked: ``--page-dir DIR``. The published
+pages are regenerated with ``--page-dir docs/benchmarks`` (the command of each is listed
+in ``docs/benchmarks/index.md``). Both files are stamped with the exact command, the
+date, the machine, the versions and the git commit of the code that measured them.
+``experiments/report.py`` fills the README's headline table from those JSON files.
+Writes are atomic (a temporary file renamed over the target), so a killed run never
+leaves half a page.
 """
 
 import datetime
@@ -122,21 +126,22 @@ def stamp_markdown(s):
 
 
 def page_paths(name, page_dir=None):
-    """``(markdown, json)`` paths of the page ``name`` (default folder
-    ``docs/benchmarks``)."""
+    """``(markdown, json)`` paths of the page ``name`` in ``page_dir`` (default: the
+    published pages' folder, ``docs/benchmarks``)."""
     d = DOCS_BENCHMARKS if page_dir is None else page_dir
     return os.path.join(d, f"{name}.md"), os.path.join(d, f"{name}.json")
 
 
 def write_page(name, title, intro, sections, results, page_dir=None, argv=None):
     # argv: [script, *arguments]; the scripts pass [__file__, *args.argv].
-    """Write ``docs/benchmarks/<name>.md`` and ``<name>.json``.
+    """Write ``<page_dir>/<name>.md`` and ``<name>.json``; with no ``page_dir`` (None, the
+    default of ``--page-dir``, or ``""``) nothing.
 
     ``intro``: markdown paragraphs (the protocol); ``sections``: ``(heading, markdown)``
     pairs (the tables); ``results``: a JSON-serializable dict of the measured figures.
-    ``page_dir=""`` writes nothing. Returns the stamp."""
+    Returns the stamp."""
     s = stamp(argv)
-    if page_dir == "":
+    if not page_dir:
         return s
     md_path, json_path = page_paths(name, page_dir)
     parts = [f"# {title}", "",
@@ -172,10 +177,12 @@ def add_out_argument(ap, name, what="the run's files"):
 
 
 def add_page_argument(ap):
-    """``--page-dir``: where the page goes (default ``docs/benchmarks``; ``''``: none)."""
-    ap.add_argument("--page-dir", default=None,
-                    help="folder of the benchmark page and its JSON (default docs/benchmarks; "
-                         "'' writes none)")
+    """``--page-dir``: the folder to write the benchmark page into (default: none, the
+    run writes only under ``--out``; ``docs/benchmarks``: the published page)."""
+    ap.add_argument("--page-dir", default=None, metavar="DIR",
+                    help="also write the benchmark page and its JSON into DIR "
+                         "(default: no page; --page-dir docs/benchmarks rewrites the "
+                         "published one)")
 
 
 class Capture:

@@ -4,12 +4,15 @@ PoseLib's refinement as a peer, on OpenGV's non-central protocol (gem_jax.sim).
 Every method sees the same problems. Each batch of trials is one jitted call of
 ``gem_jax.batched`` (chunks of 32 problems, split across all JAX devices; on CPU one
 host device per core). Failures are counted from the
-result codes, never fatal. Writes to --out (default results/noise_sweep/):
+result codes, never fatal. Writes only to --out (default results/noise_sweep/):
 trials.csv (per trial, with each result code's name), summary.md, rotation.png /
-translation.png, run.json (configuration, seed, versions, device, timings).
+translation.png, run.json (configuration, seed, versions, device, timings). With
+--page-dir DIR also the benchmark page: DIR/noise_sweep.md, its JSON and its plots
+(noise_sweep_rotation.png, noise_sweep_translation.png).
 
-    python experiments/noise_sweep.py                 # the default sweep
+    python experiments/noise_sweep.py                 # the default sweep: results/ only
     python experiments/noise_sweep.py --trials 200 --noise-levels 0.5 1 2
+    python experiments/noise_sweep.py --page-dir docs/benchmarks   # the published page
 """
 
 import argparse
@@ -317,14 +320,16 @@ def run(args):
 
 
 def _page(args, table, md_text, pngs, timings, wall):
-    """``docs/benchmarks/noise_sweep.md`` (with the plots beside it) and its JSON."""
+    """With ``--page-dir DIR``: ``DIR/noise_sweep.md`` (with the plots beside it) and its
+    JSON; without it nothing (the plots stay in ``--out``)."""
     import shutil
 
-    if args.page_dir != "":
-        folder = os.path.dirname(page_paths("noise_sweep", args.page_dir)[0])
-        os.makedirs(folder, exist_ok=True)
-        for p in pngs:
-            shutil.copyfile(p, os.path.join(folder, "noise_sweep_" + os.path.basename(p)))
+    if not args.page_dir:
+        return
+    folder = os.path.dirname(page_paths("noise_sweep", args.page_dir)[0])
+    os.makedirs(folder, exist_ok=True)
+    for p in pngs:
+        shutil.copyfile(p, os.path.join(folder, "noise_sweep_" + os.path.basename(p)))
     intro = (
         "Constrained against unconstrained linear estimates, the geometric refinement and "
         "PoseLib's refinement (`refine_generalized_relative_pose`, started from the same "

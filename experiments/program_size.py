@@ -2,13 +2,20 @@
 number of fusions (kernels) and HLO instructions of the optimized program, the trace,
 lower and XLA compile times, and the latency of a call; which source lines of gem_jax
 produce the most operations (from the lowered program's debug locations); and the
-batched pipeline's compile time at 4096 problems. With ``--before REV`` the same
-measurements of the library at commit ``REV``, in the same process (its package
-imported beside this one), the latencies timed round-robin with this commit's.
+batched pipeline's compile time at 4096 problems. Writes --out (default
+results/program_size/): summary.md (the page's tables) and run.json; with --page-dir DIR
+also the benchmark page DIR/program_size.md and its JSON.
 
-    python experiments/program_size.py --before bce3e16   # writes docs/benchmarks/program_size.md
-    python experiments/program_size.py --points 50 --calls 50
-    python experiments/program_size.py --before bce3e16 --suite  # and times the test suite
+With ``--before REV`` (a development check) the same measurements of the library at
+commit ``REV``, in the same process (its package imported beside this one), the
+latencies timed round-robin with this commit's: the comparison is printed and written
+to --out (before_after.md, and both versions' rows in run.json), never to the page
+(--before and --page-dir exclude each other).
+
+    python experiments/program_size.py --suite --page-dir docs/benchmarks  # the published page
+    python experiments/program_size.py --points 50 --calls 50             # results/ only
+    python experiments/program_size.py --before bce3e16   # against bce3e16: console, results/
+    python experiments/program_size.py --batch 0 --compiles 1 --calls 8   # the quickest run
 
 The counts are deterministic for a given JAX version and options; the times are this
 machine's. Each version is compiled with its own ``COMPILER_OPTIONS`` (as its
@@ -47,11 +54,14 @@ import numpy as np  # noqa: E402
 import gem_jax as gj  # noqa: E402
 
 import _common as C  # noqa: E402
-from _report import add_page_argument, parse, write_page  # noqa: E402
+from _report import (  # noqa: E402
+    add_out_argument, add_page_argument, atomic_write, parse, stamp, write_page,
+)
 
 _FUSION = re.compile(r"= .*? fusion\(.*kind=(kLoop|kInput|kOutput|kCustom)")
 
 _INSTR = re.compile(r"^\s+(ROOT )?%[\w.\-]+ = ", re.M)
+NOW = "this commit"  # the version of the rows of this checkout
 
 
 def estimators(p, thr, g=gj, q=None):
@@ -352,7 +362,7 @@ def targets(rows, batched, peer, suite=None):
     """The targets of the compiled programs (and with ``suite``, of the test suite)
     against this run's figures, and the throughput targets against the speed and
     robust pages' (named with their commit)."""
-    ours = [r for r in rows if r["version"] == "this commit"]
+    ours = [r for r in rows if r["version"] == NOW]
     get = lambda name: next(r for r in ours if r["estimator"] == name)
     pipe, rob = get("estimate_relative_pose"), get("estimate_relative_pose_robust")
     ok = lambda good: "✓" if good else "✗"
@@ -369,7 +379,7 @@ def targets(rows, batched, peer, suite=None):
     tr = rob["trace_lower_s"] + rob["compile_s"]
     out.append(f"| … trace + lower + compile ≤ 6 s | {tr:.2f} s | {ok(tr <= 6.0)} |")
     for b in batched:
-        if b["version"] == "this commit":
+        if b["version"] == NOW:
             out.append(f"| `jax.jit(batched(estimate_relative_pose))` at {b['problems']}, "
                        f"{b['dtype']}: compile + first call ≤ 6 s | "
                        f"{b['compile_and_first_s']:.2f} s | {ok(b['compile_and_first_s'] <= 6)} |")
@@ -409,8 +419,10 @@ def main(argv=None):
     ap.add_argument("--outliers", type=float, default=0.25,
                     help="wrong matches of the robust estimator's problem")
     ap.add_argument("--calls", type=int, default=400, help="calls timed per estimator")
-    ap.add_argument("--before", default=None,
-                    help="a git revision to measure beside this commit, in the same process")
+    ap.add_argument("--before", default=None, metavar="REV",
+                    help="a git revision to measure beside this commit, in the same "
+                         "process: the comparison is printed and written to --out "
+                         "(before_after.md), never to the page")
     ap.add_argument("--compiles", type=int, default=2,
                     help="compiles of each program, the versions taking turns; the least "
                          "times are kept")
@@ -418,14 +430,18 @@ def main(argv=None):
                     help="problems of the batched pipeline's compile row (0: none)")
     ap.add_argument("--suite", action=argparse.BooleanOptionalAction, default=False,
                     help="also run the test suite (the README's test command) and time it")
+    add_out_argument(ap, "program_size", "the summary, run.json and the --before comparison")
     add_page_argument(ap)
     args = parse(ap, argv)
+    if args.before and args.page_dir:
+        ap.error("--before is a development comparison written to --out only; write the "
+                 "page (--page-dir) from a run without --before")
     suite = suite_time() if args.suite else None
     p = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
                             fov_deg=120.0)
     q = gj.sim.make_problem(jax.random.key(0), num_points=args.points, noise_px=1.0,
                             fov_deg=120.0, outlier_fraction=args.outliers)
-    versions = [("this commit", gj)]
+    versions = [(NOW, gj)]
     if args.before:
         versions.insert(0, (f"before ({args.before})", library_at(args.before)))
     versions_by = dict(versions)
@@ -448,7 +464,7 @@ def main(argv=None):
     profiles = []
     for name, a in (("estimate_relative_pose", None),
                     ("estimate_relative_pose_robust", (h.lines1, h.lines2, jax.random.key(1)))):
-        r = next(r for r in rows if r["version"] == "this commit" and r["estimator"] == name)
+        r = next(r for r in rows if r["version"] == NOW and r["estimator"] == name)
         compiled, a0 = r["_call"]
         total, count = kernel_time(compiled, a if a else a0, r["_text"])
         profiles.append(dict(estimator=name, kernels_per_call=count,
@@ -471,62 +487,68 @@ def main(argv=None):
         time_batched(batched)
         for b in batched:
             print(b, flush=True)
-    table = "\n".join(
-        ["| estimator | version | fusions | HLO instructions | trace + lower (s) | XLA "
-         "compile (s) | latency min (µs) | latency median (µs) |",
-         "|---|---|---|---|---|---|---|---|"]
-        + [f"| `{r['estimator']}` | {r['version']} | {r['fusions']} | {r['instructions']} | "
-           f"{r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | {r['latency_min_us']:.0f} | "
-           f"{r['latency_median_us']:.0f} |" for r in rows]
-        + ([f"| PoseLib `refine_generalized_relative_pose` (same problem, constrained "
-            f"start) | | | | | | {peer['latency_min_us']:.0f} | "
-            f"{peer['latency_median_us']:.0f} |"] if peer else []))
-    btable = "\n".join(
-        ["| dtype | version | problems | fusions | HLO instructions | compile + first call "
-         "(s) | per problem (µs) |",
-         "|---|---|---|---|---|---|---|"]
-        + [f"| {b['dtype']} | {b['version']} | {b['problems']} | {b['fusions']} | "
-           f"{b['instructions']} | {b['compile_and_first_s']:.2f} | "
-           f"{b['per_problem_us']:.1f} |" for b in batched])
-    tops = []
+    write_outputs(args, rows, batched, peer, profiles, suite)
+
+
+def programs_table(rows, peer=None, versions=False):
+    """Markdown table of the rows of :func:`compile_one` (timed), with a version column
+    where ``versions``; PoseLib's row last."""
+    vh, vs = (" version |", "---|") if versions else ("", "")
+    out = [f"| estimator |{vh} fusions | HLO instructions | trace + lower (s) | XLA "
+           f"compile (s) | latency min (µs) | latency median (µs) |",
+           f"|---|{vs}---|---|---|---|---|---|"]
     for r in rows:
-        tops.append(f"**`{r['estimator']}`**, {r['version']}: " + ", ".join(
-            f"`{src}` {n}" for src, n in r["top_lines"]))
+        v = f" {r['version']} |" if versions else ""
+        out.append(f"| `{r['estimator']}` |{v} {r['fusions']} | {r['instructions']} | "
+                   f"{r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | "
+                   f"{r['latency_min_us']:.0f} | {r['latency_median_us']:.0f} |")
+    if peer:
+        out.append(f"| PoseLib `refine_generalized_relative_pose` (same problem, constrained "
+                   f"start) |{' |' if versions else ''} | | | | {peer['latency_min_us']:.0f} | "
+                   f"{peer['latency_median_us']:.0f} |")
+    return "\n".join(out)
+
+
+def batched_table(batched, versions=False):
+    """Markdown table of the rows of :func:`batched_compile` (timed)."""
+    vh, vs = (" version |", "---|") if versions else ("", "")
+    return "\n".join(
+        [f"| dtype |{vh} problems | fusions | HLO instructions | compile + first call "
+         "(s) | per problem (µs) |",
+         f"|---|{vs}---|---|---|---|---|"]
+        + [f"| {b['dtype']} |{' ' + b['version'] + ' |' if versions else ''} {b['problems']} | "
+           f"{b['fusions']} | {b['instructions']} | {b['compile_and_first_s']:.2f} | "
+           f"{b['per_problem_us']:.1f} |" for b in batched])
+
+
+def _top_lines(rows, versions=False):
+    return "\n\n".join(
+        f"**`{r['estimator']}`**{', ' + r['version'] if versions else ''}: " + ", ".join(
+            f"`{src}` {n}" for src, n in r["top_lines"]) for r in rows)
+
+
+def page(args, rows, batched, peer, profiles, suite):
+    """The benchmark page, ``(intro, sections, results)``: this commit's figures only
+    (the rows of a ``--before`` version go to :func:`comparison`, never to the page)."""
+    rows = [r for r in rows if r["version"] == NOW]
+    batched = [b for b in batched if b["version"] == NOW]
     intro = (f"One problem of {args.points} correspondences (float64, 1 px; for the robust "
              f"estimator one with {args.outliers:.0%} of them wrong), each public "
-             f"estimator through "
-             f"`jax.jit(..., compiler_options=COMPILER_OPTIONS)` of its version. Fusions: "
-             f"the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the optimized HLO "
-             f"(each one kernel, once per loop iteration where inside a loop); "
-             f"instructions: every instruction of the optimized HLO module. Trace and "
-             f"lower after `jax.clear_caches()`; trace, lower and compile times the least "
-             f"of {args.compiles} compiles, the versions taking turns. Latency over "
-             f"{args.calls} calls of the "
+             f"estimator through `jax.jit(..., compiler_options=COMPILER_OPTIONS)`. "
+             f"Fusions: the `kLoop`, `kInput`, `kOutput` and `kCustom` fusions of the "
+             f"optimized HLO (each one kernel, once per loop iteration where inside a "
+             f"loop); instructions: every instruction of the optimized HLO module. Trace "
+             f"and lower after `jax.clear_caches()`; trace, lower and compile times the "
+             f"least of {args.compiles} compiles. Latency over {args.calls} calls of the "
              f"compiled program, the programs taking turns.")
-    print(table)
-    print(btable)
-    pipes = [r for r in rows if r["estimator"] == "estimate_relative_pose"]
-    runs = ", ".join(f"{r['kernels_per_call']:.0f} kernels in {r['latency_min_us']:.0f} µs "
-                     f"({r['version']})" for r in pipes)
-
-    def change(name):
-        a, b = [r for r in rows if r["estimator"] == name]
-        return (f"`{name}` {a['fusions']} to {b['fusions']} fusions "
-                f"({b['fusions'] / a['fusions'] - 1:+.0%}), XLA compile {a['compile_s']:.2f} "
-                f"to {b['compile_s']:.2f} s ({b['compile_s'] / a['compile_s'] - 1:+.0%})")
-
-    moved = "" if len(versions) < 2 else (
-        "fusions and compile times before and after: " + "; ".join(
-            change(n) for n in ("estimate_relative_pose", "estimate_relative_pose_robust"))
-        + " (the [design notes](../design.md#the-xlacpu-cost-model) on what sets the "
-        "compile time). ")
-    why = (f"Where a target is missed: {moved}"
-           f"One call of the pipeline runs "
-           f"{runs}; the count of kernels alone does not set the latency (the "
+    runs = ", ".join(f"{r['kernels_per_call']:.0f} kernels in {r['latency_min_us']:.0f} µs"
+                     for r in rows if r["estimator"] == "estimate_relative_pose")
+    why = (f"Where a target is missed: one call of the pipeline runs {runs}; the count of "
+           f"kernels alone does not set the latency (the "
            f"[design notes](../design.md#the-xlacpu-cost-model) measure fewer kernels "
-           f"per call running no faster). The throughput figures are where the time "
-           f"goes below.")
-    now = {b["dtype"]: b for b in batched if b["version"] == "this commit"}
+           f"per call running no faster, and say what sets the compile time). The "
+           f"throughput figures are where the time goes below.")
+    now = {b["dtype"]: b for b in batched}
     if {"float32", "float64"} <= set(now):
         f32, f64 = now["float32"], now["float64"]
         why += (f" The batched float32 program has {f32['fusions']} fusions and "
@@ -547,13 +569,13 @@ def main(argv=None):
                 f"{rest:.0f} s running, in Python and in the processes that "
                 f"tests start (the longest tests in [The test suite](#the-test-suite)).")
     sections = [("Targets", targets(rows, batched, peer, suite) + "\n\n" + why),
-                ("Programs", table)]
+                ("Programs", programs_table(rows, peer))]
     if batched:
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
-                         f"on {args.batch} problems over {len(jax.devices())} CPU devices "
-                         f"(`batch_size=32`): the first call (trace, compile, run; the least "
-                         f"of {args.compiles}, the versions taking turns) and the best of six "
-                         f"calls after it, the rows' calls interleaved.\n\n" + btable))
+                         f"on {batched[0]['problems']} problems over {len(jax.devices())} CPU "
+                         f"devices (`batch_size=32`): the first call (trace, compile, run; "
+                         f"the least of {args.compiles}) and the best of six calls after "
+                         f"it, the rows' calls interleaved.\n\n" + batched_table(batched)))
     if suite:
         sections.append(("The test suite", "`python -m pytest` (the repository's options: "
                          "a worker per core), each test's time summed by a plugin "
@@ -567,7 +589,7 @@ def main(argv=None):
     sections.append(("Source lines with the most kernels", "The fusions of the optimized "
                      "program counted by the innermost line of the library that their "
                      "operations come from (the HLO's stack frames): where the program's "
-                     "size comes from.\n\n" + "\n\n".join(tops)))
+                     "size comes from.\n\n" + _top_lines(rows)))
     ptabs = []
     for pr in profiles:
         ptabs.append(f"**`{pr['estimator']}`**{' (half the matches wrong)' if 'robust' in pr['estimator'] else ''}: "
@@ -576,15 +598,69 @@ def main(argv=None):
                      "| kernels of (innermost functions) | share of the kernel time |\n|---|---|\n"
                      + "\n".join(f"| `{k}` | {v / pr['kernel_us']:.1%} |" for k, v in pr["top"]))
     sections.append(("Where the time goes", "Each kernel's time in a `jax.profiler` trace of "
-                     "five calls of this commit's program, summed by the innermost two "
+                     "five calls of the program, summed by the innermost two "
                      "functions of the library it comes from (`(no source)`: copies and "
                      "other kernels XLA adds). The profiler's cost per kernel inflates the "
                      "total and the share of many small kernels; the ranking is what "
                      "matters.\n\n" + "\n\n".join(ptabs)))
-    write_page("program_size", "Program size", intro, sections,
-               dict(rows=rows, batched=batched, poselib=peer, profiles=profiles, suite=suite,
-                    config={k: v for k, v in vars(args).items() if k != "argv"}),
-               page_dir=args.page_dir, argv=[__file__, *args.argv])
+    results = dict(rows=rows, batched=batched, poselib=peer, profiles=profiles, suite=suite,
+                   config={k: v for k, v in vars(args).items() if k != "argv"})
+    return intro, sections, results
+
+
+def comparison(args, rows, batched, peer=None):
+    """This commit against the ``--before`` version (markdown; None without one): every
+    table with a version column, the change of fusions and compile times, and the
+    kernels per call of the pipeline. A development check: printed and written to
+    ``--out``, never to the benchmark page."""
+    if not any(r["version"] != NOW for r in rows):
+        return None
+
+    def change(name):
+        a, b = [r for r in rows if r["estimator"] == name]
+        return (f"`{name}` {a['fusions']} to {b['fusions']} fusions "
+                f"({b['fusions'] / a['fusions'] - 1:+.0%}), XLA compile {a['compile_s']:.2f} "
+                f"to {b['compile_s']:.2f} s ({b['compile_s'] / a['compile_s'] - 1:+.0%})")
+
+    runs = ", ".join(f"{r['kernels_per_call']:.0f} kernels in {r['latency_min_us']:.0f} µs "
+                     f"({r['version']})" for r in rows if r["estimator"] == "estimate_relative_pose")
+    parts = [f"# Program size: this commit against {args.before}", "",
+             f"Both versions measured in this process, the versions taking turns (trace, "
+             f"lower and compile times the least of {args.compiles} compiles; latency over "
+             f"{args.calls} calls, the programs taking turns).", "",
+             "Fusions and compile times before and after: " + "; ".join(
+                 change(n) for n in ("estimate_relative_pose", "estimate_relative_pose_robust"))
+             + f". One call of the pipeline runs {runs}.", "",
+             "## Programs", "", programs_table(rows, peer, versions=True), ""]
+    if batched:
+        parts += ["## The batched pipeline", "", batched_table(batched, versions=True), ""]
+    parts += ["## Source lines with the most kernels", "", _top_lines(rows, versions=True), ""]
+    return "\n".join(parts)
+
+
+def write_outputs(args, rows, batched, peer, profiles, suite):
+    """``--out``: ``summary.md`` (the page's sections), ``run.json`` (every row, both
+    versions with ``--before``) and with ``--before`` ``before_after.md`` (also
+    printed); the benchmark page only with ``--page-dir``."""
+    import json
+
+    intro, sections, results = page(args, rows, batched, peer, profiles, suite)
+    before = comparison(args, rows, batched, peer)
+    print(before or "\n\n".join(f"## {h}\n\n{body}" for h, body in sections
+                                  if h in ("Targets", "Programs", "The batched pipeline")))
+    argv = [__file__, *args.argv]
+    os.makedirs(args.out, exist_ok=True)
+    atomic_write(os.path.join(args.out, "summary.md"), "\n".join(
+        [intro, ""] + [f"## {h}\n\n{body.strip()}\n" for h, body in sections]))
+    if before:
+        atomic_write(os.path.join(args.out, "before_after.md"), before)
+    config = {k: v for k, v in vars(args).items() if k != "argv"}
+    atomic_write(os.path.join(args.out, "run.json"), json.dumps(
+        dict(stamp=stamp(argv), rows=rows, batched=batched, poselib=peer, profiles=profiles,
+             suite=suite, config=config), indent=1, default=str) + "\n")
+    print(f"wrote {os.path.relpath(args.out, os.getcwd())}/")
+    write_page("program_size", "Program size", intro, sections, results,
+               page_dir=args.page_dir, argv=argv)
 
 
 if __name__ == "__main__":

@@ -241,3 +241,85 @@ def test_colmap_database_to_poses(tmp_path):
         assert sum(len(g["rows"]) for g in p["inlier_matches"]) == p["num_inliers"] > 50
     summary = json.loads((out / "run.json").read_text())["summary"]
     assert summary["gem_jax"]["success"] == 1.0
+
+
+def test_no_page_unless_asked(tmp_path):
+    """Every script's default run writes under ``--out`` only: ``--page-dir`` defaults to
+    none, and :func:`_report.write_page` without a folder writes nothing."""
+    import _report
+
+    assert noise_sweep.parse_args([]).page_dir is None
+    assert benchmark.parse_args([]).page_dir is None
+    s = _report.write_page("no_such_page", "T", "intro", [("A", "| a |")], {}, argv=["x.py"])
+    assert s["command"] == "python x.py"
+    assert not any(os.path.exists(p) for p in _report.page_paths("no_such_page"))
+    _report.write_page("no_such_page", "T", "intro", [("A", "| a |")], {"a": 1},
+                       page_dir=str(tmp_path), argv=["x.py"])
+    assert sorted(os.listdir(tmp_path)) == ["no_such_page.json", "no_such_page.md"]
+
+
+@pytest.fixture
+def program_size():
+    """``experiments/program_size.py``, imported with its settings of XLA_FLAGS and
+    float64 undone for the other tests."""
+    import jax
+
+    flags, x64 = os.environ.get("XLA_FLAGS"), jax.config.jax_enable_x64
+    try:
+        import program_size as ps
+    finally:
+        if flags is None:
+            os.environ.pop("XLA_FLAGS", None)
+        else:
+            os.environ["XLA_FLAGS"] = flags
+        jax.config.update("jax_enable_x64", x64)
+    return ps
+
+
+def test_program_size_page_has_this_commit_only(program_size, tmp_path):
+    """The program-size page from a made-up run with ``--before``: the page and its JSON
+    carry this commit's figures only; the comparison goes to ``--out``."""
+    import argparse
+
+    ps = program_size
+    names = ["linear_17pt", "constrained_17pt", "refine", "estimate_relative_pose",
+             "estimate_relative_pose_robust"]
+
+    def rows(versions):
+        return [dict(version=v, estimator=n, fusions=100 + 10 * i + j, instructions=1000 + i,
+                     trace_lower_s=0.5, compile_s=1.0 + j, top_lines=[(f"_m.py:{i}", 3)],
+                     latency_min_us=100.0, latency_median_us=120.0, kernels_per_call=50.0)
+                for j, v in enumerate(versions) for i, n in enumerate(names)]
+
+    def batched(versions):
+        return [dict(version=v, dtype=d, problems=64, compile_and_first_s=2.0, fusions=300,
+                     instructions=9000, qr_fusions=0, per_problem_us=40.0)
+                for v in versions for d in ("float64", "float32")]
+
+    profiles = [dict(estimator="estimate_relative_pose", kernels_per_call=50.0,
+                     kernel_us=100.0, top=[("f (in g)", 60.0)])]
+    both = ["before (abc1234)", ps.NOW]
+    out, pages = tmp_path / "out", tmp_path / "pages"
+    args = argparse.Namespace(points=30, outliers=0.25, calls=8, before="abc1234", compiles=1,
+                              batch=64, suite=False, out=str(out), page_dir=str(pages),
+                              argv=[])
+    ps.write_outputs(args, rows(both), batched(both), None, profiles, None)
+    page = (pages / "program_size.md").read_text()
+    assert "abc1234" not in page and "before" not in page.lower()
+    assert "| `estimate_relative_pose` | 131 |" in page and "## Targets" in page
+    data = json.loads((pages / "program_size.json").read_text())
+    assert {r["version"] for r in data["results"]["rows"] + data["results"]["batched"]} == {ps.NOW}
+    compared = (out / "before_after.md").read_text()
+    assert "| `estimate_relative_pose` | before (abc1234) | 130 |" in compared
+    assert "130 to 131 fusions" in compared
+    run = json.loads((out / "run.json").read_text())
+    assert {r["version"] for r in run["rows"]} == set(both)
+    assert "abc1234" not in (out / "summary.md").read_text()
+
+    # Without --before: no comparison; no --page-dir: no page.
+    out2 = tmp_path / "out2"
+    args.before, args.out, args.page_dir = None, str(out2), None
+    ps.write_outputs(args, rows([ps.NOW]), batched([ps.NOW]), None, profiles, None)
+    assert sorted(os.listdir(out2)) == ["run.json", "summary.md"]
+    with pytest.raises(SystemExit):
+        ps.main(["--before", "abc1234", "--page-dir", str(pages)])
