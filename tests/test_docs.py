@@ -1,6 +1,7 @@
 """The README and the documentation: every ``python`` block runs as it stands, the site
 builds in strict mode, the API reference lists every public name, the README is short
-and its headline table is the one the benchmark pages give."""
+and its headline table and the hand-written pages' figures are the ones the benchmark
+pages give."""
 
 import glob
 import importlib.util
@@ -118,6 +119,45 @@ def test_headline_table_from_a_tiny_page(tmp_path):
     rows = report.rows(str(tmp_path), link="x/")
     assert rows[2] == ("| [refinement from the same start, 1 px, 7 problems](x/noise_sweep.md) "
                        "| 1.000 · 0.0123° | 0.857 · 0.0456° | — |")
+
+
+def test_figures_in_the_pages_are_the_benchmark_pages():
+    """Every figure marker of a hand-written page holds what its benchmark page's JSON
+    gives and names a figure of ``report.FIGURES`` that the JSON has; every figure of
+    the table is used somewhere."""
+    used, problems = set(), []
+    for page in report.pages():
+        with open(os.path.join(ROOT, page)) as fh:
+            text = fh.read()
+        used |= {m["name"] for m in report.FIG.finditer(text)}
+        _, stale, broken = report.fill(text)
+        problems += [f"{page}:{n}: {name} is {old!r}, the JSON gives {new!r}"
+                     for n, name, old, new in stale]
+        problems += [f"{page}:{n}: {msg}" for n, msg in broken]
+    assert not problems, "\n".join(problems) + "\n(python experiments/report.py rewrites them)"
+    assert set(report.FIGURES) == used, f"figures no page uses: {set(report.FIGURES) - used}"
+
+
+def test_figure_markers_on_a_tiny_page(tmp_path):
+    """The figure filler on a page of its own: a right figure stays, a stale one is
+    rewritten and reported; a figure the table or the JSON lacks, a marker left open and
+    one that opens a line (Markdown would end the paragraph there) are reported as
+    broken."""
+    import json
+
+    (tmp_path / "scaling.json").write_text(json.dumps(dict(stamp={}, results=dict(
+        hopeless=[dict(n=100, samples=1234)]))))
+    fig = "<!-- fig:scaling:hopeless.samples@{} -->{}<!-- /fig -->"
+    text = "\n".join([f"a {fig.format(100, '1,234')} b", f"c {fig.format(100, '999')} d",
+                      f"e {fig.format(1000, '1')}", "f <!-- fig:scaling:nothing -->1<!-- /fig -->",
+                      "g <!-- fig:scaling:hopeless.samples@100 -->1",
+                      "  " + fig.format(100, "1,234"), ""])
+    new, stale, broken = report.fill(text, str(tmp_path))
+    assert stale == [(2, "scaling:hopeless.samples@100", "999", "1,234")]
+    assert [n for n, _ in broken] == [3, 4, 5, 6], broken
+    lines = new.splitlines()
+    assert lines[:2] == [f"a {fig.format(100, '1,234')} b", f"c {fig.format(100, '1,234')} d"]
+    assert lines[2:] == text.splitlines()[2:]
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None,
