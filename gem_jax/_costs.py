@@ -1,11 +1,11 @@
 """The costs of a pose on line correspondences: the algebraic residual of the GEM
 constraint and the first-order (Sampson) bearing error, with their 6×6 normal
-equations in the gauge-free chart (:func:`gem_jax.pose_retract`).
+equations in the gauge-free chart ([`gem_jax.pose_retract`][]).
 
 A ray is a line *and* a pivot: the point about which its direction is perturbed by
 noise, its camera centre. Where the caller gives the camera centres (``origins1``,
 ``origins2``) they are the pivots; otherwise the points where the two lines of a pair
-come closest stand in for them (:func:`pivots`).
+come closest stand in for them ([`gem_jax.pivots`][]).
 """
 
 import jax
@@ -26,8 +26,27 @@ def algebraic_residuals(
     R: Float[Array, "3 3"], t: Float[Array, "3"],
     lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"],
 ) -> Float[Array, " n"]:
-    """``l2ᵀ 𝓔(R, t) l1`` (N,) (eq. 2), computed without forming 𝓔; units of length
-    for unit directions."""
+    """The algebraic residuals ``l2ᵀ 𝓔(R, t) l1`` of the generalized epipolar
+    constraint at a pose.
+
+    The paper's eq. 2 with ``𝓔 = [[[t]× R, R], [R, 0]]``, computed without forming
+    ``𝓔``: ``d2ᵀ [t]× R d1 + d2ᵀ R m1 + m2ᵀ R d1``, zero where the line ``l2`` meets
+    ``l1`` moved into frame 2 (``X2 = R X1 + t``). The cost of
+    ``refine(..., cost="algebraic")`` and, summed in squares, of the linear stage
+    ([`gem_jax.linear_17pt`][]).
+
+    **Arguments:**
+
+    - `R`: (3, 3) float, the rotation from frame 1 to frame 2.
+    - `t`: (3,) float, the translation, in the lines' unit of length.
+    - `lines1`: (N, 6) float Plücker lines ``(d, m)``, ``m = c × d``, in frame 1.
+    - `lines2`: (N, 6) float, the corresponding lines in frame 2.
+
+    **Returns:**
+
+    (N,) float residuals, in units of length for unit directions (the lines are used
+    as given, not normalized). No checks: shapes must match.
+    """
     d1, m1, d2, m2 = (V.cols(x) for x in (lines1[:, :3], lines1[:, 3:], lines2[:, :3], lines2[:, 3:]))
     Rd1 = V.mv(R, d1)
     return V.dot(d2, V.add(V.cross(V.const(t), Rd1), V.mv(R, m1))) + V.dot(m2, Rd1)
@@ -36,7 +55,7 @@ def algebraic_residuals(
 def _coplanarity(R, t, d1, d2, p1, p2):
     """Ray 1 in frame 2 (direction ``a = R d1``, pivot ``R p1 + t``; ``u = R p1``) and
     the baseline ``q = t + u − p2`` from pivot 2 to it; returns ``(d2, a, u, q)``, on
-    (N, 3) arrays or, where ``d1`` is one, on tuple-vectors (:mod:`gem_jax._columns`)."""
+    (N, 3) arrays or, where ``d1`` is one, on tuple-vectors (``gem_jax._columns``)."""
     if isinstance(d1, tuple):
         a, u = V.mv(R, d1), V.mv(R, p1)
         return d2, a, u, V.add(V.const(t), u, V.scale(-1.0, p2))
@@ -66,7 +85,7 @@ def behind(R, t, d1, d2, p1, p2, min_parallax):
     exceeds ``min_parallax``. Below that angle the sign of a depth is noise (distant
     points, zero baseline) and nothing is claimed. Meaningful where the pivots are the
     camera centres (the ``origins``). With ``c = a · d2``, ``(1 − c²) λ1 = c (q·d2) −
-    q·a`` and ``(1 − c²) λ2 = q·d2 − c (q·a)`` (``a``, ``q``: :func:`sampson`)."""
+    q·a`` and ``(1 − c²) λ2 = q·d2 − c (q·a)`` (``a``, ``q``: ``sampson``)."""
     d2, a, _, q = _coplanarity(R, t, d1, d2, p1, p2)
     return _behind(a, d2, _dot(q, d2), _dot(q, a), min_parallax)
 
@@ -75,8 +94,8 @@ def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
     """Sampson residuals (N,) and, if asked, their derivatives (N, 6) with respect to
     ``(δt, ω)`` with ``t → t + δt`` and ``R → exp([ω]×) R`` (world-frame rotation);
     the directions and pivots ``d1``, ``d2``, ``p1``, ``p2`` as (N, 3) arrays or as
-    tuple-vectors (:mod:`gem_jax._columns`). With ``min_parallax`` (and no Jacobian) the
-    residuals and :func:`behind`, from the same intermediate products.
+    tuple-vectors (``gem_jax._columns``). With ``min_parallax`` (and no Jacobian) the
+    residuals and ``behind``, from the same intermediate products.
 
     With ``a = R d1``, ``u = R p1`` and the pivot baseline ``q = t + u − p2``: the
     constraint is ``num = q · (a × d2)`` (coplanarity), and because ``a · (d2 × q)``
@@ -84,11 +103,10 @@ def sampson(R, t, d1, d2, p1, p2, jacobian, min_parallax=None):
     ``den² = ‖q × d2‖² + ‖q × a‖² − 2 num² = 2‖q‖² − (q·d2)² − (q·a)² − 2 num²``.
 
     The residuals alone are computed in the form of ``d1`` (tuple-vectors: one
-    elementwise kernel, measured 1.3× faster than arrays for the robust estimator's
-    scores of 768 poses on 24 correspondences), the derivatives on (N, 3) arrays
-    (``R`` applied as a product: measured 2× faster than tuple-vectors, on one
-    problem and vmapped over 32, with :data:`gem_jax.COMPILER_OPTIONS`,
-    ``docs/design.md``).
+    elementwise kernel, the faster form for the robust estimator's many scores), the
+    derivatives on (N, 3) arrays (``R`` applied as a product, the faster form there
+    with [`gem_jax.COMPILER_OPTIONS`][]; ``docs/design.md``, "Dots where they replace
+    kernels").
     """
     if jacobian:
         d1, d2, p1, p2 = (jnp.stack(x, -1) if isinstance(x, tuple) else x
@@ -122,17 +140,36 @@ def geometric_residuals(
     lines1: Float[Array, "n 6"], lines2: Float[Array, "n 6"],
     p1: Float[Array, "n 3"], p2: Float[Array, "n 3"],
 ) -> Float[Array, " n"]:
-    """First-order (Sampson) bearing error of the generalized epipolar constraint (rad).
+    """The geometric residuals: the first-order (Sampson) bearing error of the
+    generalized epipolar constraint, in radians.
 
     The noise model: each line's direction ``d`` is perturbed in its tangent plane
-    while the line pivots about a point ``p`` on it (``p1``, ``p2`` (N, 3): points on
-    ``lines1``, ``lines2``: the camera centres, see :func:`pivots`; the moments are
-    then ``p × d``). The residual is ``d2ᵀ F d1`` with
-    ``F = [t]× R + R [p1]× − [p2]× R``, and its Sampson error is
-    ``d2ᵀ F d1 / ‖(P1 Fᵀ d2, P2 F d1)‖`` with ``P = I − d dᵀ``: the distance (in
-    radians of bearing) to the nearest pair of rays that satisfies the constraint, to
-    first order. Closed form (see :func:`sampson`); at 1 px of an 800 px camera it is
-    within a fraction of a percent of the exact angular error.
+    while the line pivots about a point ``p`` on it, its camera centre. With
+    ``a = R d1`` and the pivot baseline ``q = t + R p1 − p2`` (``X2 = R X1 + t``), the
+    constraint is the coplanarity ``num = q · (a × d2)`` (equivalently ``d2ᵀ F d1``
+    with ``F = [t]× R + R [p1]× − [p2]× R``: eq. 2 for the moments ``p × d``), and the
+    residual is its Sampson error ``num / √(2‖q‖² − (q·d2)² − (q·a)² − 2 num²)``: the
+    distance, in radians of bearing, to the nearest pair of rays that satisfies the
+    constraint, to first order. A pair whose pivot baseline vanishes (``q = 0``)
+    constrains nothing and gives 0. The cost of [`gem_jax.refine`][]
+    (``cost="geometric"``) and the inlier test of
+    [`gem_jax.estimate_relative_pose_robust`][]; the design notes ("The
+    maximum-likelihood floor and the pivot") derive it.
+
+    **Arguments:**
+
+    - `R`: (3, 3) float, the rotation from frame 1 to frame 2.
+    - `t`: (3,) float, the translation, in the unit of the pivots.
+    - `lines1`: (N, 6) float lines in frame 1 with unit directions; only the
+      directions ``d1`` are read (the pivots place the lines).
+    - `lines2`: (N, 6) float, the corresponding lines in frame 2, unit directions.
+    - `p1`: (N, 3) float, a point on each line of `lines1` about which it pivots: its
+      camera centre, as [`gem_jax.pivots`][] returns it.
+    - `p2`: (N, 3) float, the same for `lines2`.
+
+    **Returns:**
+
+    (N,) float residuals in radians (signed). No checks: shapes must match.
     """
     return sampson(R, t, lines1[:, :3], lines2[:, :3], p1, p2, False)
 
@@ -146,12 +183,28 @@ def _foot(lines, c):
 
 
 def pivots(lines1, lines2, origins=None):
-    """The pivots ``(p1, p2)`` of the geometric cost: the given camera centres
-    ``origins = (origins1, origins2)`` moved onto their lines (a no-op for centres
-    that lie on them), or, without origins, the points where the two lines of each
-    pair come closest when overlaid. The latter is the camera centre for locally
-    central correspondences (the same camera in both frames) but not for
-    cross-camera ones, whose cost is then pivoted about the wrong points."""
+    """The pivots of the geometric cost: the points about which each pair's rays turn
+    under bearing noise.
+
+    With the camera centres, each moved onto its line (a no-op for a centre that lies
+    on it); without them, the points where the two lines of each pair come closest
+    when overlaid in one frame (their foot points where they are nearly parallel).
+    The latter is the camera centre for locally central correspondences (the same
+    camera in both frames) but not for cross-camera ones, whose cost is then pivoted
+    about the wrong points: pass the origins where they are known.
+
+    **Arguments:**
+
+    - `lines1`: (N, 6) float Plücker lines ``(d, m)`` in frame 1, unit directions.
+    - `lines2`: (N, 6) float, the corresponding lines in frame 2, unit directions.
+    - `origins`: ``(origins1, origins2)``, each (N, 3) float, the rays' camera centres
+      in their rig frames ([`gem_jax.rays_from_rig`][]), or None (default).
+
+    **Returns:**
+
+    ``(p1, p2)``, each (N, 3) float: points on `lines1` and `lines2`, the `p1`, `p2`
+    of [`gem_jax.geometric_residuals`][].
+    """
     if origins is None:
         return line_points_near_each_other(lines1, lines2)
     p = jax.vmap(_foot)(jnp.stack([lines1, lines2]), jnp.stack(origins))  # both at once
@@ -167,8 +220,8 @@ def chart_transform(R, Gamma):
 def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
     """``(R, t) -> (cost, H, g)`` of the weighted Sampson cost in the chart at
     ``(R, t)``; ``data = (d1, d2, p1, p2, sqrt(w))``, the first four (N, 3) arrays or
-    tuple-vectors (:func:`sampson`). With a
-    robust ``loss`` (:mod:`gem_jax._losses`, scale ``√s2`` in radians) the cost is
+    tuple-vectors (``sampson``). With a
+    robust ``loss`` (``gem_jax._losses``, scale ``√s2`` in radians) the cost is
     ``Σ w ρ(r²)`` and ``(H, g)`` the normal equations of iteratively reweighted
     least squares, the weights ``w ρ'(r²)`` taken at ``(R, t)``: ``g`` is then the
     exact gradient of half the cost, so that its fixed points are the robust cost's
@@ -192,7 +245,7 @@ def geometric_normal_eq(data, Gamma, loss="squared", s2=None):
 
 def baseline_moments(p1, p2, w):
     """Weighted moments ``(s, m1, m2, C)`` of the pivots (N, 3) for
-    :func:`mean_baseline2`: ``s = mean(‖p1‖² + ‖p2‖²)``, ``m1``, ``m2`` the mean pivots,
+    ``mean_baseline2``: ``s = mean(‖p1‖² + ‖p2‖²)``, ``m1``, ``m2`` the mean pivots,
     ``C = mean(p1 p2ᵀ)``."""
     wn = w / jnp.sum(w)
     s = jnp.sum(wn * (jnp.sum(p1 * p1, -1) + jnp.sum(p2 * p2, -1)))
@@ -200,8 +253,8 @@ def baseline_moments(p1, p2, w):
 
 
 def mean_baseline2(R, t, moments):
-    """``mean ‖t + R p1 − p2‖²`` over the correspondences, from :func:`baseline_moments`:
-    the squared length of each pair's pivot baseline (``q`` of :func:`sampson`), which
+    """``mean ‖t + R p1 − p2‖²`` over the correspondences, from ``baseline_moments``:
+    the squared length of each pair's pivot baseline (``q`` of ``sampson``), which
     for locally central pairs is the baseline of their camera between the frames,
     ``t + R c − c``. Zero exactly at the spurious ``(I, 0)`` of locally central data."""
     s, m1, m2, C = moments
@@ -216,10 +269,10 @@ def algebraic_normal_eq(M, Gamma, moments=None):
     """The algebraic objective ``xᵀ P x`` with ``x = pose_vector(R, t)``, divided by
     ``mean_baseline2(R, t, moments)`` when ``moments`` are given (the normalized
     objective), as its 6×6 normal equations: N-independent iterations. ``M``: the
-    :func:`moment_form` of the lines, ``P`` itself (float64) or a factor ``F`` with
+    ``moment_form`` of the lines, ``P`` itself (float64) or a factor ``F`` with
     ``FᵀF = P`` (float32), for which the objective is the sum of squares ``‖F x‖²``:
-    in float32 ``xᵀ P x`` loses ~5 % of the cost at 1 px to rounding and the
-    iterations do not settle (``docs/reliability.md``)."""
+    in float32 ``xᵀ P x`` loses digits to cancellation and the iterations do not
+    settle (``docs/reliability.md``, "float32 against float64")."""
 
     def vec(R, t):
         x = pose_vector(R, t)
@@ -239,12 +292,12 @@ def algebraic_normal_eq(M, Gamma, moments=None):
 
 
 def moment_form(l1, l2, w, P=None):
-    """What :func:`algebraic_normal_eq` takes: the moment matrix ``P = Σ w a aᵀ`` over
-    the rows ``a`` of :func:`gem_jax._gem.design_matrix` in float64, and in float32
+    """What ``algebraic_normal_eq`` takes: the moment matrix ``P = Σ w a aᵀ`` over
+    the rows ``a`` of ``gem_jax._gem.design_matrix`` in float64, and in float32
     an ``F`` with ``FᵀF = P`` from a QR factorization of the weighted rows
-    (:func:`gem_jax._linalg.qr_r`; measured 11 µs per problem more than forming ``P``
-    on this CPU, which float64 does not need); ``P``: that form, when the caller has
-    it (the linear stage's :class:`gem_jax._linear.LinearSystem`)."""
+    (``gem_jax._linalg.qr_r``; dearer than forming ``P``, which float64 does not
+    need); ``P``: that form, when the caller has it (the linear stage's
+    ``gem_jax._linear.LinearSystem``)."""
     if P is not None:
         return P
     if factored(l1.dtype):
@@ -263,8 +316,8 @@ def residuals(cost, R, t, l1, l2, p1, p2):
 def cost_in_chart(cost, loss="squared"):
     """The objective in the chart at ``(R, t)`` as a differentiable function of the
     data ``theta = (l1, l2, w, gauge, p1, p2, s2)``, for the implicit-function
-    derivative (:func:`gem_jax._lsq.at_solution`): ``½ Σ w ρ(r²)`` with the robust
-    ``loss`` at scale ``√s2`` (:mod:`gem_jax._losses`), the exact objective, so that the
+    derivative (``gem_jax._lsq.at_solution``): ``½ Σ w ρ(r²)`` with the robust
+    ``loss`` at scale ``√s2`` (``gem_jax._losses``), the exact objective, so that the
     derivative is that of its minimizer (the reweighting's weights are not held)."""
 
     def fn(xi, R, t, Gamma, theta):
@@ -284,7 +337,7 @@ def residual_fn(cost):
     """``(ξ, args) -> residuals`` for optimistix, in the chart at ``(R0, t0)``.
 
     The geometric one has a custom JVP with respect to ``ξ``: the closed-form Sampson
-    derivatives of :func:`sampson` chained with the chart's, so that optimistix's
+    derivatives of ``sampson`` chained with the chart's, so that optimistix's
     ``jax.linearize`` keeps six (N,) columns and each Jacobian-vector product is N
     multiply-adds, instead of differentiating the Sampson error's arithmetic
     (derivatives with respect to the data, for the implicit-function adjoint, go

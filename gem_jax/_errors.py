@@ -5,9 +5,10 @@ Two layers of errors, as in optimistix:
 - structural problems (shapes, dtypes, too few correspondences) raise ``ValueError``
   in Python, naming the argument; shapes are static, so this also fires under ``jax.jit``;
 - value problems (NaN, degenerate geometry, no convergence) are returned as a
-  :class:`RESULTS` code; with ``throw=True`` the estimators raise through
-  ``eqx.error_if`` (also under ``jit``), with ``throw=False`` the code is returned per
-  problem so that one bad problem cannot abort a vmapped batch.
+  [`gem_jax.RESULTS`][] code; with ``throw=True`` the estimators raise
+  ``equinox.EquinoxRuntimeError`` (through ``eqx.error_if`` under ``jit``), with
+  ``throw=False`` the code is returned per problem so that one bad problem cannot abort
+  a vmapped batch.
 """
 
 import jax.numpy as jnp
@@ -16,39 +17,62 @@ import optimistix as optx
 
 
 class RESULTS(optx.RESULTS):  # pyright: ignore
-    """Outcome of an estimator. Extends ``optimistix.RESULTS``.
+    """The result codes of the estimators: the ``result`` field of every estimate.
+
+    An ``equinox.Enumeration`` extending ``optimistix.RESULTS``. Value problems (NaN
+    input, degenerate geometry, no convergence) are reported here rather than raised, so
+    that one bad problem cannot abort a batch under ``jax.vmap``: with ``throw=True`` an
+    estimator raises ``equinox.EquinoxRuntimeError`` with the code's message (also
+    under ``jax.jit``), with ``throw=False`` it returns the code. Structural problems
+    (shapes, dtypes, too few correspondences, bad static options) raise ``ValueError``
+    at trace time instead. Compare with ``est.result == gj.RESULTS.successful``;
+    [`gem_jax.result_names`][] turns codes into names. Every code except
+    ``successful`` and ``nonlinear_max_steps_reached`` comes with a NaN pose (and
+    matrix and cost): a failure never returns a plausible-looking pose.
+
+    **Codes:**
 
     - ``successful``: the estimate is valid.
-    - ``nonfinite_input``: the input lines (or weights, or the initial pose) hold NaN or
-      inf; the returned pose is NaN.
-    - ``degenerate_lines``: a line has a (near) zero-length direction.
-    - ``rank_deficient``: the correspondences do not determine the pose (too many
-      lines are degenerate, or the linear system has too large a null space, or two
-      poses fit them exactly).
-    - ``nonfinite_estimate``: the computation produced NaN/inf from finite input.
-    - ``too_few_inliers`` (robust estimator): no camera pair has the five
-      correspondences a sample needs, or the best pose explains fewer than
-      ``min_inliers``, or no more than chance does (as many as among rearranged
-      wrong matches: frames that share no scene); (:func:`refine` with
-      ``loss="tls"``) fewer than 6 correspondences end within ``loss_scale``.
-    - ``bad_threshold`` (robust estimator): the inlier threshold is not positive.
+    - ``nonfinite_input``: the input lines (rows of nonzero weight), weights, origins or
+      initial pose hold NaN or inf; every estimator.
+    - ``degenerate_lines``: a line of nonzero weight has a (near) zero-length
+      direction; every estimator.
+    - ``rank_deficient``: the correspondences do not determine the pose through the
+      linear system (too large a null space, e.g. an axial rig with locally central
+      rays, or two poses that fit exactly); [`gem_jax.linear_17pt`][] and the
+      estimators started from it ([`gem_jax.constrained_17pt`][],
+      [`gem_jax.estimate_relative_pose`][]).
+    - ``nonfinite_estimate``: the computation produced NaN or inf from finite input;
+      every estimator.
+    - ``too_few_inliers``: [`gem_jax.estimate_relative_pose_robust`][], where no camera
+      pair has the five correspondences a sample needs, or the best pose explains
+      fewer than ``min_inliers``, or no more than chance does (as many as among
+      rearranged wrong matches: frames that share no scene); [`gem_jax.refine`][] with
+      ``loss="tls"``, where fewer than 6 correspondences end within ``loss_scale``.
+    - ``bad_threshold``: an inlier threshold
+      ([`gem_jax.estimate_relative_pose_robust`][]) or robust loss scale
+      ([`gem_jax.refine`][]) given as an array (traced or not) that is not positive and
+      finite (a Python number raises ``ValueError`` instead).
     - ``scale_diverged``: the iterations ran off along the scale of ``t`` (more than
       10⁶ times the size of the data): these correspondences do not determine the
       metric scale (e.g. high noise on a rig that is small against its scene).
-      Returned by :func:`constrained_17pt`; :func:`refine` and
-      :func:`estimate_relative_pose` return the rotation and the direction of ``t``
-      instead (success, ``scale_observable`` False).
-    - ``rays_behind``: the refinement (geometric cost) converged to a
-      metric pose where most rays, crossing at a clear angle, meet behind their
-      cameras: a wrong local minimum of the cost (``docs/reliability.md``). Returned by
-      :func:`refine` and :func:`estimate_relative_pose`; try
-      :func:`estimate_relative_pose_robust` or another start.
-    - inherited from optimistix: ``nonlinear_max_steps_reached`` (the iterations did
-      not converge within ``max_steps``), ...
-
-    Every code except ``successful`` and ``nonlinear_max_steps_reached`` comes with a
-    NaN pose (and matrix and cost): a failure never returns a plausible-looking pose.
-    With ``nonlinear_max_steps_reached`` the pose is the last iterate.
+      Returned by [`gem_jax.constrained_17pt`][] (and
+      ``estimate_relative_pose(method="constrained")``); [`gem_jax.refine`][] and
+      [`gem_jax.estimate_relative_pose`][] return the rotation and the direction of
+      ``t`` instead (success, ``scale_observable`` False).
+    - ``rays_behind``: the refinement (geometric cost) converged to a metric pose where
+      most rays, crossing at a clear angle, meet behind their cameras: a wrong local
+      minimum of the cost (the reliability notes). Returned by [`gem_jax.refine`][] and
+      [`gem_jax.estimate_relative_pose`][]; try
+      [`gem_jax.estimate_relative_pose_robust`][] or another start.
+    - ``nonlinear_max_steps_reached`` (from optimistix): the iterations did not
+      converge within ``max_steps``; the pose is the last iterate, not NaN.
+      [`gem_jax.constrained_17pt`][], [`gem_jax.refine`][],
+      [`gem_jax.estimate_relative_pose`][]; the robust estimator returns its LO-RANSAC
+      pose with a success code instead.
+    - the other optimistix codes (e.g. ``nonlinear_divergence``): only from
+      [`gem_jax.refine`][] (or [`gem_jax.estimate_relative_pose`][]) with an optimistix
+      solver.
     """
 
     degenerate_lines = "A line has a zero-length direction."
@@ -73,7 +97,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
 
 
 def result_names(result: RESULTS) -> np.ndarray:
-    """The names of result codes, as in ``RESULTS.<name>``.
+    """The names of result codes, as in ``RESULTS.<name>``, for counting and printing
+    the outcomes of a batch on the host.
 
     **Arguments:**
 
@@ -87,6 +112,8 @@ def result_names(result: RESULTS) -> np.ndarray:
     ``"successful"``, ``"too_few_inliers"``, ... Count the outcomes of a batch with
     ``np.unique(gj.result_names(est.result), return_counts=True)``, or test one with
     ``gj.result_names(est.result) == "rank_deficient"``.
+
+    ``ValueError`` where `result` is not a [`gem_jax.RESULTS`][] item.
     """
     if not isinstance(result, RESULTS):
         raise ValueError(f"`result` must be a gem_jax.RESULTS item, got {type(result)}.")

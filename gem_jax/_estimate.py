@@ -12,28 +12,48 @@ from ._gem import gem_matrix
 
 
 class PoseEstimate(eqx.Module):
-    """A relative pose estimate, ``X2 = R X1 + t`` (frame 1 to frame 2).
+    """A relative pose estimate, ``X2 = R X1 + t`` (frame 1 to frame 2), as every
+    estimator returns it.
 
-    - ``R`` (3, 3), ``t`` (3,): the pose; NaN when ``result`` reports bad input.
-    - ``result``: a :class:`gem_jax.RESULTS` code (``RESULTS.successful`` if valid).
-    - ``matrix`` (6, 6): the estimated GEM. For ``linear_17pt`` the unconstrained
-      linear solution (unit Frobenius norm, in the input coordinates); otherwise
-      ``gem_matrix(R, t)``.
-    - ``scale_observable``: False for central data (all lines of a frame through one
-      point ``c``): then only the direction of the translation is determined and its
-      length is arbitrary (the linear estimate moves ``c`` by a unit length,
-      ``‖t + R c − c‖ = 1``, and the estimators started from it about that; :func:`refine`
-      starts from the length of ``t0``). :func:`refine` and :func:`estimate_relative_pose` also return False,
-      with a unit ``t`` (the direction of the translation of the lines' meeting
-      point) and a success code, where the data determine the rotation and the
-      direction of ``t`` but not its length: the scale ran off during the iterations,
-      the metric pose they converged to has most rays meeting behind the cameras
-      (a nearly central rig: a rig small against its scene, high noise), or its
-      ``‖t‖`` is not pinned by the data (the cost flat along ``t̂``, as for locally
-      central rays of a rig that only translates, or a standard error of ``‖t‖``
-      above both ``‖t‖`` and the rig's size).
-    - ``steps``: iterations of the nonlinear solver (0 for the linear estimate).
-    - ``cost``: the final cost (sum of squared residuals of the method's cost).
+    An ``equinox.Module`` (a pytree): under ``jax.vmap`` or [`gem_jax.batched`][] every
+    field gains the leading batch axes. Lengths are in the unit of the input lines'
+    moments. [`gem_jax.linear_17pt`][], [`gem_jax.constrained_17pt`][],
+    [`gem_jax.refine`][] and [`gem_jax.estimate_relative_pose`][] return it;
+    [`gem_jax.estimate_relative_pose_robust`][] returns its subclass
+    [`gem_jax.RobustPoseEstimate`][]. Each estimator's docstring says what ``cost`` and
+    ``steps`` are for it.
+
+    **Attributes:**
+
+    - `R`: (3, 3) float, the rotation from frame 1 to frame 2; NaN where `result` is a
+      failure other than ``nonlinear_max_steps_reached`` (whose pose is the last
+      iterate).
+    - `t`: (3,) float, the translation (frame 1's origin seen from frame 2), NaN
+      likewise. Where `scale_observable` is False only its direction is determined
+      (below).
+    - `result`: a [`gem_jax.RESULTS`][] code, ``RESULTS.successful`` for a valid
+      estimate; [`gem_jax.result_names`][] gives its name.
+    - `matrix`: (6, 6) float, the estimated GEM ``𝓔``: for [`gem_jax.linear_17pt`][]
+      the unconstrained linear solution (unit Frobenius norm, in the input
+      coordinates); otherwise ``gem_matrix(R, t)`` ([`gem_jax.gem_matrix`][]).
+    - `scale_observable`: () bool. False for central data (all lines of a frame
+      through one point ``c``): only the direction of the translation is determined
+      and its length is arbitrary (the linear estimate moves ``c`` by a unit length,
+      ``‖t + R c − c‖ = 1``, and the estimators started from it stay near that
+      length; [`gem_jax.refine`][] stays near the length of ``t0``).
+      [`gem_jax.refine`][] and [`gem_jax.estimate_relative_pose`][] also return False, with a unit ``t`` (the
+      direction of the translation of the lines' meeting point, or of the estimate's
+      own ``t``) and a success code, where the data determine the rotation and the
+      direction of ``t`` but not its length: the scale ran off during the iterations;
+      the metric pose they converged to has most rays meeting behind the cameras (a
+      nearly central rig: a rig small against its scene, high noise); or its ``‖t‖``
+      is not pinned by the data (the cost flat along ``t̂``, as for locally central
+      rays of a rig that only translates, or a standard error of ``‖t‖`` above both
+      ``‖t‖`` and the rig's size).
+    - `steps`: () int, iterations of the nonlinear solver (0 for the linear estimate).
+    - `cost`: () float, the final value of the estimator's cost at the returned pose
+      (a weighted sum of squared residuals, or of a robust loss of them); NaN with a
+      NaN pose.
     """
 
     R: Float[Array, "3 3"]
@@ -121,7 +141,7 @@ def check_origins(origins1, origins2, n):
 
 def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
     """Shape checks and input preparation shared by the estimators: returns
-    ``(l1, l2, w, ok, code, origins)`` (see :func:`prepare_lines`)."""
+    ``(l1, l2, w, ok, code, origins)`` (see ``prepare_lines``)."""
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights, min_count=min_count)
     origins = check_origins(origins1, origins2, lines1.shape[0])
     extra = () if origins is None else tuple(o.astype(lines1.dtype) for o in origins)
@@ -133,7 +153,7 @@ def check_input(lines1, lines2, weights, origins1, origins2, *, min_count=17):
 
 
 def finish(R, t, code, ok, central, steps, cost, observable=None):
-    """The :class:`PoseEstimate`, NaN where the input was bad (``~ok``);
+    """The ``PoseEstimate``, NaN where the input was bad (``~ok``);
     ``observable`` (default ``~central``): its ``scale_observable``."""
     finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
     code = RESULTS.where(ok & ~finite, RESULTS.nonfinite_estimate, code)

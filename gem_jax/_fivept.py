@@ -46,7 +46,7 @@ ROOTS = 10
 
 def null_basis(A, k):
     """``k`` orthonormal vectors (k, n) spanning the null space of ``A`` (m, n),
-    ``m + k = n``: Gram-Schmidt on the rows (:func:`gem_jax._linalg.orthonormalize`),
+    ``m + k = n``: Gram-Schmidt on the rows (``gem_jax._linalg.orthonormalize``),
     then pivoted Gram-Schmidt on the columns of the null-space projector, each a loop
     of one compiled step. Elementwise arithmetic only, so cheap for many small
     systems under ``jax.vmap``."""

@@ -21,7 +21,7 @@ def axial_system(lines):
     singular value of the N×6 matrix ``Q = [m | d]``, whose null vector ``(a, m_a)`` is
     that line, vanishes. ``A`` (9, 9) is ``QᵀQ`` with ``trace(QᵀQ) I₃`` beside it (its
     three smallest eigenvalues are those of ``QᵀQ``), the size of the reduced system,
-    so that both share one :func:`gem_jax._linalg.smallest_eigh`; see :func:`is_axial`."""
+    so that both share one ``gem_jax._linalg.smallest_eigh``; see ``is_axial``."""
     Q = jnp.concatenate([lines[:, 3:], lines[:, :3]], -1)
     QQ = Q.T @ Q
     scale = jnp.trace(QQ)
@@ -31,7 +31,7 @@ def axial_system(lines):
 
 
 def is_axial(smallest, scale):
-    """True when one line meets all the lines of :func:`axial_system` (``smallest``:
+    """True when one line meets all the lines of ``axial_system`` (``smallest``:
     the least eigenvalue of its ``A``, ``scale`` its trace of ``QᵀQ``)."""
     return smallest <= 10 * jnp.finfo(scale.dtype).eps ** 0.75 * scale
 
@@ -150,29 +150,63 @@ def linear_17pt(
 ) -> PoseEstimate:
     """The unconstrained linear (17-point) estimate of the GEM and the pose from it.
 
-    ``lines1`` (N, 6) in frame 1 and ``lines2`` (N, 6) in frame 2, ``N ≥ 17``,
-    ``X2 = R X1 + t``; optional per-correspondence ``weights`` (N,).
+    The generalized epipolar constraint ``l2ᵀ 𝓔 l1 = 0`` with
+    ``𝓔 = [[E, R], [R, 0]]`` (the paper's eq. 2; Pless 2003) is linear in
+    ``(vec E, vec R)``: one row of ``A (vec E, vec R) = 0`` (N × 18) per correspondence,
+    built on conditioned lines (one similarity for both frames: the origin at the lines'
+    least-squares meeting point, their RMS distance from it 1). Following Li, Hartley &
+    Kim (CVPR 2008) ``R`` is eliminated, ``min ‖A_E e + A_R r‖`` over ``r`` (a slightly
+    regularized solve), and ``e`` is the least eigenvector of the reduced 9×9 system
+    with ``‖e‖ = 1``; this handles the 2-dimensional null space of locally central rigs,
+    where ``(E, R) = (0, I)`` always solves the system. The pose: the two rotations of
+    the essential matrix ``E`` (Hartley & Zisserman, result 9.19), for each ``t`` by
+    linear least squares from the moments (metric), the rotation with the smaller
+    algebraic residual kept. For central data (all lines of a frame through one point)
+    the scale of ``t`` is unobservable: ``t`` comes from ``E`` as a direction, chosen
+    with its rotation by positive depths. Poses map frame 1 to frame 2,
+    ``X2 = R X1 + t``. A camera's locally central rays give at most 8 independent rows,
+    so the system needs ``Σ_k min(n_k, 8) ≥ 16`` over the cameras ``k`` with ``n_k``
+    rays. The start of [`gem_jax.constrained_17pt`][] and
+    [`gem_jax.estimate_relative_pose`][].
 
-    Stacks ``l2ᵀ [[E, R], [R, 0]] l1 = 0`` as ``A (vec E, vec R) = 0`` (N × 18) on
-    conditioned lines (one similarity for both frames: the origin at the lines'
-    meeting point, unit RMS distance). Following Li, Hartley & Kim (CVPR 2008), ``R``
-    is eliminated,
-    ``min ‖A_E e + A_R r‖`` over ``r`` (a slightly regularized solve), and ``e`` is the least
-    eigenvector of the reduced 9×9 system subject to ``‖e‖ = 1``. This handles the
-    2-dimensional null space of locally central rigs (``(E, R) = (0, I)`` always
-    solves the system). The pose: the two rotations of the essential matrix ``E``;
-    for each, ``t`` by linear least squares (metric, from the moments); the rotation
-    with the smaller algebraic residual wins. For central data the scale of ``t`` is
-    unobservable: ``t`` is the unit direction from ``E``, chosen with its rotation by
-    positive depths, and ``scale_observable`` is False. ``result`` is
-    ``rank_deficient`` when the reduced system has three or more null directions
-    (two or more for central data), for axial rigs with locally central
+    **Arguments:**
+
+    - `lines1`: (N, 6) float Plücker lines ``(d, m)``, ``m = c × d``, in frame 1,
+      ``N ≥ 17``, any unit of length (``t`` comes back in it); ``d`` need not be unit
+      (directions are normalized, moments with them).
+    - `lines2`: (N, 6) float, the corresponding lines in frame 2, the same unit.
+    - `weights`: (N,) float, non-negative per-correspondence weights of the algebraic
+      cost (default ones); weight 0 marks padding, so that ragged problems share one
+      shape under ``jax.vmap``.
+    - `throw`: ``True`` (default) raises ``equinox.EquinoxRuntimeError`` with the
+      code's message where ``result`` is not ``successful``; ``False`` returns the
+      code (per problem under ``jax.vmap``, so that one bad problem cannot abort a
+      batch).
+
+    **Returns:**
+
+    A [`gem_jax.PoseEstimate`][]: ``R``, ``t`` the pose; ``matrix`` the unconstrained
+    linear 6×6 (unit Frobenius norm, in the input coordinates, not in general a GEM);
+    ``scale_observable`` False for central data, where ``t`` is a direction (the
+    lines' meeting point ``c`` moved by a unit length, ``‖t + R c − c‖ = 1``);
+    ``steps`` 0; ``cost`` the algebraic cost ``Σ w (l2ᵀ 𝓔(R, t) l1)²`` of the returned
+    pose on the unit-direction input lines (length²).
+
+    ``ValueError`` where `lines1` or `lines2` is not an (N, 6) floating-point array,
+    their N differ or ``N < 17``, or `weights` is not (N,). Result codes
+    ([`gem_jax.RESULTS`][]), each with a NaN pose: ``nonfinite_input`` (NaN or inf in
+    the weights or in a line of nonzero weight); ``degenerate_lines`` (a zero-length
+    direction); ``rank_deficient``, where the reduced system has three or more null
+    directions (two or more for central data), for an axial rig with locally central
     correspondences (rank 14: the linear system cannot determine the pose; use a
-    minimal solver or another start, then :func:`refine`), and where two candidate
-    poses with different rotations both fit to rounding (locally central rays all but
-    one of which come from two cameras: a turn about the line through their centres
-    fits them too; ``docs/reliability.md``). A camera's locally central rays give at
-    most 8 independent rows, so the system needs ``Σ_k min(n_k, 8) ≥ 16``.
+    minimal solver or another start, then [`gem_jax.refine`][]), and where two
+    candidate poses with rotations more than 0.01 rad apart both fit to rounding
+    (locally central rays all but one of which come from two cameras: a turn about
+    the line through their centres fits them too; the reliability notes);
+    ``nonfinite_estimate`` (NaN or inf from finite input).
+
+    Differentiable by plain autodiff through the unrolled linear algebra (the
+    derivative of the computed iterates).
     """
     lines1, lines2, weights = check_lines_pair(lines1, lines2, weights)
     l1, l2, w, ok, code = prepare_lines(lines1, lines2, weights)
@@ -183,7 +217,7 @@ def linear_17pt(
 class LinearSystem(eqx.Module):
     """What the later stages reuse from the linear estimate: the conditioning, the
     conditioned lines and the 18×18 moment matrix ``P = Σ w a aᵀ`` of the rows of
-    :func:`design_matrix` on them (the algebraic cost of a pose is ``xᵀ P x`` with
+    ``design_matrix`` on them (the algebraic cost of a pose is ``xᵀ P x`` with
     ``x = pose_vector(R, t_conditioned)``)."""
 
     cond: Conditioning
@@ -196,8 +230,8 @@ class LinearSystem(eqx.Module):
 
 
 def linear_core(l1, l2, w, ok, code, central):
-    """:func:`linear_17pt` on prepared lines (see :func:`prepare_lines`); returns the
-    estimate (not thrown) and the :class:`LinearSystem`."""
+    """[`gem_jax.linear_17pt`][] on prepared lines (see ``prepare_lines``); returns the
+    estimate (not thrown) and the ``LinearSystem``."""
     dtype = l1.dtype
     cond = condition(l1, l2, w)
     c1l, c2l = cond.lines(l1), cond.lines(l2)
@@ -263,27 +297,24 @@ def linear_core(l1, l2, w, ok, code, central):
     if factored(dtype):
         # float32: the spectrum of S formed from P carries rounding and the ridge's
         # bias of ~1e3 ε trace S, as much as the third eigenvalue of valid weak
-        # problems (measured: rows repeated so that the system has three null
-        # directions gave λ3 up to 4e-4 of trace S, valid problems down to 3.5e-5, in
-        # both precisions). The non-central rank test then uses the reduced system
-        # in factored form, S' = F_EEᵀ F_EE from a QR factorization of the rows
-        # [A_R A_E] without ridge: its Ritz values ‖F_EE x‖² are exact to the shift
-        # of the iteration, ε^1.5 trace S (measured: ≤ 4.2e-11 on those problems,
-        # valid ones ≥ 2.3e-6; tolerance 10 ε^1.25). Without the ridge, null directions
-        # of A_R (locally central rows) are eliminated with the rest: one direction,
-        # so by interlacing λ3(S') ≥ λ2(S) of the true S (docs/reliability.md).
+        # problems. The non-central rank test then uses the reduced system in factored
+        # form, S' = F_EEᵀ F_EE from a QR factorization of the rows [A_R A_E] without
+        # ridge: its Ritz values ‖F_EE x‖² are exact to the shift of the iteration,
+        # ε^1.5 trace S, well below the tolerance 10 ε^1.25. Without the ridge, null
+        # directions of A_R (locally central rows) are eliminated with the rest: one
+        # direction, so by interlacing λ3(S') ≥ λ2(S) of the true S
+        # (docs/reliability.md, "The rank test in factored form").
         F_RE = qr_r(jnp.concatenate([A[:, 9:], A[:, :9]], 1) * jnp.sqrt(w)[:, None])
         F_EE = F_RE[9:, 9:]
         fw, _, f_scale = smallest_eigh(F_EE.T @ F_EE, 4, factor=F_EE)
         null_nc = null_dim(fw[2], f_scale, 10 * eps**1.25)
     # The Schur complement of a PSD matrix is PSD: a clearly negative eigenvalue
     # means the elimination of R was ill-posed (e.g. one line repeated: rank 6);
-    # measured ≥ −7e-17 (float64) and −4e-8 (float32) of the trace on valid problems.
-    # And when the reduced system vanishes against the whole one (the E-part is
-    # explained by the R-part: every frame-1 line the same, rank 6), its own spectrum
-    # is rounding noise and the tests above, relative to its trace, can pass: on valid
-    # problems trace S / trace P was measured ≥ 0.014 (11 configurations, both dtypes),
-    # with all frame-1 rows identical ~1e-13.
+    # valid problems stay above −4e-8 of the trace (float32). And when the reduced
+    # system vanishes against the whole one (the E-part is explained by the R-part:
+    # every frame-1 line the same, rank 6), its own spectrum is rounding noise and the
+    # tests above, relative to its trace, can pass: on valid problems trace S / trace P
+    # is ≥ 0.014 (docs/reliability.md, "Fuzzing").
     rank_def = jnp.where(central, null_dim(sw[1], s_scale, tol), null_nc) | (
         s_scale <= tol * jnp.trace(P)) | (
         sw[0] < -1e3 * eps * s_scale) | (

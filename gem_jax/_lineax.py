@@ -1,14 +1,13 @@
-"""The optimistix path of :func:`gem_jax.refine`: a LAPACK-free lineax solver and the
+"""The optimistix path of [`gem_jax.refine`][]: a LAPACK-free lineax solver and the
 optimistix Gauss-Newton solver that ``solver="optimistix"`` stands for.
 
 optimistix's Gauss-Newton and Dogleg solve each step with ``lx.AutoLinearSolver``
 (QR for the N×6 Jacobian) and Levenberg-Marquardt with ``lx.QR``: batched LAPACK
 ``geqrf`` calls, which cost more than their arithmetic under ``jax.vmap`` on CPU and
 which, in jaxlib 0.10, deadlock when as many run at once as XLA's pool has threads
-(captured with gdb: both pool threads in ``lapack_dgeqrf_ffi`` →
-``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``; ``docs/design.md``).
-:class:`NormalEquations` forms ``AᵀA`` (6×6) and solves it by the unpivoted
-Gauss-Jordan of :mod:`gem_jax._linalg`, as the built-in solvers do; ``refine`` puts it
+(``docs/design.md``, "No LAPACK inside the estimators").
+``NormalEquations`` forms ``AᵀA`` (6×6) and solves it by the unpivoted
+Gauss-Jordan of ``gem_jax._linalg``, as the built-in solvers do; ``refine`` puts it
 into an optimistix solver's descent in place of those two defaults.
 """
 
@@ -28,7 +27,7 @@ class NormalEquations(lx.AbstractLinearSolver):
     """Least squares ``min ‖A x − b‖`` through the normal equations ``AᵀA x = Aᵀb``
     (``A`` materialized, m × n with m ≥ n, full column rank), solved by unpivoted
     Gauss-Jordan with the rounding floor of the built-in solvers. Squares the condition
-    number: fine for the well-scaled 6-column pose Jacobians of :func:`refine`, not a
+    number: fine for the well-scaled 6-column pose Jacobians of [`gem_jax.refine`][], not a
     general-purpose solver."""
 
     def init(self, operator, options: dict[str, Any]):
@@ -58,7 +57,7 @@ class NormalEquations(lx.AbstractLinearSolver):
 
 
 def without_lapack(solver: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeastSquaresSolver:
-    """``solver`` with :class:`NormalEquations` in place of its descent's default
+    """``solver`` with ``NormalEquations`` in place of its descent's default
     LAPACK-backed linear solver (``AutoLinearSolver`` or ``QR``); a linear solver the
     user chose is kept."""
     descent = getattr(solver, "descent", None)
@@ -69,22 +68,32 @@ def without_lapack(solver: optx.AbstractLeastSquaresSolver) -> optx.AbstractLeas
 
 
 def optimistix_gauss_newton(dtype=jnp.float64) -> optx.GaussNewton:
-    """optimistix's Gauss-Newton with :class:`NormalEquations` and tolerances for the
-    pose chart of :func:`gem_jax.refine` (``solver="optimistix"`` builds it for the
-    data's dtype): ``rtol=0``, ``atol=1e-6`` (float64) or ``2e-5`` (float32).
+    """optimistix's Gauss-Newton solver, set up for the pose chart of
+    [`gem_jax.refine`][]: the solver that ``solver="optimistix"`` stands for.
 
-    optimistix stops when both the last step (chart coordinates: radians, and
-    lengths in the refinement's conditioned units, so unit-free) and the change of
-    every residual (radians) are below ``atol + rtol |·|`` in RMS. A relative test
-    on the chart's ``y`` (zero at the start) is meaningless, hence ``rtol=0``.
-    Measured on 256 problems (100 points, 1 px, float64; steps count optimistix's
-    evaluations, the first at the start): 4.1 steps (at most 5, as the built-in
-    Gauss-Newton's 3.1 steps after its first evaluation) against 4.6 (at most 6)
-    for ``atol=1e-7`` and 6.3 for ``GaussNewton(1e-9, 1e-12)``; the pose within
-    9e-8° and 1.5e-8 of a run to ``atol=1e-14`` (the built-in: 1.7e-8°, 2.3e-8).
-    Under ``jax.vmap`` a chunk runs as many steps as its slowest problem, so the
-    largest count is what costs. In float32, ``2e-5`` (the built-in's step
-    tolerance) converges on every problem where ``1e-7`` fails on a third
-    (rounding). See ``docs/design.md``."""
+    An ``optx.GaussNewton(rtol=0, atol=...)`` whose steps solve the normal equations
+    ``JᵀJ x = Jᵀr`` (6×6) by unpivoted Gauss-Jordan elimination instead of lineax's
+    LAPACK QR, which deadlocks in batched calls on jaxlib 0.10's CPU backend (the
+    design notes, "No LAPACK inside the estimators"). optimistix stops when both the
+    last step (chart coordinates: radians, and lengths in the refinement's conditioned
+    units, so unit-free) and the change of every residual (radians) are below
+    ``atol + rtol |·|`` in RMS; a relative test on the chart's ``y`` (zero at the
+    start) is meaningless, hence ``rtol=0``. ``atol`` is loose enough that a problem
+    stops within a step of the built-in Gauss-Newton (under ``jax.vmap`` a chunk runs
+    as many steps as its slowest problem) and tight enough that the pose is
+    converged far below its noise; in float32 it is the built-in solver's step
+    tolerance, which rounding lets every problem meet. Pass it, or a variant of it,
+    as ``refine(..., solver=...)``.
+
+    **Arguments:**
+
+    - `dtype`: the data's floating-point dtype (default float64): ``atol=1e-6`` for
+      float64, ``2e-5`` otherwise.
+
+    **Returns:**
+
+    An ``optimistix.GaussNewton`` instance (no errors of its own: what it returns in
+    [`gem_jax.refine`][] is that function's [`gem_jax.PoseEstimate`][]).
+    """
     atol = 1e-6 if jnp.dtype(dtype) == jnp.float64 else 2e-5
     return optx.GaussNewton(rtol=0.0, atol=atol, linear_solver=NormalEquations())

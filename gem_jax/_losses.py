@@ -83,7 +83,7 @@ LOSSES: dict[str, AbstractLoss] = {
 
 
 def get_loss(name: str) -> AbstractLoss:
-    """The loss named ``name`` (a key of :data:`LOSSES`); ``ValueError`` otherwise."""
+    """The loss named ``name`` (a key of ``LOSSES``); ``ValueError`` otherwise."""
     if name not in LOSSES:
         raise ValueError(f"`loss` must be one of {tuple(LOSSES)}, got {name!r}.")
     return LOSSES[name]

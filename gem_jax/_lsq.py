@@ -1,16 +1,15 @@
 """A small dense Gauss-Newton / Levenberg-Marquardt for the 6-dof pose chart.
 
 Why not optimistix here: its solvers take the N residuals and build the Jacobian by
-forward-mode autodiff, then a QR factorization of the N×6 Jacobian; under ``jax.vmap``
-that costs about 40 µs per problem and iteration at 100 correspondences on this CPU.
-The estimators instead hand over the 6×6 normal equations ``(cost, H, g)`` computed in
-closed form (:mod:`gem_jax._costs`), solved here by unpivoted Gauss-Jordan
-elimination on whole rows (:func:`gem_jax._linalg.spd_solve`), so that one iteration
-costs a few µs. optimistix solvers remain
-available through ``refine(..., solver=optx.LevenbergMarquardt(...))``.
+forward-mode autodiff, then a QR factorization of the N×6 Jacobian, several times
+dearer per iteration under ``jax.vmap``. The estimators instead hand over the 6×6
+normal equations ``(cost, H, g)`` computed in closed form (``gem_jax._costs``),
+solved here by unpivoted Gauss-Jordan elimination on whole rows
+(``gem_jax._linalg.spd_solve``). optimistix solvers remain available through
+``refine(..., solver=optx.LevenbergMarquardt(...))``.
 
 Derivatives of the solution follow from the implicit function theorem at the optimum
-(:func:`at_solution`), as optimistix's ``ImplicitAdjoint`` does: the solver loop
+(``at_solution``), as optimistix's ``ImplicitAdjoint`` does: the solver loop
 itself is never differentiated.
 """
 
@@ -47,7 +46,7 @@ class _State(eqx.Module):
 
 def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapolate=False):
     """Minimize a sum of squares over poses in the chart ``t = t_k + Γ ξ_t``,
-    ``R = R_k exp(ξ_R)`` (:func:`gem_jax.pose_retract`), re-centred at every iterate.
+    ``R = R_k exp(ξ_R)`` ([`gem_jax.pose_retract`][]), re-centred at every iterate.
 
     ``normal_eq(R, t) -> (cost, H, g)``: the cost and its Gauss-Newton normal equations
     ``H = JᵀJ``, ``g = Jᵀr`` (6×6, 6) in chart coordinates at ``(R, t)``.
@@ -61,13 +60,12 @@ def minimize_pose(normal_eq, R0, t0, Gamma, *, max_steps, damped, gauge, extrapo
     along one direction, the step is stretched to the limit of that geometric series,
     ``dx / (1 − ρ)``. Near degenerate motion (a rig at or near rest, whose locally
     central pairs' Sampson errors turn with the direction of a vanishing baseline:
-    large second-order terms that ``JᵀJ`` lacks) Gauss-Newton converges only linearly:
-    measured on locally central rays of a rig at rest, cosine 1.0000 and ``ρ``
-    0.79-0.87 from the 13th step on, and 23-54 % of such problems out of 30 steps
-    (``docs/reliability.md``). Quadratic convergence (``ρ`` ≪ 0.3) never triggers it.
+    large second-order terms that ``JᵀJ`` lacks) Gauss-Newton converges only linearly,
+    along one direction with a steady ratio (``docs/design.md``, "At rest").
+    Quadratic convergence (``ρ`` ≪ 0.3) never triggers it.
 
     Returns ``(R, t, cost, steps, converged, H)``: converged when a kept step met
-    :func:`tolerances` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
+    ``tolerances`` within ``max_steps`` steps; ``H`` the Gauss-Newton matrix at
     ``(R, t)`` (chart axes ``Γ``, no damping or gauge).
     """
     dtype = t0.dtype

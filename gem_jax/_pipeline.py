@@ -25,7 +25,7 @@ Method = Literal["linear", "constrained", "refined"]
 
 def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_steps,
                   origins=None):
-    """:func:`estimate_relative_pose` on prepared input; not thrown."""
+    """[`gem_jax.estimate_relative_pose`][] on prepared input; not thrown."""
     lin, system = linear_core(l1, l2, w, ok, code, central)
     if method == "linear":
         return lin
@@ -77,7 +77,7 @@ def _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins):
     cross-camera (their two origins apart): a locally central pair's pivot baseline
     vanishes at rest, and with it its Sampson error, so on locally central rays
     alone ``(I, 0)`` costs nothing whatever the motion. Two Sampson passes
-    (``errors2``: :func:`_squared_errors`, about the conditioned camera centres
+    (``errors2``: ``_squared_errors``, about the conditioned camera centres
     ``corigins``). Returns ``(R, t, rest)``."""
     dtype = t0.dtype
     co1, co2 = corigins
@@ -105,33 +105,30 @@ def _squared_errors(system, corigins):
 # The last iterate of a refinement out of steps counts as at rest when it moves the
 # lines' meeting point by at most this share of their RMS distance from it (about the
 # rig's size) and turns by at most this many radians from the rotation fit to the
-# bearings. Measured on the 89 of 256 problems at rest (1 px) that ran out of 30 steps:
-# median 1.9e-4 and 2.5e-4, largest 1.1e-2 and 7.2e-4; moving rigs' iterates after two
-# steps: median 5.7 and 0.13; wrong matches' iterates wander (docs/reliability.md).
+# bearings: stalled iterates at rest sit a median ~2e-4 from both, moving rigs' far
+# beyond, wrong matches' wander (docs/design.md, "At rest").
 _REST_ITERATE = 1e-2
 
 
 def _at_rest_if_stalled(ref, w, central, system, errors2):
     """The refined estimate ``ref``, or where it ran out of steps at rest, the rig at
-    rest: ``R`` fit to the bearings alone (:func:`gem_jax._rotation_only.fit_rotation`) about
+    rest: ``R`` fit to the bearings alone (``gem_jax._rotation_only.fit_rotation``) about
     the lines' meeting point (``t = c − R c`` for the conditioning centre ``c``, which
     is the meeting point: the same pose whatever the origin; ``t ≈ 0`` for a rig near
     it), with a success code.
 
     Locally central rays of a rig at rest have no baseline, their Sampson errors turn
-    with the direction of a vanishing one, and Gauss-Newton may not settle: measured
-    (100 points, 120° field of view, 1 px, origins, 256 problems) 35 % of them ran out
-    of 30 steps, with last iterates 0.015° off (median), where the rotation fit to the
-    bearings is 0.011° off. At rest means: the last iterate itself nearly at rest
-    (``_REST_ITERATE``), and the rays without parallax beyond the noise, the
-    rotation-only cost (crossing angles, :func:`gem_jax._rotation_only.crossing_errors2`) at
-    most ``REST_RATIO`` times the Sampson cost of the last iterate (measured 2.0-3.7 at
-    rest; a parallax above the noise adds to the first only, e.g. 112-292 (p10-max) at
-    0.1 m and 0.01 rad). Without the first, rows of wrong matches, whose iterates wander
-    as far in both costs, pass the second (``docs/reliability.md``). The cost is then
-    the sum of the crossing errors' squares; the rest is metric for a rig
-    (``scale_observable``), not for central data (no translation seen). ``errors2``:
-    :func:`_squared_errors` of the refinement's pivots."""
+    with the direction of a vanishing one, and Gauss-Newton may not settle within its
+    steps, while the rotation fit to the bearings is as accurate. At rest means: the
+    last iterate itself nearly at rest (``_REST_ITERATE``), and the rays without
+    parallax beyond the noise, the rotation-only cost (crossing angles,
+    ``gem_jax._rotation_only.crossing_errors2``) at most ``REST_RATIO`` times the
+    Sampson cost of the last iterate (2 in expectation at rest; a parallax above the
+    noise adds to the first only). Without the first, rows of wrong matches, whose
+    iterates wander as far in both costs, pass the second (``docs/reliability.md``).
+    The cost is then the sum of the crossing errors' squares; the rest is metric for a
+    rig (``scale_observable``), not for central data (no translation seen).
+    ``errors2``: ``_squared_errors`` of the refinement's pivots."""
     dtype = ref.t.dtype
     cond = system.cond
     stalled = ref.result == RESULTS.nonlinear_max_steps_reached
@@ -175,30 +172,70 @@ def estimate_relative_pose(
     max_steps: int = 30,
     throw: bool = True,
 ) -> PoseEstimate:
-    """Relative pose from ``N ≥ 17`` line correspondences (``X2 = R X1 + t``).
+    """Relative pose ``X2 = R X1 + t`` from ``N ≥ 17`` correspondences, all right: the
+    linear estimate, constrained, then refined.
 
-    ``method``: ``"linear"`` (:func:`linear_17pt`), ``"constrained"``
-    (:func:`constrained_17pt`) or ``"refined"`` (default: the constrained estimate
-    refined by :func:`refine` with ``cost`` and ``solver``). ``origins1``,
-    ``origins2`` (N, 3): the rays' camera centres in their rig frames, used by the
-    geometric cost (see :func:`refine`; without them it pivots each pair about the
-    points where its lines come closest). The input is checked and prepared once for
-    all stages. The first failing stage's result code is returned; with
-    ``throw=True`` it raises, with ``throw=False`` it is returned (per problem under
-    ``jax.vmap``). Where the data do not determine the metric scale (see
-    :func:`refine`), the refined estimate is the rotation and the unit direction of
-    ``t`` with ``scale_observable`` False. With origins and the geometric cost, the
-    refinement starts from the pose at rest ``(I, 0)`` instead of the constrained
-    estimate where that costs less and at least six pairs are cross-camera (the
-    linear stage cannot express a rig that does not move). Where the refinement (geometric
-    cost) runs out of steps on rays without parallax beyond the noise (locally central
-    rays of a rig at rest, whose Sampson errors then measure nothing), the rig is at
-    rest: ``R`` fit to the bearings alone about the lines' meeting point (``t ≈ 0``),
-    with a success code, ``cost``
-    the sum of the squared crossing errors (:func:`gem_jax._rotation_only.crossing_errors2`;
-    ``docs/reliability.md``). Assumes every
-    correspondence is right: with wrong matches use
-    :func:`estimate_relative_pose_robust`.
+    The stages are [`gem_jax.linear_17pt`][], [`gem_jax.constrained_17pt`][] (the
+    normalized objective) from it, and [`gem_jax.refine`][] from that, with `cost` and
+    `solver`; the input is checked and prepared once for all of them, and the first
+    failing stage's result code is returned. Poses map frame 1 to frame 2. With origins
+    and the geometric cost the refinement starts from the pose at rest ``(I, 0)``
+    instead of the constrained estimate where that costs less and at least six pairs
+    are cross-camera (their two origins apart): the linear stage cannot express a rig
+    that does not move. Where the refinement (geometric cost) runs out of steps on rays
+    without parallax beyond the noise (locally central rays of a rig at rest, whose
+    Sampson errors then measure nothing), the rig is at rest: ``R`` is fit to the
+    bearings alone and turns the rig about the lines' meeting point (``t ≈ 0``), with a
+    success code. The design notes ("Scale observability and direction-only results",
+    "At rest") give the tests. Every correspondence is assumed right: with wrong
+    matches use [`gem_jax.estimate_relative_pose_robust`][].
+
+    **Arguments:**
+
+    - `lines1`: (N, 6) float Plücker lines ``(d, m)``, ``m = c × d``, in frame 1,
+      ``N ≥ 17``, any unit of length (``t`` comes back in it); ``d`` need not be unit.
+    - `lines2`: (N, 6) float, the corresponding lines in frame 2, the same unit.
+    - `weights`: (N,) float, non-negative per-correspondence weights (default ones);
+      weight 0 marks padding, so that ragged problems share one shape under
+      ``jax.vmap``.
+    - `origins1`, `origins2`: (N, 3) float, each ray's camera centre in its rig frame
+      ([`gem_jax.rays_from_rig`][]), both or neither; used by the geometric cost (see
+      [`gem_jax.refine`][]; without them each pair pivots about the points where its
+      lines come closest) and for the start at rest; unused by the algebraic cost.
+    - `method`: ``"linear"``, ``"constrained"`` or ``"refined"`` (default): the stage
+      whose estimate is returned.
+    - `cost`: the refinement's cost, ``"geometric"`` (default, radians) or
+      ``"algebraic"`` ([`gem_jax.refine`][]).
+    - `solver`: the refinement's solver, ``"gauss_newton"`` (default),
+      ``"levenberg_marquardt"``, ``"optimistix"`` or an optimistix least-squares solver
+      ([`gem_jax.refine`][]); the constrained stage always runs the built-in
+      Gauss-Newton.
+    - `max_steps`: int, the most iterations of each nonlinear stage (default 30).
+    - `throw`: ``True`` (default) raises ``equinox.EquinoxRuntimeError`` with the
+      code's message where ``result`` is not ``successful``; ``False`` returns the
+      code (per problem under ``jax.vmap``).
+
+    **Returns:**
+
+    A [`gem_jax.PoseEstimate`][], that of the stage `method` names (see there); for
+    ``"refined"``: ``R``, ``t`` the refined pose, or where the data do not determine
+    the metric scale the rotation and the unit direction of ``t`` with
+    ``scale_observable`` False; ``steps`` and ``cost`` the refinement's, at rest
+    ``cost`` the sum of the squared crossing errors of the bearings (rad²).
+
+    ``ValueError`` for a bad `method`, `cost` or `solver`, and where `lines1` or
+    `lines2` is not an (N, 6) floating-point array, their N differ or ``N < 17``,
+    `weights` is not (N,), or only one of `origins1`, `origins2` is given or either is
+    not (N, 3). Result codes ([`gem_jax.RESULTS`][]): those of the stages. A failure
+    of the linear stage (``nonfinite_input``, ``degenerate_lines``, ``rank_deficient``,
+    ``nonfinite_estimate``) or of the constrained one ends the pipeline; for
+    ``"refined"`` a constrained estimate out of steps or with a runaway scale still
+    starts the refinement, whose code (``nonlinear_max_steps_reached``,
+    ``rays_behind``, ...) is returned. Every failure but
+    ``nonlinear_max_steps_reached`` comes with a NaN pose.
+
+    Differentiable as its last stage (implicit function theorem at the optimum for
+    ``"constrained"`` and ``"refined"``).
     """
     check_method(method)
     check_cost(cost)

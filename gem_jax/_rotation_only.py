@@ -27,9 +27,9 @@ def polar(M, steps, scaled=False):
     """The rotation factor of the polar decomposition of ``M`` (det > 0) by ``steps``
     Newton steps ``M ← (M + M⁻ᵀ) / 2`` (``M⁻ᵀ = cof(M) / det M``), each after scaling
     ``M`` to unit determinant where ``scaled`` (Higham's scaling, for a start far from
-    orthogonal). Its derivative is that of the exact factor (:func:`_polar_jvp`), not
+    orthogonal). Its derivative is that of the exact factor (``_polar_jvp``), not
     of the unrolled steps, whose linearization made the gradient of the robust
-    estimator compile 3.7 times longer (``docs/gradients.md``)."""
+    estimator far slower to compile (``docs/gradients.md``)."""
     def step(_, M):
         if scaled:
             M = M / jnp.cbrt(det3(M))
@@ -74,7 +74,7 @@ def fit_rotation(R, d1, d2, w):
 
 def about_meeting_point(cond, R):
     """The pose of a rig at rest that turns by ``R`` about the lines' meeting point, the
-    centre ``c`` of the conditioning ``cond`` (:class:`gem_jax._conditioning.Conditioning`):
+    centre ``c`` of the conditioning ``cond`` (``gem_jax._conditioning.Conditioning``):
     ``(R, c − R c)``, the same pose whatever the origin of the input (``t = 0`` would
     turn it about that origin)."""
     return cond.pose_from_conditioned(R, jnp.zeros(3, R.dtype))

@@ -1,6 +1,6 @@
 """Whether the data fix the metric scale of ``t`` at a pose: the standard error of
-``‖t‖`` (:func:`scale_spread`), and the direction-only estimate where they do not
-(:func:`direction_only`)."""
+``‖t‖`` (``scale_spread``), and the direction-only estimate where they do not
+(``direction_only``)."""
 
 import jax
 import jax.numpy as jnp
@@ -12,14 +12,10 @@ from ._gem import translation_frame
 from ._linalg import rounding_floor, spd_solve
 
 # A converged metric pose is contradicted where more than half of the weight meets
-# behind a camera at a crossing angle of more than this many RMS errors of the fit.
-# Measured at the pipeline's poses (origins given): right poses (< 2° off) at most
-# 0.005 of the weight in the fuzz's noisy configurations (1,024 problems each, at 10
-# RMS errors), and with ‖t‖ = 100 m against a 6 m scene (4,096 problems each) 0.03
-# with mixed rays, 0.13 with locally central ones (0.40 at 10 RMS errors); the wrong
-# local minima of that family (success codes 18-180° off) 0.9-1.0 on about half of
-# them, whichever margin of 10-30. Without origins (the cameras' stand-ins) no right
-# pose of 1,024 each of ten configurations was flagged (docs/reliability.md).
+# behind a camera at a crossing angle of more than this many RMS errors of the fit:
+# right poses put at most 0.13 of the weight there (a rig 100 m from a 6 m scene,
+# locally central rays), the wrong local minima of that family nearly all of it
+# (docs/reliability.md, "A rig far from its scene").
 CONTRADICTED_PARALLAX = 20.0
 
 
@@ -36,12 +32,12 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
       than a tenth at ``(R, −t)`` (a nearly central rig hardly tells ``t`` from
       ``−t``); a pose wrong in more than the sign of ``t`` is left as it is;
     - a converged metric pose whose length of ``t`` the data leave open
-      (:func:`scale_spread`): the cost is flat along ``t̂``, or the standard error of
+      (``scale_spread``): the cost is flat along ``t̂``, or the standard error of
       ``‖t‖`` exceeds both ``‖t‖`` and the unit of the conditioned coordinates (about
       the rig's size, so that a translation known to be near zero is not flagged).
 
     Sign: the one with the smaller weighted count of rays meeting behind their camera
-    centres (:func:`gem_jax._costs.behind`, no parallax margin; without ``origins``
+    centres (``gem_jax._costs.behind``, no parallax margin; without ``origins``
     behind the points of the lines nearest the lines' meeting point). A direction-only
     rotation that puts most rays behind at both signs while its twisted pair (``H R``,
     ``H`` the half turn about ``t̂``) puts few there is replaced by the twisted pair.
@@ -52,7 +48,7 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
     - `R`, `t`: the converged pose (conditioned coordinates); `res`: its result code.
     - `l1`, `l2`: (N, 6) conditioned lines; `w`: (N,) weights; `central`: bool.
     - `origins`: the conditioned camera centres ``(origins1, origins2)`` or None.
-    - `normal`: the solver's ``(cost, H, Γ)`` at ``(R, t)`` (:func:`scale_spread`).
+    - `normal`: the solver's ``(cost, H, Γ)`` at ``(R, t)`` (``scale_spread``).
     - `cost`: the geometric cost at ``(R, t)`` (the sum of the weighted squared
       errors, rad²), or None: with it, a metric pose that is not flagged but where more
       than half of the weight meets behind a camera at a crossing angle (sine) above
@@ -116,18 +112,17 @@ def direction_only(R, t, res, l1, l2, w, central, origins=None, normal=None, cos
 def scale_spread(R, t, cols, w, normal=None):
     """How well the data fix the length of ``t`` at the pose ``(R, t)`` (conditioned
     coordinates), from the Gauss-Newton normal equations ``H`` of the geometric cost
-    (``cols``: :func:`gem_jax._costs.geometric_normal_eq`'s data without the weights)
+    (``cols``: ``gem_jax._costs.geometric_normal_eq``'s data without the weights)
     in the chart whose first axis is ``t̂``. Returns ``(spread, flat)``: ``spread`` the
     standard error of ``‖t‖``, ``σ̂ / √S`` with ``S`` the Schur complement of the
     other five chart directions in ``H`` and ``σ̂² = cost / (n − 6)`` over the ``n``
     weighted rows (``inf`` where ``S ≤ 0``); ``flat``, ``S`` at most ``10 ε`` times
     the curvature across ``t̂`` (the mean of the two other translation axes): the
     cost does not change with the length of ``t``, as for locally central rays of a
-    rig that only translates. Measured: 1e-17-1.6e-16 of it there (float64,
-    noise-free), ~1e-8 at a rotation of 1e-3 rad; over 8192 default float32
-    problems at least 2.9e-6 (``10 ε`` = 1.2e-6 in float32). ``normal``: ``(cost,
-    H, Γ0)`` of the solver at ``(R, t)`` in chart axes ``Γ0`` (saves a pass over the
-    data: measured 59 µs of a 322 µs refinement per problem, one device)."""
+    rig that only translates (``10 ε`` lies between the rounding noise of ``S`` there
+    and its smallest value on valid float32 problems). ``normal``: ``(cost, H, Γ0)``
+    of the solver at ``(R, t)`` in chart axes ``Γ0``, which saves a pass over the
+    data."""
     dtype = t.dtype
     G, _ = translation_frame(t)
     if normal is None:

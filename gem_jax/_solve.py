@@ -1,8 +1,8 @@
 """The nonlinear solve of a cost over the pose, in the gauge-free chart of
-:mod:`gem_jax._manifold`: the built-in solvers (:func:`gem_jax._lsq.minimize_pose` on the
-6×6 normal equations of :mod:`gem_jax._costs`) or any optimistix least-squares solver
+``gem_jax._manifold``: the built-in solvers (``gem_jax._lsq.minimize_pose`` on the
+6×6 normal equations of ``gem_jax._costs``) or any optimistix least-squares solver
 (on the N residuals, the geometric cost's Jacobian from its closed-form JVP,
-:func:`gem_jax._costs.residual_fn`)."""
+``gem_jax._costs.residual_fn``)."""
 
 from typing import Literal
 
@@ -67,12 +67,12 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
     """Minimize the cost from ``(R0, t0)``; returns (R, t, result, steps, cost value,
     normal): ``normal = (cost, H, Γ)``, the built-in solver's last Gauss-Newton matrix
     of the geometric cost and its chart axes, else None. ``loss``, ``s2``: the robust
-    loss of the geometric cost and its squared scale (:mod:`gem_jax._losses`;
+    loss of the geometric cost and its squared scale (``gem_jax._losses``;
     built-in solvers only).
-    ``P``: the :func:`gem_jax._costs.moment_form` of the lines, when the caller has
+    ``P``: the ``gem_jax._costs.moment_form`` of the lines, when the caller has
     it (algebraic cost);
     ``origins``: the rays' camera centres (geometric cost, see
-    :func:`gem_jax._costs.pivots`); ``cost="normalized"``: the algebraic cost over
+    ``gem_jax._costs.pivots``); ``cost="normalized"``: the algebraic cost over
     the mean squared pivot baseline (built-in solvers only)."""
     p1, p2 = pivots(l1, l2, origins)
     if not is_builtin(solver):
@@ -110,14 +110,13 @@ def solve(l1, l2, w, R0, t0, *, cost, solver, max_steps, central, P=None, origin
 
 
 def _newton_polish(fn, R, t, Gamma, theta):
-    """One Newton step on the objective ``fn`` (:func:`gem_jax._costs.cost_in_chart`)
+    """One Newton step on the objective ``fn`` (``gem_jax._costs.cost_in_chart``)
     with its exact Hessian, taken where it is a small step (< 1e-6 in the chart). The
-    reweighted iterations of a robust loss converge only linearly, and stop within
-    ~1e-8 of the minimum at a point that jumps with the data as the step count
-    changes; from there one Newton step lands within rounding of it (measured: the
-    implicit-function derivative of a Cauchy refinement then matches central finite
-    differences to 4e-10 relative at a step of 1e-7, against 5e-4 without), as least
-    squares' Gauss-Newton does by itself."""
+    reweighted iterations of a robust loss converge only linearly, and stop near the
+    minimum at a point that jumps with the data as the step count changes; from there
+    one Newton step lands within rounding of it, as least squares' Gauss-Newton does by
+    itself, so that the implicit-function derivative is that of the minimum
+    (``docs/design.md``, "The final refinement and its loss")."""
     theta = jax.lax.stop_gradient(theta)
     xi0 = jnp.zeros(6, t.dtype)
     g = jax.grad(fn)(xi0, R, t, Gamma, theta)
@@ -129,9 +128,8 @@ def _newton_polish(fn, R, t, Gamma, theta):
 
 # In the conditioned coordinates the solvers work in (lines at unit RMS distance from
 # their meeting point), a translation this long means the cost decreased along the
-# scale of t without bound: measured on 1 of 1000 problems at 4-5 px in the default
-# sweep (the constrained estimate's ‖t‖ 1e9-1e10 m against ~1 m, from a linear start
-# with ‖t‖ 0.02-0.06); a legitimate 1000 m baseline over a 5 m scene is ~200 here.
+# scale of t without bound (docs/design.md, "The constrained objective's
+# normalization"); a legitimate 1000 m baseline over a 5 m scene is ~200 here.
 _MAX_CONDITIONED_T = 1e6
 
 

@@ -20,9 +20,9 @@ def chance_inliers(R, t, cols, groups, valid, c2, rest, d1, d2):
 
     Each frame-1 ray is paired with the frame-2 ray half its camera pair away, in the
     order of ``groups = (order, start, size)``
-    (:func:`gem_jax._robust.sampler.groups`), and judged by the Sampson error
+    (``gem_jax._robust.sampler.groups``), and judged by the Sampson error
     (squared threshold ``c2``), or, where ``rest``, by the crossing angle of the
-    bearings ``d1``, ``d2`` (N, 3) (:func:`gem_jax._rotation_only.crossing_errors2`).
+    bearings ``d1``, ``d2`` (N, 3) (``gem_jax._rotation_only.crossing_errors2``).
     Rows where ``valid`` is False are left out. Returns the count, an int scalar."""
     order, start, size = groups
     pos = jnp.arange(order.shape[0])
@@ -42,9 +42,9 @@ def scale_start(R, t, l1, l2, w, origins, central):
     Judged at the pose with ``t`` scaled to unit length in the inliers' conditioned
     coordinates (about the rig's size): a candidate where the cost is flat along ``t̂``
     there or the standard error of ``‖t‖`` exceeds 1
-    (:func:`gem_jax._scale.scale_spread`). Returns ``(candidate, R1, t1)``, with
+    (``gem_jax._scale.scale_spread``). Returns ``(candidate, R1, t1)``, with
     ``(R1, t1)`` that pose, the start of the held rounds of
-    :func:`gem_jax._robust.scoring.final_local_optimization`."""
+    ``gem_jax._robust.scoring.final_local_optimization``."""
     cond = condition(l1, l2, w)
     Rc, tc = cond.pose_to_conditioned(R, t)
     n = jnp.linalg.norm(tc)

@@ -1,6 +1,6 @@
-"""The robust estimator: input checks, the search (:mod:`gem_jax._robust.loop`), the
+"""The robust estimator: input checks, the search (``gem_jax._robust.loop``), the
 final local optimization, the degeneracy tests and the final refinement, assembled into a
-:class:`RobustPoseEstimate`."""
+[`gem_jax.RobustPoseEstimate`][]."""
 
 import jax
 import jax.numpy as jnp
@@ -25,17 +25,28 @@ from .scoring import PARALLAX, errors2, final_local_optimization, scores
 
 
 class RobustPoseEstimate(PoseEstimate):
-    """A robust relative pose estimate, ``X2 = R X1 + t``: the fields of
-    [`gem_jax.PoseEstimate`][] (``steps`` and ``cost`` those of the final refinement on
-    the inliers), and:
+    """A robust relative pose estimate, ``X2 = R X1 + t`` (frame 1 to frame 2), as
+    [`gem_jax.estimate_relative_pose_robust`][] returns it.
 
-    - ``inliers`` (N,) bool: geometric error below the threshold at the returned pose;
-      never true where the weight is 0.
-    - ``num_inliers`` () int: their number.
-    - ``samples`` () int: the RANSAC samples drawn, up to ``10 scales`` hypotheses each.
-    - ``refined`` () bool: False where the final refinement did not converge and the
-      LO-RANSAC pose is returned instead (``steps`` and ``cost`` are then the
-      refinement's steps and the cost at the returned pose).
+    A [`gem_jax.PoseEstimate`][] with four more fields; under ``jax.vmap`` or
+    [`gem_jax.batched`][] every field gains the leading batch axes.
+
+    **Attributes:**
+
+    - `R`, `t`, `result`, `matrix`, `scale_observable`: as in
+      [`gem_jax.PoseEstimate`][] (``t`` a unit direction where the inliers leave the
+      scale open, ``scale_observable`` then False).
+    - `steps`: () int, the final refinement's iterations.
+    - `cost`: () float, the final refinement's cost on the inliers (rad²), or where it
+      did not converge the cost at the returned pose; at rest the sum of the squared
+      crossing errors.
+    - `inliers`: (N,) bool, geometric error below the threshold at the returned pose;
+      never true where the weight is 0, all false on failure.
+    - `num_inliers`: () int, their number.
+    - `samples`: () int, the RANSAC samples drawn, up to ``10 scales`` hypotheses each.
+    - `refined`: () bool, False where the final refinement did not converge and the
+      LO-RANSAC pose is returned instead (``steps`` are then the refinement's and
+      ``cost`` the cost at the returned pose), and on failure.
     """
 
     inliers: Bool[Array, " n"]
@@ -136,7 +147,9 @@ def estimate_relative_pose_robust(
     - `loss`: the final refinement's loss, ``"squared"``, ``"huber"``, ``"cauchy"`` or
       ``"tls"`` ([`gem_jax.refine`][]).
     - `loss_scale`: positive, its scale in thresholds (PoseLib's 0.5).
-    - `throw`: raise on a failure code (``True``) or return it (``False``, for batches).
+    - `throw`: ``True`` (default) raises ``equinox.EquinoxRuntimeError`` with the
+      code's message where ``result`` is not ``successful``; ``False`` returns the
+      code (per problem under ``jax.vmap`` or [`gem_jax.batched`][]).
 
     **Returns:**
 
@@ -145,11 +158,20 @@ def estimate_relative_pose_robust(
     inliers among wrong matches of the same rays (each frame-1 ray paired with another
     frame-2 ray of its camera pair: frames that share no scene).
 
-    Result codes: those of [`gem_jax.refine`][]; ``too_few_inliers`` where no camera
-    pair has five correspondences or the best pose fails the test above;
-    ``bad_threshold`` for a non-positive or non-finite traced ``threshold``. Every
-    failure comes with a NaN pose. ``ValueError`` for bad shapes and for bad values of
-    the static arguments.
+    ``ValueError`` where `lines1` or `lines2` is not an (N, 6) floating-point array,
+    their N differ or ``N < 6``, `weights` is not (N,), or only one of `origins1`,
+    `origins2` is given or either is not (N, 3); and for a Python `threshold` that is
+    not positive and finite, `confidence` outside (0, 1), `max_samples`, `chunk` or
+    `scales` not an int ≥ 1, `min_samples` not an int ≥ 0, `min_inliers` not an int
+    ≥ 6, `min_inlier_ratio` outside [0, 1), an unknown `loss`, or a `loss_scale` that
+    is not a positive number. Result codes ([`gem_jax.RESULTS`][]): ``nonfinite_input``
+    and ``degenerate_lines`` for bad input rows; ``bad_threshold`` for a `threshold`
+    array (traced or not) that is not positive and finite; ``too_few_inliers`` where
+    no camera pair has five correspondences, the best pose fails the test above, or
+    (``loss="tls"``) fewer than 6 inliers end within the loss's scale;
+    ``nonfinite_estimate``. Every failure comes with a NaN pose. A final refinement
+    that runs out of steps or whose scale runs off is no failure: its code is
+    ``successful`` with ``refined`` False.
 
     Gradients flow through the final refinement with the inlier set held fixed (zero
     where ``refined`` is False).
@@ -206,8 +228,8 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # The search works in conditioned coordinates (the lines' meeting point at the
     # origin, their RMS distance from it 1): its constraints then do not cancel digits
     # where the input is far from its origin (float32, a rig 10 km away in km, searched
-    # in the input coordinates: success 0.81 and 2,800 samples against 1.000 and 43 near
-    # the origin, docs/reliability.md). Scores are angles, the same in any such frame.
+    # in the input coordinates: success 0.81, docs/reliability.md). Scores are angles,
+    # the same in any such frame.
     wf = condition(sl1, sl2, sw)
     wl1, wl2, wp1, wp2 = wf.lines(sl1), wf.lines(sl2), wf.points(sp1), wf.points(sp2)
     wcols = (V.cols(wl1[:, :3]), V.cols(wl2[:, :3]), V.cols(wp1), V.cols(wp2))

@@ -4,7 +4,7 @@ The correspondences between one camera of frame 1 (centre ``c_a``) and one camer
 frame 2 (centre ``c_b``) form a *central* two-view problem, ``d2ᵀ [b]× R d1 = 0`` with
 the rig rotation ``R`` and the pair's baseline ``b = R c_a + t − c_b`` (directions in the
 rig frames). Five of them give ``[b]× R`` by Nistér's five-point solver
-(:mod:`gem_jax._fivept`, up to ten roots), each root two rotations in closed form (the
+(``gem_jax._fivept``, up to ten roots), each root two rotations in closed form (the
 one that puts the five points in front of both cameras is kept), and a correspondence
 of another camera pair fixes the metric length of ``b``, hence ``t``. PoseLib's
 generalized relative pose samples the same "5+1"
@@ -41,7 +41,7 @@ def poses_from_essential(E):
 
 def depths_positive(R, B, d1, d2):
     """Number of correspondences (rows of ``d1``, ``d2``) triangulated in front of both
-    cameras of the central pair ``λ2 d2 = λ1 R d1 + B``: :func:`behind` with the
+    cameras of the central pair ``λ2 d2 = λ1 R d1 + B``: ``behind`` with the
     pivots at the centres and no parallax margin."""
     zero = (jnp.zeros((), B.dtype),) * 3
     return jnp.sum(~behind(R, B, V.cols(d1), V.cols(d2), zero, zero, 0.0))
@@ -57,9 +57,9 @@ def hypotheses(E, d1, d2, ca, cb, l1j, l2j, has_other, floor):
     cameras is kept, and a scale correspondence that puts the baseline the other way
     round gives no hypothesis (NaN). A baseline length below ``floor`` is raised to
     it: where the scale is open (locally central rays of a rig that only translates)
-    the scale correspondence gives a length of noise over noise, measured down to
-    1e-13 of the truth, where rounding in ``cb − R ca`` then sets the direction of
-    ``t``."""
+    the scale correspondence gives a length of noise over noise, possibly so short
+    that rounding in ``cb − R ca`` would set the direction of ``t`` (``docs/design.md``,
+    "Straight motion")."""
 
     def translation(R, b, l1j, l2j):
         t0 = cb - R @ ca  # t = t0 + s b, the pair's baseline R ca + t − cb = s b

@@ -50,7 +50,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples (conditioned
     coordinates).
 
-    Per chunk: the hypotheses (:func:`gem_jax._robust.hypotheses.hypotheses`, at most
+    Per chunk: the hypotheses (``gem_jax._robust.hypotheses.hypotheses``, at most
     ``ROOT_BUDGET`` real five-point roots per sample over the chunk) are scored on
     ``preview`` random correspondences, the ``finalists`` best on all; a new best pose
     gets two rounds of local optimization at once (on the correspondences within three
@@ -62,7 +62,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     uniform among the correspondences whose camera pair has five; then a share
     ``1 − explore`` of the draws picks the camera pair with probability proportional
     to ``P_g ** FOCUS``, ``P_g`` the chance that a sample of pair ``g`` is good for the
-    best pose's inliers (:func:`gem_jax._robust.sampler.good_chance`), the rest
+    best pose's inliers (``gem_jax._robust.sampler.good_chance``), the rest
     uniformly.
 
     Stopping rule: the probability that every sample drawn so far was bad for the best
@@ -80,7 +80,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     - `l1`, `l2`: (N, 6) conditioned lines; `o1`, `o2`: (N, 3) their pivots (camera
       centres), which group the correspondences by camera pair.
     - `w`: (N,) weights (0: padding); `cols`: the tuple-vector columns of directions
-      and pivots (:func:`gem_jax._robust.scoring.scores`).
+      and pivots (``gem_jax._robust.scoring.scores``).
     - `c2`: the squared threshold (rad²); `parallax`: the cheirality margin (rad) or
       None without origins; `key`: PRNG key; `central`: bool, central data (no scale
       sampled); `floor`: the shortest baseline of a hypothesis.
@@ -91,7 +91,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     ``(R, t, num_inliers, samples, sampleable, groups)``: the best pose by MSAC score,
     its inlier count, the samples drawn, whether any camera pair has five
     correspondences, and ``(order, start, size)`` of
-    :func:`gem_jax._robust.sampler.groups`.
+    ``gem_jax._robust.sampler.groups``.
     """
     chunk = min(chunk, max_samples)
     dtype = l1.dtype
@@ -186,9 +186,8 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
 
     # The initial state as a function of the data (a select on it), so that under
     # jax.vmap every part of the loop state is batched from the start: the while
-    # loop's batching rule then batches the body once less (jax.jit of the vmapped
-    # estimator, 4 problems: trace and lower 9.4 s against 10.9 s with an unbatched
-    # initial state, mean of 3 interleaved runs).
+    # loop's batching rule then batches the body once less, and the vmapped estimator
+    # traces and lowers faster.
     inf = jnp.asarray(jnp.inf, dtype)
     s0 = Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),

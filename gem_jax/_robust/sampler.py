@@ -1,7 +1,7 @@
 """The robust estimator's sampler: correspondences grouped by camera pair, samples of
 five correspondences of one pair plus scale correspondences of others, and the chance
 that a sample of a pair is good for an inlier set (which steers the draws and decides
-when to stop, :mod:`gem_jax._robust.loop`)."""
+when to stop, ``gem_jax._robust.loop``)."""
 
 import jax
 import jax.numpy as jnp

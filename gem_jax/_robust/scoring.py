@@ -23,7 +23,7 @@ def gather(cols, idx):
 def errors2(R, t, cols, parallax):
     """Squared Sampson errors of one pose, ``inf`` where not finite and, with
     ``parallax`` (the rays' origins known), where the pair triangulates behind a camera
-    at a crossing angle above ``parallax`` (:func:`gem_jax._costs.behind`): the Sampson
+    at a crossing angle above ``parallax`` (``gem_jax._costs.behind``): the Sampson
     error is blind to the sign of depth, which is what tells a pose from its twisted
     pair."""
     if parallax is None:
@@ -35,16 +35,16 @@ def errors2(R, t, cols, parallax):
 
 def scores(R, t, cols, w, c2, parallax):
     """MSAC score ``Σ w min(r², c²)`` (the truncated loss at the threshold) and inlier
-    mask of one pose, by the squared errors of :func:`errors2`."""
+    mask of one pose, by the squared errors of ``errors2``."""
     r2 = errors2(R, t, cols, parallax)
     return jnp.sum(w * jnp.minimum(r2, c2)), (w > 0) & (r2 < c2)
 
 
 def lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, gauge):
     """One round of LO: Gauss-Newton (at most ``steps`` steps; ``gauge``:
-    :func:`gem_jax._lsq.minimize_pose`'s, 1 holds ``‖t‖``) on the Sampson cost of the
+    ``gem_jax._lsq.minimize_pose``'s, 1 holds ``‖t‖``) on the Sampson cost of the
     correspondences ``fit``, kept only if it lowers the MSAC score of ``(R, t)``,
-    ``score`` with inlier mask ``inl`` (:func:`scores`)."""
+    ``score`` with inlier mask ``inl`` (``scores``)."""
     G, _ = translation_frame(t)
     ne = geometric_normal_eq(cols + (jnp.sqrt(w * fit),), G)
     R1, t1, *_ = minimize_pose(ne, R, t, G, max_steps=steps, damped=False,
@@ -60,7 +60,7 @@ def local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
     (in round ``r < len(widen)``, of the correspondences within ``widen[r]``
     thresholds); a round is kept only if it lowers the MSAC score. The rounds are one
     loop (one compiled Gauss-Newton solve instead of one per round). Returns the pose,
-    its score and its inlier mask (:func:`scores`)."""
+    its score and its inlier mask (``scores``)."""
     widen_r = [widen[r] if r < len(widen) else 0.0 for r in range(rounds)]
 
     def round_(r, state):
@@ -78,12 +78,12 @@ def local_optimization(R, t, cols, w, c2, parallax, rounds, steps, widen=()):
 
 def final_local_optimization(R, t, cols, w, c2, parallax, scale_start, rounds=3, steps=10,
                              held_rounds=2, held_steps=3):
-    """The LO of the LO-RANSAC pose, ``rounds`` rounds of :func:`local_optimization`,
-    then the test of :func:`scale_start`: where the scale may be open, ``held_rounds``
+    """The LO of the LO-RANSAC pose, ``rounds`` rounds of ``local_optimization``,
+    then the test of ``scale_start``: where the scale may be open, ``held_rounds``
     rounds more from its start with ``‖t‖`` held, and where they score no worse than
     the first pose by more than ``2 c²`` the scale is open (the spurious scale fits the
-    noise: measured up to 1.2 c² lower at 1 px, 75 inliers, with the rotation no
-    better). One loop for both, so that one Gauss-Newton solve is compiled.
+    noise, by less than that margin, with the rotation no better). One loop for both,
+    so that one Gauss-Newton solve is compiled.
     ``scale_start(R, t, inliers) -> (candidate, R1, t1)``. Returns the pose (the held
     one where the scale is open), the first pose's score and inlier mask, and whether
     the scale is open."""
