@@ -94,6 +94,7 @@ def test_api_reference_lists_every_public_name():
             listed = set(re.findall(r"^::: ([\w.]+)$", fh.read(), re.M))
         public = {f"{mod.__name__}.{n}" for n in dir(mod)
                   if not n.startswith("_") and not isinstance(getattr(mod, n), type(sys))}
+        public |= {f"{mod.__name__}.__version__"} if hasattr(mod, "__version__") else set()
         assert public == listed, (public - listed, listed - public)
 
 
