@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._conventions import rotation_from_quaternion
 from ._plucker import rays_from_rig
-from ._so3 import rotation_angle, so3_exp
+from ._so3 import rotation_angle, safe_sqrt, so3_exp
 
 
 class Rig(eqx.Module):
@@ -448,8 +448,12 @@ def translation_errors(t_est: Float[Array, "3"], t_true: Float[Array, "3"]):
       `t_true` is zero);
     - `angular_deg`: the angle between the directions of `t_est` and `t_true`, in
       degrees, in ``[0, 180]`` (``atan2``, accurate at small angles).
+
+    Every error has a finite gradient at zero error (zero there, where the norm has its
+    kink), so that they serve as training losses; so has [`gem_jax.sim.rotation_error_deg`][].
     """
-    err = jnp.linalg.norm(t_true - t_est)
-    nt = jnp.linalg.norm(t_true)
-    ang = jnp.rad2deg(jnp.arctan2(jnp.linalg.norm(jnp.cross(t_est, t_true)), t_est @ t_true))
+    d, c = t_true - t_est, jnp.cross(t_est, t_true)
+    err = safe_sqrt(d @ d)
+    nt = safe_sqrt(t_true @ t_true)
+    ang = jnp.rad2deg(jnp.arctan2(safe_sqrt(c @ c), t_est @ t_true))
     return err, err / nt, ang

@@ -62,7 +62,7 @@ def vee(S: Float[Array, "3 3"]) -> Float[Array, "3"]:
     return 0.5 * jnp.stack([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
 
 
-def _safe_sqrt(x2):
+def safe_sqrt(x2):
     """sqrt with a zero gradient (not inf/NaN) at 0; NaN propagates."""
     pos = x2 > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x2, 1.0)), 0.0 * x2)
@@ -127,7 +127,7 @@ def so3_log(R: Float[Array, "3 3"]) -> Float[Array, "3"]:
     v = vee(R)  # sin θ n
     c = 0.5 * (jnp.trace(R) - 1.0)
     s2 = v @ v
-    s = _safe_sqrt(s2)
+    s = safe_sqrt(s2)
     th = jnp.arctan2(s, c)
     # Branch 1: cos θ > 0, w = v θ / sin θ.
     small = s2 < _SMALL_SQ
@@ -140,7 +140,7 @@ def so3_log(R: Float[Array, "3 3"]) -> Float[Array, "3"]:
     S = 0.5 * (R + R.T) - c * jnp.eye(3, dtype=R.dtype)
     k = jnp.argmax(jnp.diagonal(S))
     col = S[:, k]
-    n = col / _safe_sqrt(col @ col + jnp.where(c > 0, 1.0, 0.0))
+    n = col / safe_sqrt(col @ col + jnp.where(c > 0, 1.0, 0.0))
     n = jnp.where(n @ v < 0, -n, n)
     w_far = th * n
     return jnp.where(c > 0, w_near0, w_far)
@@ -151,7 +151,8 @@ def rotation_angle(R: Float[Array, "3 3"]) -> Float[Array, ""]:
 
     ``atan2(‖vee(R)‖, (tr R − 1) / 2) = atan2(sin θ, cos θ)``: accurate at every angle,
     unlike ``arccos`` near 0 and π. For the angle between two rotations pass ``R1ᵀ R2``.
-    The gradient is NaN at exactly the identity, where the angle has a kink.
+    At the identity, where the angle has a kink, the gradient is zero (finite: fit for a
+    training loss).
 
     **Arguments:**
 
@@ -166,7 +167,7 @@ def rotation_angle(R: Float[Array, "3 3"]) -> Float[Array, ""]:
     """
     R = check_array(R, "R", (3, 3))
     v = vee(R)
-    return jnp.arctan2(jnp.sqrt(v @ v), 0.5 * (jnp.trace(R) - 1.0))
+    return jnp.arctan2(safe_sqrt(v @ v), 0.5 * (jnp.trace(R) - 1.0))
 
 
 def nearest_rotation(M: Float[Array, "3 3"]) -> Float[Array, "3 3"]:

@@ -87,6 +87,30 @@ def test_sigma_plus_gradient_at_zero_is_finite():
     assert np.all(np.isfinite(g))
 
 
+def test_pose_errors_have_finite_gradients_at_zero_error():
+    """The rotation and translation errors as training losses: at zero error their
+    gradients are finite (zero, at the norm's kink), and elsewhere they match central
+    finite differences."""
+    from gem_jax import sim
+
+    R = gj.so3_exp(jnp.array([0.3, -0.2, 0.5]))
+    t = jnp.array([0.4, -1.0, 2.0])
+    at_zero = [jax.grad(gj.rotation_angle)(jnp.eye(3)),
+               jax.grad(lambda Re: sim.rotation_error_deg(Re, R))(R),
+               jax.jacrev(lambda te: jnp.stack(sim.translation_errors(te, t)))(t)]
+    for g in at_zero:
+        assert np.all(np.isfinite(np.asarray(g)))
+    np.testing.assert_allclose(at_zero[0], 0.0, atol=1e-12)
+
+    rot = lambda w: sim.rotation_error_deg(gj.so3_exp(w) @ R, R)
+    trans = lambda te: jnp.stack(sim.translation_errors(te, t))
+    for f, x in ((rot, jnp.array([0.01, 0.02, -0.03])), (trans, t + jnp.array([0.1, -0.2, 0.05]))):
+        J = jax.jacfwd(f)(x)
+        h = 1e-6
+        fd = jnp.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in jnp.eye(3)], -1)
+        np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-8)
+
+
 def test_float32_smoke():
     R, t = make_poses(seed=4, n_random=4)
     R32, t32 = R.astype(jnp.float32), t.astype(jnp.float32)
