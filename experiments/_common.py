@@ -40,13 +40,11 @@ METHODS = ("linear", "constrained", "constrained_algebraic", "refined_algebraic"
 
 @functools.lru_cache(maxsize=None)
 def batched_method(method, solver="gauss_newton", max_steps=30):
-    """``jax.jit(gem_jax.batched(method_fn(...)))`` (chunks of 32 problems, one for the
-    robust estimator, whose samples are vectorized within a problem; split across
-    devices), memoized so that repeated runs in one process reuse the compiled code.
-    Every method takes ``(lines1, lines2, origins1, origins2, threshold)`` per problem."""
-    size = 1 if method == "robust" else 32
-    return jax.jit(gj.batched(method_fn(method, solver=solver, max_steps=max_steps),
-                              batch_size=size))
+    """``jax.jit(gem_jax.batched(method_fn(...)))`` (its default chunks: 32 problems,
+    one at a time for the robust estimator; split across devices), memoized so that
+    repeated runs in one process reuse the compiled code. Every method takes
+    ``(lines1, lines2, origins1, origins2, threshold)`` per problem."""
+    return jax.jit(gj.batched(method_fn(method, solver=solver, max_steps=max_steps)))
 
 
 def method_fn(method, *, solver="gauss_newton", max_steps=30):

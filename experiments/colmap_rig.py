@@ -205,13 +205,13 @@ def batch_rays(project, pairs):
 
 
 def estimate(rays, thr, loss=None, loss_scale=None):
-    """gem_jax's robust estimate of every pair in one batched call (``batch_size=1``,
+    """gem_jax's robust estimate of every pair in one batched call (one pair at a time,
     all devices; with several processes each computes its share, gathered on process
     0): ``(estimate, seconds per pair, compile seconds)``, the estimate None on the
     other processes."""
     kw = loss_kwargs(loss, loss_scale)
     fn = jax.jit(gj.batched(lambda a, b, o1, o2, w: gj.estimate_relative_pose_robust(
-        a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw), batch_size=1))
+        a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw)))
     a = tuple(jnp.asarray(x) for x in rays)
     t0 = time.perf_counter()
     jax.block_until_ready(on_processes(fn, *a))

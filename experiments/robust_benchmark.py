@@ -166,8 +166,7 @@ def main(argv=None):
     def robust_fn(loss):
         kw = loss_kwargs(loss, args.loss_scale)
         return jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
-            a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw),
-            batch_size=1))
+            a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw)))
 
     est_fns = {loss: robust_fn(loss) for loss in args.losses}
     # The floor: least squares on the true inliers from the true pose.
@@ -311,7 +310,7 @@ def main(argv=None):
         f"{args.colmap_trials} for pycolmap (seconds per call; few problems, not a "
         f"statistic), and gem_jax's figures on PoseLib's problems too. Success: rotation "
         f"error < 1° and a successful result code. Time: gem_jax per problem from one "
-        f"batched call over all problems (`batch_size=1`, all devices), the peers per call "
+        f"batched call over all problems (`gem_jax.batched` with its default chunking, all devices), the peers per call "
         f"on one core. `t direction`: the angle between the estimated and the true `t`. "
         f"The floor: gem_jax's least-squares `refine` of the true inliers started from the "
         f"true pose; `from the floor`: the angle between a method's rotation and the "

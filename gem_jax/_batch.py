@@ -36,7 +36,39 @@ def _is_traced(leaves):
     return any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
-def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
+# The named scope (``jax.named_scope``) in which a function's loop asks to be mapped one
+# problem at a time on a CPU: a loop whose length varies from problem to problem (the
+# robust estimator's search) runs, vmapped, as long as the slowest problem of its chunk.
+ONE_AT_A_TIME = "gem_jax_one_at_a_time"
+CPU_CHUNK = 32  # problems per vmapped chunk on a CPU otherwise (docs/batching.md)
+
+
+def _has_scope(jaxpr, scope):
+    """Whether an equation of ``jaxpr`` or of a jaxpr inside it was traced in ``scope``."""
+    for eqn in jaxpr.eqns:
+        if scope in str(eqn.source_info.name_stack):
+            return True
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns") and _has_scope(inner, scope):
+                    return True
+    return False
+
+
+def chunk_size(fn, args, platform):
+    """The chunk of problems that [`gem_jax.batched`][] maps `fn` over by default, from
+    the program `fn` traces on one problem of the batch `args`: on a CPU one problem at
+    a time where it holds a loop in the scope ``ONE_AT_A_TIME`` (the robust
+    estimator's search), else ``CPU_CHUNK``; on another `platform` (a GPU) the whole
+    share in one vmap (``None``)."""
+    if platform != "cpu":
+        return None
+    one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), args)
+    return 1 if _has_scope(jax.make_jaxpr(fn)(*one).jaxpr, ONE_AT_A_TIME) else CPU_CHUNK
+
+
+def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Callable:
     """Map a function of one problem over a batch: ``jax.vmap(fn)`` in chunks, over devices.
 
     The returned function takes the arguments of `fn`, each with a leading batch axis
@@ -50,12 +82,13 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     vmap is applied: each ``lax.cond`` runs one branch and each loop stops when its own
     problem does.
 
-    **Choosing `batch_size`.** ``1`` for
-    [`gem_jax.estimate_relative_pose_robust`][] and other RANSAC-like functions, whose
-    loop lengths vary most from problem to problem; the default ``32`` for the other
-    estimators on a CPU; on a GPU chunks that fill the device (hundreds to thousands,
-    or a plain ``jax.vmap``): measure on yours. See
-    [Batching and devices](../batching.md).
+    **Choosing `batch_size`.** By default (``None``) `batched` chooses from the program
+    `fn` traces on one problem (once per shape and dtype): on a CPU, one problem at a
+    time where it holds a search loop whose length varies from problem to problem
+    ([`gem_jax.estimate_relative_pose_robust`][], written inside a ``lambda`` or not),
+    else chunks of 32 (the other estimators); on a GPU, where mapping one problem at a
+    time leaves the device idle, each device's whole share as one vmap. Pass an int to
+    override it. See [Batching and devices](../batching.md).
 
     **Devices.** No device ever waits inside a compiled program for another device's
     share (XLA:CPU aborts the process when a collective waits past its timeout, and
@@ -84,8 +117,8 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
     - `fn`: a function of one problem's arrays (positional arguments, pytrees of
       arrays), returning a pytree of arrays. Close over anything that is not batched
       (static options, shared arrays).
-    - `batch_size`: the number of problems per vmapped chunk (a positive int, default
-      32).
+    - `batch_size`: the number of problems per vmapped chunk, a positive int, or
+      ``None`` (default) to choose it from `fn`'s program (above).
     - `devices`: a sequence of the devices to split the batch over (default ``None``:
       ``jax.local_devices()``, this process's). On a CPU, JAX has one device unless
       asked for more before it starts (``jax.config.update("jax_num_cpu_devices", N)``
@@ -99,12 +132,13 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
 
     **Raises:**
 
-    ``ValueError`` if `batch_size` is not a positive int; the returned function raises
-    ``ValueError`` if it gets no array argument, if its arguments' leaves do not share
-    a leading (batch) axis, or if `devices` is empty.
+    ``ValueError`` if `batch_size` is neither a positive int nor None; the returned
+    function raises ``ValueError`` if it gets no array argument, if its arguments'
+    leaves do not share a leading (batch) axis, or if `devices` is empty.
     """
-    if not (isinstance(batch_size, int) and batch_size >= 1):
-        raise ValueError(f"`batch_size` must be a positive int, got {batch_size!r}.")
+    if not (batch_size is None or (isinstance(batch_size, int) and batch_size >= 1)):
+        raise ValueError(f"`batch_size` must be a positive int or None, got {batch_size!r}.")
+    chosen = {}  # the default chunk per shape and dtype of one problem's arguments
 
     def sharded(args, devs, size):
         mesh = Mesh(np.array(devs), ("batch",))
@@ -150,16 +184,22 @@ def batched(fn: Callable, *, batch_size: int = 32, devices=None) -> Callable:
         devs = tuple(jax.local_devices() if devices is None else devices)
         if not devs:
             raise ValueError("`devices` must name at least one device.")
-        d = min(len(devs), -(-n // batch_size))  # no device with nothing but padding
+        size = batch_size
+        if size is None:
+            sig = (devs[0].platform, tuple((x.shape[1:], x.dtype) for x in leaves))
+            if sig not in chosen:
+                chosen[sig] = chunk_size(fn, args, devs[0].platform)
+            size = chosen[sig] or -(-n // len(devs))  # None: the whole share
+        d = min(len(devs), -(-n // size))  # no device with nothing but padding
         traced = _is_traced(leaves)
         if traced:
             d = max(k for k in range(1, d + 1) if n % k == 0)
         if d == 1:
             if traced:
-                return _chunked(fn, min(batch_size, n), args)
+                return _chunked(fn, min(size, n), args)
             with jax.default_device(devs[0]):
-                return one_device(min(batch_size, n), args)
-        size = min(batch_size, -(-n // d))
+                return one_device(min(size, n), args)
+        size = min(size, -(-n // d))
         if traced:
             return sharded(args, devs[:d], size)
         # Every input is ready before any device starts (a device must not reach the

@@ -77,3 +77,23 @@ def test_batched_equals_vmap_and_validates():
         gj.batched(f, batch_size=0)
     with pytest.raises(ValueError, match="leading"):
         gj.batched(f)(a, b[:3])
+
+
+def test_default_chunk_is_chosen_from_the_traced_program():
+    """By default the robust estimator, inside a user's lambda, is mapped one problem at
+    a time on a CPU (its search loop runs in the scope that asks for it), the pipeline
+    in chunks of 32, and on a GPU each device's share is one vmap."""
+    import jax
+
+    from gem_jax._batch import CPU_CHUNK, chunk_size
+
+    p = jax.vmap(lambda k: gj.sim.make_problem(k, num_points=30))(
+        jax.random.split(jax.random.key(0), 2))
+    keys = jax.random.split(jax.random.key(1), 2)
+    robust = lambda a, b, k: gj.estimate_relative_pose_robust(a, b, threshold=1e-3, key=k)
+    pipeline = lambda a, b: gj.estimate_relative_pose(a, b)
+    assert chunk_size(robust, (p.lines1, p.lines2, keys), "cpu") == 1
+    assert chunk_size(pipeline, (p.lines1, p.lines2), "cpu") == CPU_CHUNK
+    assert chunk_size(robust, (p.lines1, p.lines2, keys), "gpu") is None
+    with pytest.raises(ValueError, match="batch_size"):
+        gj.batched(pipeline, batch_size=0)

@@ -106,9 +106,10 @@ def estimate_relative_pose_robust(
     ``refined`` False (a unit ``t`` where its scale ran off too). Needs a camera pair
     with at least five correspondences; the metric scale needs a second pair.
 
-    Under [`gem_jax.batched`][] use ``batch_size=1``: the samples of one problem are
-    already vectorized, a vmapped loop runs as long as its slowest problem, and
-    unmapped chunks skip the local optimization where there is no new best pose.
+    [`gem_jax.batched`][] maps it one problem at a time on a CPU by default (its search
+    loop runs in the scope that asks for it): the samples of one problem are already
+    vectorized, a vmapped loop runs as long as its slowest problem, and unmapped chunks
+    skip the local optimization where there is no new best pose.
 
     **Arguments:**
 

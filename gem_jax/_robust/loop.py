@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from .._batch import ONE_AT_A_TIME
 from .._fivept import ROOTS
 from .._fivept import essentials as five_point_essentials
 from .hypotheses import hypotheses
@@ -193,5 +194,8 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
                 jnp.asarray(False))
     s0 = jax.tree_util.tree_map(lambda x: jnp.where(n_valid >= 0, x, x), s0)
-    s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
+    # The scope asks `gem_jax.batched` to map this estimator one problem at a time on a
+    # CPU: vmapped, the loop would run as long as the slowest problem of its chunk.
+    with jax.named_scope(ONE_AT_A_TIME):
+        s = jax.lax.while_loop(lambda s: ~s.done, body, s0)
     return s.R, s.t, jnp.sum(s.inliers), s.k, sampleable, (order, start, size)
