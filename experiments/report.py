@@ -156,6 +156,12 @@ FIGURES = {
         lambda r: (lambda x: x["solved"] - round(x["success"] * x["problems"]))(
             _pick(r["rows"], method="gem_jax", outliers=0.7)), "{:,}"),
     "robust_benchmark:first_call_s@0.1": (_robust(0.1, "first_call_s"), "{:.1f}"),
+    "robust_benchmark:mean_samples@0.5": (_robust(0.5, "mean_samples"), "{:,.1f}"),
+    "robust_benchmark:mean_samples@0.7": (_robust(0.7, "mean_samples"), "{:,.0f}"),
+    "robust_benchmark:misses@0.7": (  # problems without a success within 1°
+        lambda r: (lambda x: x["problems"] - round(x["success"] * x["problems"]))(
+            _pick(r["rows"], method="gem_jax", outliers=0.7)), "{:,}"),
+    "robust_benchmark:ms_per_problem@0.5": (_robust(0.5, "ms_per_problem"), "{:.2f}"),
     # benchmark.json: the speed page
     "benchmark:latency.trace_lower_s": (_latency("gem_jax", "trace_lower_s"), "{:.2f}"),
     "benchmark:latency.compile_s": (_latency("gem_jax", "compile_s"), "{:.2f}"),
@@ -169,11 +175,24 @@ FIGURES = {
     "benchmark:pipeline.us@4096": (_stage("pipeline", "float64", 4096), "{:.1f}"),
     "benchmark:pipeline_one_device.us@4096": (
         _stage("pipeline, one device", "float64", 4096), "{:.1f}"),
+    "benchmark:pipeline.two_devices_over_one@4096": (  # one device's time over two's
+        lambda r: _stage("pipeline, one device", "float64", 4096)(r)
+        / _stage("pipeline", "float64", 4096)(r), "{:.2f}"),
+    "benchmark:optimistix_vs_builtin": (  # solver="optimistix" over the built-in's time
+        lambda r: next(x for x in r["backends"]
+                       if "solver='optimistix'" in x["backend"])["vs_builtin"], "{:.2f}"),
     "benchmark:linear.us.float64@4096": (_stage("linear", "float64", 4096), "{:.1f}"),
     "benchmark:linear.us.float32@4096": (_stage("linear", "float32", 4096), "{:.1f}"),
     # scaling.json: a pair with no true match
     "scaling:hopeless.samples@1000": (_hopeless(1000, "samples"), "{:,}"),
     "scaling:hopeless.samples@100": (_hopeless(100, "samples"), "{:,}"),
+    # program_size.json: one problem through jax.jit, the rows of this checkout
+    "program_size:instructions@estimate_relative_pose_robust": (
+        lambda r: _pick(r["rows"], version="this commit",
+                        estimator="estimate_relative_pose_robust")["instructions"], "{:,}"),
+    "program_size:kernels_per_call@estimate_relative_pose": (
+        lambda r: _pick(r["rows"], version="this commit",
+                        estimator="estimate_relative_pose")["kernels_per_call"], "{:,.0f}"),
     # noise_sweep.json
     "noise_sweep:refined_over_poselib.min": (_sweep_ratio(min), "{:.2f}"),
     "noise_sweep:refined_over_poselib.max": (_sweep_ratio(max), "{:.2f}"),
