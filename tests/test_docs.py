@@ -28,13 +28,21 @@ def _blocks(page):
 
 
 # All blocks run in order in one fresh interpreter, each in its own namespace: blocks
-# that make the same call share its compilation, as in one program of a reader's.
+# that make the same call share its compilation, as in one program of a reader's. A
+# block that needs a peer of the experiments extra (PoseLib, pycolmap) is skipped where
+# that is not installed (CI installs it).
 _RUNNER = """
 import sys, time, traceback
 T0 = time.time()
 for page, i, src in {blocks!r}:
     try:
         exec(compile(src, f"{{page}} python block {{i}}", "exec"), {{"__name__": "__main__"}})
+    except ModuleNotFoundError as e:
+        if e.name not in ("poselib", "pycolmap"):
+            traceback.print_exc()
+            sys.exit(f"{{page}}: python block {{i}} failed")
+        print(f"{{page}}: python block {{i}} skipped: {{e.name}} is not installed")
+        continue
     except Exception:
         traceback.print_exc()
         sys.exit(f"{{page}}: python block {{i}} failed")
