@@ -1,10 +1,9 @@
 """Shared pieces of the experiments: the methods, batched runs sharded over devices,
-and the PoseLib peer (optional)."""
+and the peers, PoseLib and pycolmap (optional), as calls for :mod:`_timing`."""
 
 import functools
 import inspect
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +12,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import gem_jax as gj
 from gem_jax import sim
+
+from _timing import Host
 
 
 def use_all_cpu_cores():
@@ -145,13 +146,23 @@ def errors_fn():
     return jax.jit(jax.vmap(one))
 
 
-def timed(f, *args):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f(*args))
-    return out, time.perf_counter() - t0
+# --- the peers (PoseLib, pycolmap) -------------------------------------------------
 
+class PeerCall:
+    """A peer's call on one problem, its inputs built beforehand (the matches, cameras
+    and start: Python setup, outside any timing): calling it runs the library's call
+    alone and returns its output as a :class:`_timing.Host` (what :mod:`_timing`
+    times); :meth:`result` reads that output."""
 
-# --- PoseLib peer ---------------------------------------------------------------
+    def __init__(self, call, read):
+        self._call, self._read = call, read
+
+    def __call__(self):
+        return Host(self._call())
+
+    def result(self, out):
+        return self._read(out.value)
+
 
 def poselib_available():
     try:
@@ -161,15 +172,15 @@ def poselib_available():
         return False
 
 
-def poselib_refine(prob_np, R0, t0, max_iterations=100):
-    """PoseLib's refine_generalized_relative_pose from (R0, t0) on one problem.
+def poselib_refine_call(prob_np, R0, t0, max_iterations=100):
+    """PoseLib's refine_generalized_relative_pose from (R0, t0) on one problem, as a
+    :class:`PeerCall` whose result is ``(R, t)``.
 
     Conventions: PoseLib's CameraPose maps world to camera, ``x_cam = R X + t``. The
     camera extrinsics are camera-from-rig: ``R_k = Rc_kᵀ``, ``t_k = −Rc_kᵀ c_k``;
     the relative pose maps rig 1 to rig 2 like ours (checked on noise-free data in
     ``tests/test_experiments.py``). Bearings enter as normalized pinhole points
     (focal 1), which requires them in front of the camera.
-    Returns ``(R, t, seconds)``.
     """
     import poselib
 
@@ -197,12 +208,16 @@ def poselib_refine(prob_np, R0, t0, max_iterations=100):
     init = poselib.CameraPose()
     init.R = np.asarray(R0, np.float64)
     init.t = np.asarray(t0, np.float64)
-    t_start = time.perf_counter()
-    pose, info = poselib.refine_generalized_relative_pose(
-        matches, init, exts, cams, exts, cams,
-        {"loss_type": "TRIVIAL", "max_iterations": max_iterations})
-    dt = time.perf_counter() - t_start
-    return np.asarray(pose.R), np.asarray(pose.t), dt
+    opts = {"loss_type": "TRIVIAL", "max_iterations": max_iterations}
+    return PeerCall(lambda: poselib.refine_generalized_relative_pose(
+        matches, init, exts, cams, exts, cams, opts),
+        lambda out: (np.asarray(out[0].R), np.asarray(out[0].t)))
+
+
+def poselib_refine(prob_np, R0, t0, max_iterations=100):
+    """One call of :func:`poselib_refine_call` (untimed): ``(R, t)``."""
+    call = poselib_refine_call(prob_np, R0, t0, max_iterations)
+    return call.result(call())
 
 
 def camera_bearings(probs):
@@ -265,56 +280,59 @@ def poselib_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, thr_px):
     """PoseLib's ``estimate_generalized_relative_pose`` on pixel matches ``x1``, ``x2``
     (N, 2) of cameras ``cam1``, ``cam2`` (N,) of one rig, grouped by camera pair.
     ``cams_from_rig``: ``(R, t)`` per camera (``X_cam = R X_rig + t``); ``cameras``:
-    PoseLib camera dicts. Default options but ``max_epipolar_error = thr_px``. Returns
-    ``(R, t, inlier mask (N,), seconds of the call)``, or None where PoseLib's sampler
-    would loop forever (fewer than two non-empty pairs, or none with 5 matches:
-    verified with PoseLib 2.0.5)."""
+    PoseLib camera dicts. Default options but ``max_epipolar_error = thr_px`` (seed 0:
+    every call returns the same). A :class:`PeerCall` whose result is ``(R, t, inlier
+    mask (N,))``, or None where PoseLib's sampler would loop forever (fewer than two
+    non-empty pairs, or none with 5 matches: verified with PoseLib 2.0.5)."""
     import poselib
 
     exts, groups, index = _poselib_rig(x1, x2, cam1, cam2, cams_from_rig)
     if len(groups) < 2 or max(len(s) for s in index) < 5:
         return None
-    t0 = time.perf_counter()
-    pose, info = poselib.estimate_generalized_relative_pose(
-        groups, exts, cameras, exts, cameras, {"max_epipolar_error": thr_px, "seed": 0}, {})
-    dt = time.perf_counter() - t0
-    inl = np.zeros(len(cam1), bool)
-    for sel, flags in zip(index, info["inliers"]):
-        inl[sel] = np.asarray(flags, bool)
-    return np.asarray(pose.R), np.asarray(pose.t), inl, dt
+    opts = {"max_epipolar_error": thr_px, "seed": 0}
+
+    def read(out):
+        pose, info = out
+        inl = np.zeros(len(cam1), bool)
+        for sel, flags in zip(index, info["inliers"]):
+            inl[sel] = np.asarray(flags, bool)
+        return np.asarray(pose.R), np.asarray(pose.t), inl
+
+    return PeerCall(lambda: poselib.estimate_generalized_relative_pose(
+        groups, exts, cameras, exts, cameras, opts, {}), read)
 
 
 def poselib_refine_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, R0, t0):
     """PoseLib's ``refine_generalized_relative_pose`` (least squares, at most 100
     iterations) of pixel matches of one rig (as :func:`poselib_robust_pairs`) from
-    ``(R0, t0)``. Returns ``(R, t, None, seconds of the call)``."""
+    ``(R0, t0)``: a :class:`PeerCall` whose result is ``(R, t, None)``."""
     import poselib
 
     exts, groups, _ = _poselib_rig(x1, x2, cam1, cam2, cams_from_rig)
     init = poselib.CameraPose()
     init.R, init.t = np.asarray(R0, np.float64), np.asarray(t0, np.float64)
-    t_start = time.perf_counter()
-    pose, _ = poselib.refine_generalized_relative_pose(
-        groups, init, exts, cameras, exts, cameras,
-        {"loss_type": "TRIVIAL", "max_iterations": 100})
-    return np.asarray(pose.R), np.asarray(pose.t), None, time.perf_counter() - t_start
+    opts = {"loss_type": "TRIVIAL", "max_iterations": 100}
+    return PeerCall(lambda: poselib.refine_generalized_relative_pose(
+        groups, init, exts, cameras, exts, cameras, opts),
+        lambda out: (np.asarray(out[0].R), np.asarray(out[0].t), None))
 
 
 def pycolmap_robust_pairs(x1, x2, cam1, cam2, cams_from_rig, cameras, options):
     """pycolmap's ``estimate_generalized_relative_pose`` on pixel matches of one rig
-    (``cams_from_rig``: ``pycolmap.Rigid3d`` per camera; ``options``: ``RANSACOptions``).
-    Returns ``(R, t, inlier mask, seconds of the call)``, or None where it finds no pose
-    or only a central one (``pano2_from_pano1``, unit-length t)."""
+    (``cams_from_rig``: ``pycolmap.Rigid3d`` per camera; ``options``: ``RANSACOptions``,
+    with a fixed seed: every call returns the same). A :class:`PeerCall` whose result
+    is ``(R, t, inlier mask)``, or None where it finds no pose or only a central one
+    (``pano2_from_pano1``, unit-length t)."""
     import pycolmap
 
-    t0 = time.perf_counter()
-    out = pycolmap.estimate_generalized_relative_pose(
-        x1, x2, [int(c) for c in cam1], [int(c) for c in cam2], cams_from_rig, cameras,
-        options)
-    dt = time.perf_counter() - t0
-    if out is None or "rig2_from_rig1" not in out:
-        return None
-    T = out["rig2_from_rig1"]
-    return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
-            np.asarray(out["inlier_mask"], bool), dt)
+    cam1, cam2 = [int(c) for c in cam1], [int(c) for c in cam2]
 
+    def read(out):
+        if out is None or "rig2_from_rig1" not in out:
+            return None
+        T = out["rig2_from_rig1"]
+        return (np.asarray(T.rotation.matrix()), np.asarray(T.translation),
+                np.asarray(out["inlier_mask"], bool))
+
+    return PeerCall(lambda: pycolmap.estimate_generalized_relative_pose(
+        x1, x2, cam1, cam2, cams_from_rig, cameras, options), read)

@@ -6,10 +6,12 @@ Levenberg-Marquardt) on identical problems.
     python experiments/benchmark.py     # batches 1..4096, f32 + f64: results/benchmark/run.json
     python experiments/benchmark.py --batch-sizes 1 64 --dtypes float64 --no-poselib
 
-Compile time (first call) is reported separately from the steady-state time (best of
---repeats calls). Stages: linear (linear_17pt), constrained (constrained_17pt, which
-includes the linear start), refine (geometric refinement from the constrained
-estimate), pipeline (estimate_relative_pose: all three).
+Timing: the protocol of every page (``experiments/_timing.py``): compile time (the
+first call) apart, then the best of --repeats calls (the one-problem latency: of
+--latency-calls calls) per batch or per problem, the calls taking turns. Stages:
+linear (linear_17pt), constrained (constrained_17pt, which includes the linear start),
+refine (geometric refinement from the constrained estimate), pipeline
+(estimate_relative_pose: all three).
 """
 
 import argparse
@@ -34,6 +36,7 @@ import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
 import _common as C  # noqa: E402
+import _timing as T  # noqa: E402
 from _report import (  # noqa: E402
     parse, Capture, versions, add_out_argument, add_page_argument, atomic_write,
     printed_sections, write_page,
@@ -55,7 +58,9 @@ def parse_args(argv=None):
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 256, 4096])
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--noise-px", type=float, default=1.0)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="k of the protocol (_timing.py) for the batches, PoseLib's "
+                         "refinement and the back ends: the best of k calls after a warm-up")
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
     ap.add_argument("--poselib-problems", type=int, default=500)
     ap.add_argument("--backend-problems", type=int, default=256)
@@ -71,7 +76,9 @@ def parse_args(argv=None):
     ap.add_argument("--device", choices=["cpu", "gpu"], default="cpu",
                     help="run gem_jax on this platform (the same code; where it has no "
                          "such device the output says so and the run uses the CPU)")
-    ap.add_argument("--latency-calls", type=int, default=300)
+    ap.add_argument("--latency-calls", type=int, default=300,
+                    help="k of the one-problem latency (gem_jax's and PoseLib's): the best "
+                         "of k calls after a warm-up, the calls taking turns")
     ap.add_argument("--latency-options", nargs="+", default=list(LATENCY_OPTIONS),
                     choices=list(LATENCY_OPTIONS),
                     help="compiler options of the one-problem latency and compile rows")
@@ -98,18 +105,6 @@ def problems(n, points, noise, dtype, seed=0):
     keys = jax.random.split(jax.random.key(seed), n)
     return jax.jit(jax.vmap(lambda k: sim.make_problem(
         k, num_points=points, noise_px=noise, fov_deg=120.0, dtype=dtype)))(keys)
-
-
-def time_fn(f, args, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(*args))
-    first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best, out
 
 
 def batch(fn, args, devices=None):
@@ -146,7 +141,7 @@ def stage_table(args):
             for b in sizes:
                 sl = lambda a: a[:b]
                 a = (sl(big.lines1), sl(big.lines2), sl(con_all.R), sl(con_all.t))
-                first, best, out = time_fn(f, a, args.repeats)
+                best, first, out = T.best_of(lambda: f(*a), args.repeats)
                 ok = float(np.mean(gj.result_names(out.result) == "successful"))
                 rows.append(dict(stage=stage, dtype=dname, batch=b, compile_s=first - best,
                                  per_problem_us=best / b * 1e6, problems_per_s=b / best,
@@ -170,32 +165,31 @@ def poselib_baseline(args, rows, used):
             lambda a, b: gj.constrained_17pt(a, b, throw=False), args))(big.lines1, big.lines2))
     probs, con = jax.tree_util.tree_map(lambda a: a[:n], used["float64"])
     host = C.camera_bearings(probs)
-    solver_s, wall_s, rot = 0.0, 0.0, []
     Rs = np.asarray(con.R)
     ts = np.asarray(con.t)
-    for i in range(n):
-        t0 = time.perf_counter()
-        R, t, dt = C.poselib_refine(host[i], Rs[i], ts[i])
-        wall_s += time.perf_counter() - t0
-        solver_s += dt
-        rot.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
+    calls = [C.poselib_refine_call(host[i], Rs[i], ts[i]) for i in range(n)]
     ours = jax.jit(batch(lambda a, b, R0, t0: gj.refine(a, b, R0, t0, throw=False), args))
-    _, best, out = time_fn(ours, (probs.lines1, probs.lines2, con.R, con.t), args.repeats)
+    # gem_jax's whole batch and PoseLib's problems in the same rounds.
+    timed = T.per_call([lambda: ours(probs.lines1, probs.lines2, con.R, con.t)] + calls,
+                       args.repeats)
+    best, out = timed[0].best, timed[0].out
+    rot = [float(sim.rotation_error_deg(jnp.asarray(c.result(x.out)[0]), probs.R[i]))
+           for i, (c, x) in enumerate(zip(calls, timed[1:]))]
     rot_ours = np.asarray(jax.vmap(sim.rotation_error_deg)(out.R, probs.R))
     pipe = {r["batch"]: r["per_problem_us"] for r in rows
             if r["stage"] == "pipeline" and r["dtype"] == "float64"}
     one = {r["batch"]: r["per_problem_us"] for r in rows
            if r["stage"] == "pipeline, one device" and r["dtype"] == "float64"}
-    res = dict(problems=n, poselib_refine_us=solver_s / n * 1e6,
-               poselib_refine_with_python_us=wall_s / n * 1e6,
+    res = dict(problems=n, poselib_refine_us=float(np.mean([x.best for x in timed[1:]])) * 1e6,
                gem_jax_refine_us=best / n * 1e6, gem_jax_pipeline_us_by_batch=pipe,
                gem_jax_pipeline_one_device_us_by_batch=one,
                poselib_median_rot_deg=float(np.median(rot)),
                gem_jax_median_rot_deg=float(np.median(rot_ours)))
-    print(f"\nPoseLib baseline on {n} of the same problems (float64, same constrained start):")
+    print(f"\nPoseLib baseline on {n} of the same problems (float64, same constrained start; "
+          f"best of {args.repeats} calls each, the mean over the problems):")
     print(f"  PoseLib refine_generalized_relative_pose: {res['poselib_refine_us']:.1f} us/problem "
-          f"(solver call only, one core; {res['poselib_refine_with_python_us']:.1f} us with "
-          f"Python setup), median rot. error {res['poselib_median_rot_deg']:.4g} deg")
+          f"(the solver call, one core), median rot. error "
+          f"{res['poselib_median_rot_deg']:.4g} deg")
     print(f"  gem_jax refine (batch {n}):               {res['gem_jax_refine_us']:.1f} us/problem, "
           f"median rot. error {res['gem_jax_median_rot_deg']:.4g} deg")
     for b, us in pipe.items():
@@ -233,23 +227,17 @@ def backends(args):
         "optimistix GaussNewton(1e-9, 1e-12)": optx.GaussNewton(1e-9, 1e-12),
         "optimistix LevenbergMarquardt(1e-9, 1e-12)": optx.LevenbergMarquardt(1e-9, 1e-12),
     }
-    # Compiled first, then timed round-robin (best of `rounds` calls each): this
-    # machine's speed drifts by 1.5x within minutes, which back-to-back timing of one
-    # back end after the other turns into false ratios.
+    # Compiled first (the warm-up round), then timed round-robin: this machine's speed
+    # drifts by 1.5x within minutes, which back-to-back timing of one back end after
+    # the other turns into false ratios.
     a = (probs.lines1, probs.lines2, con.R, con.t)
-    fns, first, ests = {}, {}, {}
-    for name, solver in solvers.items():
-        fns[name] = jax.jit(batch(lambda a, b, R0, t0, solver=solver: gj.refine(
-            a, b, R0, t0, solver=solver, max_steps=100, throw=False), args, one_device))
-        t0 = time.perf_counter()
-        ests[name] = jax.block_until_ready(fns[name](*a))
-        first[name] = time.perf_counter() - t0
-    best = {name: float("inf") for name in solvers}
-    for _ in range(max(args.repeats, 10)):
-        for name, f in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(*a))
-            best[name] = min(best[name], time.perf_counter() - t0)
+    fns = {name: jax.jit(batch(lambda a, b, R0, t0, solver=solver: gj.refine(
+        a, b, R0, t0, solver=solver, max_steps=100, throw=False), args, one_device))
+        for name, solver in solvers.items()}
+    timed = dict(zip(fns, T.per_call([lambda f=f: f(*a) for f in fns.values()], args.repeats)))
+    best = {name: x.best for name, x in timed.items()}
+    first = {name: x.first for name, x in timed.items()}
+    ests = {name: x.out for name, x in timed.items()}
     for name, est in ests.items():
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
         out.append(dict(backend=name, mean_steps=float(np.mean(est.steps)),
@@ -279,15 +267,15 @@ def backends(args):
             return R, t, sol.state.iter_num, jnp.sum(r * r)
 
         f = jax.jit(batch(one, args, one_device))
-        first, best, (R, t, it, cost) = time_fn(f, (probs.lines1, probs.lines2, con.R, con.t),
-                                                args.repeats)
+        best, first, (R, t, it, cost) = T.best_of(
+            lambda: f(probs.lines1, probs.lines2, con.R, con.t), args.repeats)
         re = np.asarray(jax.vmap(sim.rotation_error_deg)(R, probs.R))
         out.append(dict(backend="jaxopt LevenbergMarquardt", mean_steps=float(np.mean(it)),
                         max_steps=int(np.max(it)), per_problem_us=best / n * 1e6,
                         compile_s=first - best, median_cost=float(np.median(cost)),
                         median_rot_deg=float(np.median(re)), converged=float("nan")))
     print(f"\nRefinement back ends, geometric cost, same {n} problems (float64, batch {n}, one "
-          f"device; best of {max(args.repeats, 10)} calls each, round-robin):")
+          f"device; best of {args.repeats} calls each, round-robin):")
     print("| back end | mean steps | max steps | us/problem | x built-in GN | compile (s) | median cost | median rot. err (deg) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in out:
@@ -314,12 +302,12 @@ def select_device(args):
 
 def latency_and_compile(args):
     """One problem through ``jax.jit(estimate_relative_pose)``: tracing and lowering,
-    XLA compile time, and the latency of a call (min and median of
-    --latency-calls), with XLA's default options and with gem_jax.COMPILER_OPTIONS;
-    then PoseLib's refinement on the same problem from the same start, per call."""
+    XLA compile time, and the latency of a call (the best of --latency-calls), with
+    XLA's default options and with gem_jax.COMPILER_OPTIONS; PoseLib's refinement on
+    the same problem from the same start in the same rounds."""
     prob = problems(1, args.points, args.noise_px, jnp.float64, seed=3)
     l1, l2 = prob.lines1[0], prob.lines2[0]
-    out = []
+    out, calls = [], []
     # gem_jax's options first: its trace + lower time is the cold one (the second
     # configuration reuses equinox's trace caches).
     for key in args.latency_options:
@@ -331,36 +319,30 @@ def latency_and_compile(args):
         t1 = time.perf_counter()
         comp = lowered.compile()
         t2 = time.perf_counter()
-        jax.block_until_ready(comp(l1, l2))
-        ts = []
-        for _ in range(args.latency_calls):
-            t3 = time.perf_counter()
-            est = jax.block_until_ready(comp(l1, l2))
-            ts.append(time.perf_counter() - t3)
-        out.append(dict(options=name, trace_lower_s=t1 - t0, compile_s=t2 - t1,
-                        latency_min_us=min(ts) * 1e6,
-                        latency_median_us=float(np.median(ts)) * 1e6,
-                        steps=int(est.steps)))
-    pl = None
-    if args.poselib and C.poselib_available():
+        out.append(dict(options=name, trace_lower_s=t1 - t0, compile_s=t2 - t1))
+        calls.append(lambda comp=comp: comp(l1, l2))
+    peer = args.poselib and C.poselib_available()
+    if peer:
         con = gj.constrained_17pt(l1, l2, throw=False)
-        host = C.camera_bearings(prob)[0]
-        ts = [C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2]
-              for _ in range(args.latency_calls)]
-        pl = dict(latency_min_us=min(ts) * 1e6, latency_median_us=float(np.median(ts)) * 1e6)
+        calls.append(C.poselib_refine_call(C.camera_bearings(prob)[0], np.asarray(con.R),
+                                           np.asarray(con.t)))
+    timed = T.per_call(calls, args.latency_calls)
+    for r, x in zip(out, timed):
+        r.update(latency_min_us=x.best * 1e6, steps=int(x.out.steps))
+    pl = dict(latency_min_us=timed[-1].best * 1e6) if peer else None
     print("\nOne problem through jax.jit(estimate_relative_pose) (float64, "
-          f"{args.points} points; latency over {args.latency_calls} calls):")
-    print("| options | trace + lower (s) | XLA compile (s) | latency min (us) | latency median (us) |")
-    print("|---|---|---|---|---|")
+          f"{args.points} points; latency: the best of {args.latency_calls} calls, the "
+          f"calls taking turns):")
+    print("| options | trace + lower (s) | XLA compile (s) | latency (us) |")
+    print("|---|---|---|---|")
     for r in out:
         print(f"| {r['options']} | {r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | "
-              f"{r['latency_min_us']:.0f} | {r['latency_median_us']:.0f} |")
+              f"{r['latency_min_us']:.0f} |")
     if pl:
         print(f"| PoseLib refine_generalized_relative_pose, same problem and start | | | "
-              f"{pl['latency_min_us']:.0f} | {pl['latency_median_us']:.0f} |")
-        best = out[0]
-        print(f"gem_jax latency / PoseLib refine: {best['latency_min_us'] / pl['latency_min_us']:.1f}x "
-              f"(min), {best['latency_median_us'] / pl['latency_median_us']:.1f}x (median)")
+              f"{pl['latency_min_us']:.0f} |")
+        print(f"gem_jax latency / PoseLib refine: "
+              f"{out[0]['latency_min_us'] / pl['latency_min_us']:.1f}x")
     return dict(gem_jax=out, poselib=pl)
 
 
@@ -374,8 +356,9 @@ def main(argv=None):
         "(`refine_generalized_relative_pose`) timed in the same run on the same problems "
         "from the same start, one problem's trace/lower/compile times and latency, and "
         "refinement back ends on identical problems. gem_jax batches run through "
-        "`jax.jit(gem_jax.batched(...))` over all devices; compile time (first call) is "
-        "apart from the steady state (best of the repeats); PoseLib runs on one core.")
+        "`jax.jit(gem_jax.batched(...))` over all devices; PoseLib runs on one core. "
+        + T.protocol({"the batches, PoseLib's refinement and the back ends": args.repeats,
+                      "the one-problem latency": args.latency_calls}, "mean"))
     sections = printed_sections(cap.text)
     write_page("benchmark", "Speed", intro, sections, out, page_dir=args.page_dir,
                argv=[__file__, *args.argv])

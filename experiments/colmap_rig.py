@@ -20,7 +20,6 @@ import itertools
 import json
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -39,6 +38,7 @@ jax.config.update("jax_enable_x64", True)
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
+import _timing as T  # noqa: E402
 from _checkpoint import Checkpoint, add_resume_argument, run_key  # noqa: E402
 from _common import (  # noqa: E402
     add_distributed_arguments, init_distributed, inlier_f1, loss_kwargs, loss_name,
@@ -80,6 +80,9 @@ def parse_args(argv=None):
                          "trials takes tens of seconds per pair here; 0: pycolmap not run)")
     ap.add_argument("--poselib", action=argparse.BooleanOptionalAction, default=True,
                     help="run PoseLib")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="k of the protocol (_timing.py): each call's time is the best of k "
+                         "calls after a warm-up (the peers' calls are long: a small k)")
     ap.add_argument("--seed", type=int, default=0)
     add_out_argument(ap, "colmap_rig")
     add_resume_argument(ap, "peers' results per frame pair")
@@ -204,22 +207,18 @@ def batch_rays(project, pairs):
     return L1, L2, O1, O2, W[..., 0]
 
 
-def estimate(rays, thr, loss=None, loss_scale=None):
+def estimate(rays, thr, loss=None, loss_scale=None, repeat=2):
     """gem_jax's robust estimate of every pair in one batched call (one pair at a time,
     all devices; with several processes each computes its share, gathered on process
-    0): ``(estimate, seconds per pair, compile seconds)``, the estimate None on the
+    0), timed by the protocol (:mod:`_timing`: the best of ``repeat`` calls after the
+    first): ``(estimate, seconds per pair, compile seconds)``, the estimate None on the
     other processes."""
     kw = loss_kwargs(loss, loss_scale)
     fn = jax.jit(gj.batched(lambda a, b, o1, o2, w: gj.estimate_relative_pose_robust(
         a, b, w, threshold=thr, origins1=o1, origins2=o2, throw=False, **kw)))
     a = tuple(jnp.asarray(x) for x in rays)
-    t0 = time.perf_counter()
-    jax.block_until_ready(on_processes(fn, *a))
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    est = jax.block_until_ready(on_processes(fn, *a))
-    dt = (time.perf_counter() - t0) / len(rays[0])
-    return est, dt, first - dt * len(rays[0])
+    x = T.best_of(lambda: on_processes(fn, *a), repeat)
+    return x.out, x.best / len(rays[0]), x.first - x.best
 
 
 def run_poselib(pair, project, thr_px):
@@ -343,7 +342,7 @@ def main(argv=None):
         floor_est = refine_from_truth(rays, pairs, [p["inliers"] for p in pairs])
         floor_R = np.asarray(floor_est.R)
     for li, loss in enumerate(args.losses):
-        est, dt, compile_s[loss] = estimate(rays, thr, loss, args.loss_scale)
+        est, dt, compile_s[loss] = estimate(rays, thr, loss, args.loss_scale, args.repeats)
         name = loss_name(loss)
         if not lead:
             continue
@@ -396,9 +395,9 @@ def main(argv=None):
             for name, r in saved.items():
                 rows[name].append(tuple(r))
             continue
-        done = {}
+        done, calls = {}, {}
         Rg, tg, gt = pair["R"], pair["t"], pair["inliers"]
-        for name, run, fn_peer in (
+        for name, run, make in (
                 ("PoseLib", args.poselib,
                  lambda: run_poselib(pair, project, args.threshold_px)),
                 ("pycolmap", args.colmap_max_trials > 0,
@@ -409,13 +408,21 @@ def main(argv=None):
             if not run:
                 continue
             try:
-                out = fn_peer()
+                calls[name] = make()
             except ImportError:
                 continue
+        # The peers' calls on this pair taking turns (the protocol, :mod:`_timing`); a
+        # call that finds no pose counts with its time, one never made (PoseLib's
+        # sampler would loop forever) without.
+        ran = {name: c for name, c in calls.items() if c is not None}
+        timed = dict(zip(ran, T.per_call(list(ran.values()), args.repeats)))
+        for name, c in calls.items():
+            out = None if c is None else c.result(timed[name].out)
+            sec = timed[name].best if name in timed else np.nan
             if out is None:  # no pose
-                done[name] = (np.inf, np.inf, np.inf, 0.0, np.nan, np.inf)
+                done[name] = (np.inf, np.inf, np.inf, 0.0, sec, np.inf)
             else:
-                R, t, mask, sec = out
+                R, t, mask = out
                 f1 = float("nan") if mask is None else float(inlier_f1(mask, gt))
                 e = tuple(map(float, _errors(R, t, Rg, tg, floor_R[i])))
                 done[name] = (*e[:3], f1, sec, e[3])
@@ -467,15 +474,17 @@ def main(argv=None):
         f"match between any camera of one frame and any camera of the other "
         f"({min(sizes)}–{n} matches per pair, {inl:.0%} right, {cross:.0%} cross-camera). "
         f"Rays through each camera's `cam_ray_from_img`; threshold {args.threshold_px:g} px "
-        f"({thr:.3g} rad). gem_jax: one batched call over all pairs (padded with weight 0, "
+        f"({thr:.3g} rad). gem_jax: a batched call over all pairs (padded with weight 0, "
         f"with the rays' origins), compile {first:.1f} s excluded; "
         f"PoseLib's `estimate_generalized_relative_pose` and pycolmap's (at most "
         f"{args.colmap_max_trials} RANSAC trials; no nonlinear refinement) per call on one "
-        f"core. The floor: a least-squares refinement (gem_jax's `refine`, PoseLib's "
-        f"`refine_generalized_relative_pose`) of the true inliers started from the true "
-        f"pose; `from the floor`: the angle between a method's rotation and the floor's, "
-        f"pair by pair (how far wrong matches and missed inliers pull it). Translations in "
-        f"the rig's units; success: rotation error < 1°.")
+        f"core, the three peer calls of a pair taking turns (a call that finds no pose "
+        "counted too). " + T.protocol(args.repeats, "mean")
+        + " The floor: a least-squares refinement (gem_jax's `refine`, PoseLib's "
+        "`refine_generalized_relative_pose`) of the true inliers started from the true "
+        "pose; `from the floor`: the angle between a method's rotation and the floor's, "
+        "pair by pair (how far wrong matches and missed inliers pull it). Translations in "
+        "the rig's units; success: rotation error < 1°.")
     write_page(args.page_name, f"COLMAP rig: {len(project.cameras)} cameras", intro,
                [("Results", table), ("Wrong matches inside the threshold", mechanism)],
                dict(summary=summary, sizes=sizes, config=vars(args)), page_dir=args.page_dir,

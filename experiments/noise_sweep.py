@@ -3,12 +3,13 @@ PoseLib's refinement as a peer, on OpenGV's non-central protocol (gem_jax.sim).
 
 Every method sees the same problems. Each batch of trials is one jitted call of
 ``gem_jax.batched`` (chunks of 32 problems, split across all JAX devices; on CPU one
-host device per core). Failures are counted from the
-result codes, never fatal. Writes only to --out (default results/noise_sweep/):
-trials.csv (per trial, with each result code's name), summary.md, rotation.png /
-translation.png, run.json (configuration, seed, versions, device, timings). With
---page-dir DIR also the benchmark page: DIR/noise_sweep.md, its JSON and its plots
-(noise_sweep_rotation.png, noise_sweep_translation.png).
+host device per core). Failures are counted from the result codes, never fatal.
+Timings by the protocol of every page (``_timing.py``: the best of --repeats calls after
+the first). Writes only to --out (default results/noise_sweep/): trials.csv (per trial,
+with each result code's name), summary.md, rotation.png / translation.png, run.json
+(configuration, seed, versions, device, timings). With --page-dir DIR also the
+benchmark page: DIR/noise_sweep.md, its JSON and its plots (noise_sweep_rotation.png,
+noise_sweep_translation.png).
 
     python experiments/noise_sweep.py                 # the default sweep: results/ only
     python experiments/noise_sweep.py --trials 200 --noise-levels 0.5 1 2
@@ -39,6 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 import gem_jax as gj  # noqa: E402
 
 import _common as C  # noqa: E402
+import _timing as T  # noqa: E402
 from _checkpoint import Checkpoint, add_resume_argument, run_key  # noqa: E402
 from _report import (  # noqa: E402
     parse, add_out_argument, add_page_argument, atomic_write, page_paths, versions, write_page,
@@ -73,6 +75,10 @@ def parse_args(argv=None):
                          "cost and so reaches constrained_algebraic's minimum")
     ap.add_argument("--poselib-trials", type=int, default=None,
                     help="trials per level for PoseLib (default: all)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="k of the protocol (_timing.py) of the timings: the best of k "
+                         "calls after a warm-up (gem_jax: each level's batched call; "
+                         "PoseLib: each problem's call)")
     add_out_argument(ap, "noise_sweep")
     ap.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
                     help="a progress bar (tqdm)")
@@ -194,9 +200,13 @@ def run(args):
         fns["constrained"] = C.batched_method("constrained")
     total = len(args.noise_levels) * (len(jax_methods) + int(have_poselib))
     bar = _progress(total, not args.progress)
-    rows, timings = [], {m: {"compile_and_first_s": None, "run_s": 0.0} for m in fns}
+    # Per method: the first call (the first level's: compile and run), and the sum over
+    # the levels of the best of --repeats batched calls after it (compiled code only),
+    # with the problems they solved.
+    rows, timings = [], {m: {"compile_and_first_s": None, "run_s": 0.0, "problems": 0}
+                         for m in fns}
     if have_poselib:
-        timings["poselib"] = {"run_s": 0.0, "solver_s": 0.0}
+        timings["poselib"] = {"solver_s": 0.0}  # the sum of its problems' best calls
     t_start = time.perf_counter()
     ckpt = Checkpoint(args, run_key(args, ignore=("progress",)))  # unit li: noise level li
     lead = jax.process_index() == 0  # with several processes, process 0 writes
@@ -218,11 +228,11 @@ def run(args):
             idx = gj.process_indices(padded)
             share = tuple(jnp.asarray(np.asarray(x)[idx]) for x in share)
         for m, f in fns.items():
-            est, dt = C.timed(f, *share)
+            best, first, est = T.best_of(lambda: f(*share), args.repeats)
             if timings[m]["compile_and_first_s"] is None:
-                timings[m]["compile_and_first_s"] = dt
-            else:
-                timings[m]["run_s"] += dt
+                timings[m]["compile_and_first_s"] = first
+            timings[m]["run_s"] += best
+            timings[m]["problems"] += args.trials
             if args.num_processes > 1:
                 est = gj.gather_to_process_zero(est, padded)
             results[m] = est
@@ -246,22 +256,25 @@ def run(args):
         if have_poselib:
             con = results["constrained"]
             n_pl = min(args.trials, args.poselib_trials or args.trials)
-            t0 = time.perf_counter()
             host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_pl], probs))
             R0, t0_, Rg, tg = (np.asarray(a) for a in (con.R, con.t, probs.R, probs.t))
             ok0 = gj.result_names(con.result) == "successful"
+            # Not run: no valid start, or a ray behind its camera (pinhole input).
+            run_on = [i for i in range(n_pl) if ok0[i] and np.all(host[i]["f1"][:, 2] > 0)
+                      and np.all(host[i]["f2"][:, 2] > 0)]
+            calls = {i: C.poselib_refine_call(host[i], R0[i], t0_[i]) for i in run_on}
+            timed = dict(zip(calls, T.per_call(list(calls.values()), args.repeats)))
+            timings["poselib"]["solver_s"] += sum(x.best for x in timed.values())
+            timings["poselib"]["problems"] = timings["poselib"].get("problems", 0) + len(timed)
             Rp, tp, outcome = [], [], []
             for i in range(n_pl):
-                if not ok0[i] or np.any(host[i]["f1"][:, 2] <= 0) or np.any(host[i]["f2"][:, 2] <= 0):
-                    # no valid start, or a ray behind its camera (pinhole input): not run
+                if i not in timed:
                     Rp.append(np.full((3, 3), np.nan)); tp.append(np.full(3, np.nan))
                     outcome.append("not_run")
                     continue
-                R_, t_, sdt = C.poselib_refine(host[i], R0[i], t0_[i])
-                timings["poselib"]["solver_s"] += sdt
+                R_, t_ = calls[i].result(timed[i].out)
                 ok = np.all(np.isfinite(R_)) and np.all(np.isfinite(t_))
                 Rp.append(R_); tp.append(t_); outcome.append("successful" if ok else "not_finite")
-            timings["poselib"]["run_s"] += time.perf_counter() - t0
             re, ta, tr, tang = (np.asarray(a) for a in errs(jnp.asarray(np.stack(Rp), dtype),
                                                              jnp.asarray(np.stack(tp), dtype),
                                                              jnp.asarray(Rg[:n_pl]), jnp.asarray(tg[:n_pl])))
@@ -298,13 +311,10 @@ def run(args):
     md_text = markdown(table, note)
     atomic_write(os.path.join(args.out, "summary.md"), md_text)
     pngs = plot(table, methods_out, args.out)
-    n_problems = args.trials * len(args.noise_levels)
-    for m in fns:
-        timings[m]["per_problem_us_after_compile"] = (
-            timings[m]["run_s"] / max(1, n_problems - args.trials) * 1e6)
-    if have_poselib:
-        n_pl = min(args.trials, args.poselib_trials or args.trials) * len(args.noise_levels)
-        timings["poselib"]["solver_per_problem_us"] = timings["poselib"]["solver_s"] / n_pl * 1e6
+    for m, t in timings.items():  # per problem, over the levels computed in this run
+        key = "solver" if m == "poselib" else "run"
+        us = t[f"{key}_s"] / max(1, t.get("problems", 0)) * 1e6
+        t["solver_per_problem_us" if m == "poselib" else "per_problem_us_after_compile"] = us
     meta = dict(config=vars(args), versions=versions(),
                 devices=[str(d) for d in jax.devices()], backend=jax.default_backend(),
                 platform=platform.platform(), wall_time_s=wall, timings=timings,
@@ -337,16 +347,20 @@ def _page(args, table, md_text, pngs, timings, wall):
         "method sees the same problems. Rotation errors in degrees, translation errors in "
         "metres; medians and means over the trials with a successful result code. PoseLib "
         "takes pinhole points, so trials with a ray behind its camera are counted as its "
-        "failures. Per-trial rows: `results/noise_sweep/trials.csv`.")
+        "failures. Per-trial rows: `results/noise_sweep/trials.csv`. "
+        + T.protocol(args.repeats, "mean"))
     figures = ("![median rotation error against noise](noise_sweep_rotation.png)\n\n"
                "![median translation error against noise](noise_sweep_translation.png)")
     timing = "\n".join(
-        ["| method | compile and first call (s) | µs per problem after compile |",
+        ["| method | compile and first call (s) | µs per problem |",
          "|---|---|---|"]
         + [f"| {m} | {t.get('compile_and_first_s') or float('nan'):.1f} | "
            f"{t.get('per_problem_us_after_compile', t.get('solver_per_problem_us', float('nan'))):.1f} |"
            for m, t in timings.items()]
-        + ["", f"Wall time of the sweep: {wall:.1f} s (PoseLib: its solver's time per problem)."])
+        + ["", f"gem_jax: each level's batched call (the best of {args.repeats} after the "
+               f"first), divided by its problems, the mean over the levels; PoseLib: its "
+               f"solver call per problem (the best of {args.repeats} after the first), the "
+               f"mean over the problems it ran on. Wall time of the sweep: {wall:.1f} s."])
     write_page("noise_sweep", "Noise sweep", intro,
                [("Results", md_text), ("Figures", figures), ("Timings", timing)],
                dict(summary=table, timings=timings, wall_time_s=wall,

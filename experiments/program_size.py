@@ -54,6 +54,7 @@ import numpy as np  # noqa: E402
 import gem_jax as gj  # noqa: E402
 
 import _common as C  # noqa: E402
+import _timing as T  # noqa: E402
 from _report import (  # noqa: E402
     add_out_argument, add_page_argument, atomic_write, parse, stamp, write_page,
 )
@@ -240,22 +241,18 @@ def least_of(k, versions, make, keys):
     return [best[version] for version, _ in versions]
 
 
-def time_round_robin(rows, calls, rounds=8):
-    """Latency of every compiled program, ``calls`` calls in ``rounds`` turns each,
-    the programs taking turns (so that a slow spell of the machine hits them all)."""
-    times = [[] for _ in rows]
-    per = max(calls // rounds, 1)
-    for _ in range(rounds):
-        for r, ts in zip(rows, times):
-            compiled, args = r["_call"]
-            for _ in range(per):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(*args))
-                ts.append(time.perf_counter() - t0)
-    for r, ts in zip(rows, times):
-        r["latency_min_us"] = min(ts) * 1e6
-        r["latency_median_us"] = float(np.median(ts)) * 1e6
+def time_latency(rows, calls, peer=None):
+    """Latency of every compiled program of ``rows`` and of ``peer`` (PoseLib's call,
+    :func:`poselib_call`, or None) by the protocol (:mod:`_timing`): the best of
+    ``calls`` calls after a warm-up, the programs and the peer taking turns (so that a
+    slow spell of the machine hits them all). Sets each row's ``latency_min_us``;
+    returns the peer's ``{latency_min_us}`` (None without one)."""
+    fns = [lambda c=r["_call"]: c[0](*c[1]) for r in rows] + ([peer] if peer else [])
+    timed = T.per_call(fns, calls)
+    for r, x in zip(rows, timed):
+        r["latency_min_us"] = x.best * 1e6
         del r["_call"], r["_text"]
+    return dict(latency_min_us=timed[-1].best * 1e6) if peer else None
 
 
 def batched_compile(version, g, dtype, n, points):
@@ -282,33 +279,29 @@ def batched_compile(version, g, dtype, n, points):
                 _call=(compiled, args))
 
 
-def time_batched(rows, rounds=6):
-    """Per problem (µs) of each row of :func:`batched_compile`: the best of ``rounds``
-    calls, the rows' calls interleaved (forwards, then backwards) so that every version
-    sees the same drift of the machine's speed."""
-    times = [[] for _ in rows]
-    for k in range(rounds):
-        order = list(range(len(rows)))
-        for i in (order if k % 2 == 0 else order[::-1]):
-            f, args = rows[i]["_call"]
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(*args))
-            times[i].append(time.perf_counter() - t0)
-    for r, ts in zip(rows, times):
-        f, args = r.pop("_call")
-        r["per_problem_us"] = min(ts) / r["problems"] * 1e6
+BATCH_REPEATS = 6  # k of the batched rows' calls (seconds each at 4096 problems)
 
 
-def poselib_latency(p, calls):
+def time_batched(rows, repeat=BATCH_REPEATS):
+    """Per problem (µs) of each row of :func:`batched_compile` by the protocol: the best
+    of ``repeat`` whole-batch calls after a warm-up, divided by the problems, the rows'
+    calls taking turns so that every version sees the same drift of the machine's
+    speed."""
+    timed = T.per_call([lambda c=r["_call"]: c[0](*c[1]) for r in rows], repeat)
+    for r, x in zip(rows, timed):
+        del r["_call"]
+        r["per_problem_us"] = x.best / r["problems"] * 1e6
+
+
+def poselib_call(p):
     """PoseLib's ``refine_generalized_relative_pose`` on the same problem from the
-    constrained estimate (the pipeline's last stage): best and median of ``calls``."""
+    constrained estimate (the pipeline's last stage), a call for :func:`time_latency`;
+    None without PoseLib."""
     if not C.poselib_available():
         return None
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
     con = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
-    ts = [C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2]
-          for _ in range(calls)]
-    return dict(latency_min_us=min(ts) * 1e6, latency_median_us=float(np.median(ts)) * 1e6)
+    return C.poselib_refine_call(host, np.asarray(con.R), np.asarray(con.t))
 
 
 def suite_time():
@@ -372,7 +365,7 @@ def targets(rows, batched, peer, suite=None):
     tl = pipe["trace_lower_s"] + pipe["compile_s"]
     out.append(f"| … trace + lower + compile ≤ 2.5 s | {tl:.2f} s | {ok(tl <= 2.5)} |")
     peer_txt = f" (PoseLib's refinement {peer['latency_min_us']:.0f} µs)" if peer else ""
-    out.append(f"| … latency ≤ 200 µs | {pipe['latency_min_us']:.0f} µs min{peer_txt} | "
+    out.append(f"| … latency ≤ 200 µs | {pipe['latency_min_us']:.0f} µs{peer_txt} | "
                f"{ok(pipe['latency_min_us'] <= 200)} |")
     out.append(f"| `estimate_relative_pose_robust`, one problem: ≤ 450 fusions | "
                f"{rob['fusions']} | {ok(rob['fusions'] <= 450)} |")
@@ -418,7 +411,9 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--outliers", type=float, default=0.25,
                     help="wrong matches of the robust estimator's problem")
-    ap.add_argument("--calls", type=int, default=400, help="calls timed per estimator")
+    ap.add_argument("--calls", type=int, default=400,
+                    help="k of the one-problem latency (_timing.py): the best of k calls "
+                         "of each program and of PoseLib's after a warm-up, taking turns")
     ap.add_argument("--before", default=None, metavar="REV",
                     help="a git revision to measure beside this commit, in the same "
                          "process: the comparison is printed and written to --out "
@@ -475,8 +470,7 @@ def main(argv=None):
             compiled, a0 = r["_call"]
             r["kernels_per_call"] = kernel_time(compiled, a0, r["_text"], calls=2,
                                                 package=versions_by[r["version"]].__name__)[1]
-    time_round_robin(rows, args.calls)
-    peer = poselib_latency(p, args.calls)
+    peer = time_latency(rows, args.calls, poselib_call(p))
     batched = []
     if args.batch:
         for dtype in (jnp.float64, jnp.float32):
@@ -495,17 +489,16 @@ def programs_table(rows, peer=None, versions=False):
     where ``versions``; PoseLib's row last."""
     vh, vs = (" version |", "---|") if versions else ("", "")
     out = [f"| estimator |{vh} fusions | HLO instructions | trace + lower (s) | XLA "
-           f"compile (s) | latency min (µs) | latency median (µs) |",
-           f"|---|{vs}---|---|---|---|---|---|"]
+           f"compile (s) | latency (µs) |",
+           f"|---|{vs}---|---|---|---|---|"]
     for r in rows:
         v = f" {r['version']} |" if versions else ""
         out.append(f"| `{r['estimator']}` |{v} {r['fusions']} | {r['instructions']} | "
                    f"{r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | "
-                   f"{r['latency_min_us']:.0f} | {r['latency_median_us']:.0f} |")
+                   f"{r['latency_min_us']:.0f} |")
     if peer:
         out.append(f"| PoseLib `refine_generalized_relative_pose` (same problem, constrained "
-                   f"start) |{' |' if versions else ''} | | | | {peer['latency_min_us']:.0f} | "
-                   f"{peer['latency_median_us']:.0f} |")
+                   f"start) |{' |' if versions else ''} | | | | {peer['latency_min_us']:.0f} |")
     return "\n".join(out)
 
 
@@ -539,8 +532,11 @@ def page(args, rows, batched, peer, profiles, suite):
              f"optimized HLO (each one kernel, once per loop iteration where inside a "
              f"loop); instructions: every instruction of the optimized HLO module. Trace "
              f"and lower after `jax.clear_caches()`; trace, lower and compile times the "
-             f"least of {args.compiles} compiles. Latency over {args.calls} calls of the "
-             f"compiled program, the programs taking turns.")
+             f"least of {args.compiles} compiles. Latency: a call of the compiled "
+             f"program, PoseLib's refinement of the same problem from the constrained "
+             f"estimate beside them. "
+             + T.protocol({"the one-problem latency": args.calls,
+                           "the batched pipeline": BATCH_REPEATS}, "mean"))
     runs = ", ".join(f"{r['kernels_per_call']:.0f} kernels in {r['latency_min_us']:.0f} µs"
                      for r in rows if r["estimator"] == "estimate_relative_pose")
     why = (f"Where a target is missed: one call of the pipeline runs {runs}; the count of "
@@ -574,8 +570,9 @@ def page(args, rows, batched, peer, profiles, suite):
         sections.append(("The batched pipeline", f"`jax.jit(batched(estimate_relative_pose))` "
                          f"on {batched[0]['problems']} problems over {len(jax.devices())} CPU "
                          f"devices (`batch_size=32`): the first call (trace, compile, run; "
-                         f"the least of {args.compiles}) and the best of six calls after "
-                         f"it, the rows' calls interleaved.\n\n" + batched_table(batched)))
+                         f"the least of {args.compiles}) and the per-problem time of the "
+                         f"best of {BATCH_REPEATS} calls after a warm-up, the rows' calls "
+                         f"taking turns.\n\n" + batched_table(batched)))
     if suite:
         sections.append(("The test suite", "`python -m pytest` (the repository's options: "
                          "a worker per core), each test's time summed by a plugin "
@@ -626,8 +623,8 @@ def comparison(args, rows, batched, peer=None):
                      f"({r['version']})" for r in rows if r["estimator"] == "estimate_relative_pose")
     parts = [f"# Program size: this commit against {args.before}", "",
              f"Both versions measured in this process, the versions taking turns (trace, "
-             f"lower and compile times the least of {args.compiles} compiles; latency over "
-             f"{args.calls} calls, the programs taking turns).", "",
+             f"lower and compile times the least of {args.compiles} compiles; latency the "
+             f"best of {args.calls} calls after a warm-up, the programs taking turns).", "",
              "Fusions and compile times before and after: " + "; ".join(
                  change(n) for n in ("estimate_relative_pose", "estimate_relative_pose_robust"))
              + f". One call of the pipeline runs {runs}.", "",

@@ -6,9 +6,11 @@ OpenGV's non-central protocol (gem_jax.sim: 4 cameras at 0.5 m, 120° field of v
 100 correspondences, 1 px uniform noise of an 800 px camera); a fraction of the
 frame-2 bearings replaced by random pixels of the same camera. Every method gets the
 same inlier threshold, 2 px of Sampson error (gem_jax: 2/800 rad). Success: rotation
-error < 1°. Inlier F1 against the true inlier set. Time: gem_jax per problem from one
-batched call on all problems (both cores, compile excluded); PoseLib and pycolmap per
-call, one core.
+error < 1°. Inlier F1 against the true inlier set. Time, by the protocol of every page
+(``experiments/_timing.py``, k = --repeats): gem_jax per problem from the best of k
+batched calls on all problems after the first (all cores; the first call, with the
+compilation, reported apart); PoseLib and pycolmap per call, one core, each problem's
+best of k calls after a warm-up, round-robin over the problems, the mean over them.
 
     python experiments/robust_benchmark.py       # 10/25/50/70 %: results/robust_benchmark/run.json
     python experiments/robust_benchmark.py --trials 100 --fractions 0.25 --mode cross_camera
@@ -18,7 +20,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -35,6 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
+import _timing as T  # noqa: E402
 from _checkpoint import Checkpoint, add_resume_argument  # noqa: E402
 from _common import (  # noqa: E402
     add_distributed_arguments, camera_bearings, init_distributed, inlier_f1, loss_kwargs,
@@ -54,8 +56,12 @@ def parse_args(argv=None):
     ap.add_argument("--trials", type=int, default=256, help="problems per outlier level")
     ap.add_argument("--peer-trials", type=int, default=100,
                     help="of those, problems given to PoseLib")
-    ap.add_argument("--colmap-trials", type=int, default=10,
-                    help="of those, problems given to pycolmap (seconds per call)")
+    ap.add_argument("--colmap-trials", type=int, default=3,
+                    help="of those, problems given to pycolmap (seconds per call, a minute "
+                         "at 70 %% wrong: each made 1 + --repeats times)")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="k of the protocol (_timing.py): each call's time is the best of k "
+                         "calls after a warm-up (the peers' calls are long: a small k)")
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--noise-px", type=float, default=1.0)
     ap.add_argument("--threshold-px", type=float, default=2.0)
@@ -112,12 +118,16 @@ def _rig_poses(pb):
 
 
 def poselib_robust(pb, thr_px):
+    """PoseLib's robust call on the problem ``pb`` (:func:`_common.poselib_robust_pairs`:
+    a call for :mod:`_timing`, or None)."""
     cam = {"model": "PINHOLE", "width": 1600, "height": 1600, "params": [FOCAL, FOCAL, 0.0, 0.0]}
     return poselib_robust_pairs(_pixels(pb["f1"]), _pixels(pb["f2"]), pb["cam1"], pb["cam2"],
                                 _rig_poses(pb), [cam] * len(pb["centers"]), thr_px)
 
 
 def colmap_robust(pb, thr_px):
+    """pycolmap's robust call on the problem ``pb`` (:func:`_common.pycolmap_robust_pairs`:
+    a call for :mod:`_timing`)."""
     import pycolmap
 
     cams_from_rig = [pycolmap.Rigid3d(pycolmap.Rotation3d(R), t) for R, t in _rig_poses(pb)]
@@ -197,12 +207,8 @@ def main(argv=None):
         a = (probs.lines1, probs.lines2, probs.origins1, probs.origins2, skeys)
         ests = {}
         for loss, est_fn in est_fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(on_processes(est_fn, *a))
-            first = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ests[loss] = (jax.block_until_ready(on_processes(est_fn, *a)),
-                          (time.perf_counter() - t0) / args.trials, first)
+            x = T.best_of(lambda: on_processes(est_fn, *a), args.repeats)
+            ests[loss] = (x.out, x.best / args.trials, x.first)
         if not lead:
             continue
         floor = floor_fn(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
@@ -250,18 +256,23 @@ def main(argv=None):
                                        ("pycolmap", colmap_robust, args.colmap_trials, have_colmap)):
             if not have or n_peer <= 0:
                 continue
-            rr, tt, tdp, ffp, fl, times = [], [], [], [], [], []
-            for i, pb in enumerate(probs_np[:n_peer]):
-                out = fn(pb, args.threshold_px)
+            rr, tt, tdp, ffp, fl = [], [], [], [], []
+            # Every problem it can run (PoseLib's sampler loops forever on some), its
+            # calls round-robin; a call's time counts whether or not it found a pose.
+            made = [fn(pb, args.threshold_px) for pb in probs_np[:n_peer]]
+            calls = [(i, c) for i, c in enumerate(made) if c is not None]
+            timed = T.per_call([c for _, c in calls], args.repeats)
+            times = [x.best for x in timed]
+            for (i, c), x in zip(calls, timed):
+                out = c.result(x.out)
                 if out is None:
                     continue
-                R, t, pinl, sec = out
+                R, t, pinl = out
                 rr.append(float(sim.rotation_error_deg(jnp.asarray(R), probs.R[i])))
                 tt.append(float(np.linalg.norm(t - np.asarray(probs.t[i]))))
                 tdp.append(_direction_deg(t, np.asarray(probs.t[i])))
                 ffp.append(inlier_f1(pinl, gt[i]))
                 fl.append(float(sim.rotation_error_deg(jnp.asarray(R), floor.R[i])))
-                times.append(sec)
             rows.append(_row(name, frac, rr, tt, np.asarray(ffp), times, n_peer, tdp, fl))
         ckpt.save(li, rows[first_row:])
         for r in rows[-4:]:
@@ -309,12 +320,14 @@ def main(argv=None):
         f"for gem_jax, the first {args.peer_trials} for PoseLib and the first "
         f"{args.colmap_trials} for pycolmap (seconds per call; few problems, not a "
         f"statistic), and gem_jax's figures on PoseLib's problems too. Success: rotation "
-        f"error < 1° and a successful result code. Time: gem_jax per problem from one "
-        f"batched call over all problems (`gem_jax.batched` with its default chunking, all devices), the peers per call "
-        f"on one core. `t direction`: the angle between the estimated and the true `t`. "
-        f"The floor: gem_jax's least-squares `refine` of the true inliers started from the "
-        f"true pose; `from the floor`: the angle between a method's rotation and the "
-        f"floor's, problem by problem.")
+        f"error < 1° and a successful result code. Time: gem_jax per problem from a "
+        f"batched call over all problems (`gem_jax.batched` with its default chunking, "
+        f"all devices), the peers per call on one core (a call that finds no pose "
+        "counted too). " + T.protocol(args.repeats, "mean")
+        + " `t direction`: the angle between the estimated and the true `t`. "
+        "The floor: gem_jax's least-squares `refine` of the true inliers started from the "
+        "true pose; `from the floor`: the angle between a method's rotation and the "
+        "floor's, problem by problem.")
     write_page("robust_benchmark", "Robust estimation", intro, [("Results", table)],
                dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])

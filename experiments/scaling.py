@@ -24,16 +24,18 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
+import _timing as T  # noqa: E402
 from _report import add_page_argument, parse, write_page  # noqa: E402
 
-# One problem of N correspondences through one estimator, in a fresh interpreter: the
-# compile and first call, then the best of `repeats` calls, peak memory, and PoseLib's
-# call on the same problem (refinement from the same start for the pipeline, LO-RANSAC
-# for the robust estimator).
+# One problem of N correspondences through one estimator, in a fresh interpreter, by
+# the protocol (_timing.py): the compile and first call, then the best of `repeats`
+# calls; peak memory; and PoseLib's call on the same problem by the same protocol
+# (refinement from the same start for the pipeline, LO-RANSAC for the robust estimator).
 _ONE = r"""
-import json, resource, sys, time
+import json, resource, sys
 sys.path.insert(0, {here!r})
 import _common as C
+import _timing as T
 C.use_all_cpu_cores()
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
@@ -50,11 +52,8 @@ else:
     f = lambda: gj.estimate_relative_pose_robust(
         p.lines1, p.lines2, threshold=thr, origins1=p.origins1, origins2=p.origins2,
         key=jax.random.key(1), throw=False)
-t0 = time.perf_counter(); est = jax.block_until_ready(f()); first = time.perf_counter() - t0
-ts = []
-for _ in range(repeats):
-    t0 = time.perf_counter(); est = jax.block_until_ready(f()); ts.append(time.perf_counter() - t0)
-out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=min(ts) * 1e3,
+best, first, est = T.best_of(f, repeats)
+out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=best * 1e3,
            result=str(gj.result_names(est.result)),
            rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
            samples=int(getattr(est, "samples", 0)),
@@ -62,19 +61,18 @@ out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=min(ts) * 1e3
 out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if C.poselib_available():
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
-    pts = []
-    for _ in range(repeats):
-        if stage == "pipeline":
-            con = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
-            if np.all(host["f1"][:, 2] > 0) and np.all(host["f2"][:, 2] > 0):
-                pts.append(C.poselib_refine(host, np.asarray(con.R), np.asarray(con.t))[2])
-        else:
-            r = RB.poselib_robust(host, 2.0)
-            if r is not None:
-                pts.append(r[3])
-                out["poselib_rot_err_deg"] = float(gj.sim.rotation_error_deg(
-                    jnp.asarray(r[0]), p.R))
-    out["poselib_best_ms"] = min(pts) * 1e3 if pts else None
+    call = None
+    if stage == "pipeline":
+        con = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
+        if np.all(host["f1"][:, 2] > 0) and np.all(host["f2"][:, 2] > 0):
+            call = C.poselib_refine_call(host, np.asarray(con.R), np.asarray(con.t))
+    else:
+        call = RB.poselib_robust(host, 2.0)
+    pl = None if call is None else T.best_of(call, repeats)
+    if pl is not None and stage != "pipeline":
+        out["poselib_rot_err_deg"] = float(gj.sim.rotation_error_deg(
+            jnp.asarray(call.result(pl.out)[0]), p.R))
+    out["poselib_best_ms"] = None if pl is None else pl.best * 1e3
 print("RESULT " + json.dumps(out))
 """
 
@@ -133,7 +131,9 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--outliers", type=float, default=0.3,
                     help="wrong matches of the robust estimator's problems")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="k of the protocol (_timing.py) of the one-problem rows: the best "
+                         "of k calls after the first (gem_jax's and PoseLib's)")
     ap.add_argument("--hopeless", nargs="+", default=["100:locally_central", "1000:cross_camera"],
                     metavar="N:MODE",
                     help="pairs with no true match: matches and gem_jax.sim's mode")
@@ -163,7 +163,7 @@ def main(argv=None):
         results["processes"] = dict(wall_s={p: runs[p][0] for p in runs},
                                     sweep_s={p: runs[p][1] for p in runs},
                                     compile_s={p: runs[p][3] for p in runs},
-                                    later_levels_s={p: runs[p][4] for p in runs}, rows=len(r1),
+                                    compiled_s={p: runs[p][4] for p in runs}, rows=len(r1),
                                     same_rows=same, max_rot_err_diff_deg=diff)
         sections.append(("One process against two", "\n".join([
             f"`python experiments/noise_sweep.py {' '.join(args.sweep)}` with one device per "
@@ -171,11 +171,13 @@ def main(argv=None):
             f"with `jax.distributed` on 127.0.0.1, each computing every second problem of "
             f"each level, process 0 gathering the shares and running PoseLib and the "
             f"statistics. Wall: the whole command; sweep: the sweep's own time from its "
-            f"`run.json`, split into the first level (compilation and first call of each "
-            f"method) and the levels after it (compiled code only), as process 0 saw them.",
+            f"`run.json`, with the first call of each method (the first level's: "
+            f"compilation and run) and the compiled calls of every level (each the best of "
+            f"the sweep's calls after its first, by the protocol; compiled code only), as "
+            f"process 0 saw them.",
             "",
-            "| processes | wall (s) | sweep (s) | first level: compile + run (s) | later levels (s) "
-            "| speed-up of the later levels |",
+            "| processes | wall (s) | sweep (s) | first calls: compile + run (s) | compiled "
+            "calls (s) | speed-up of the compiled calls |",
             "|---|---|---|---|---|---|",
             *[f"| {p} | {runs[p][0]:.1f} | {runs[p][1]:.1f} | {runs[p][3]:.1f} | "
               f"{runs[p][4]:.2f} | {runs[1][4] / runs[p][4]:.2f}× |" for p in runs],
@@ -208,9 +210,9 @@ def main(argv=None):
         "One problem (`gem_jax.sim`, 4 cameras, 120° field of view, 1 px), float64, in a "
         "fresh process each: `estimate_relative_pose` (with origins), and "
         f"`estimate_relative_pose_robust` with {args.outliers:.0%} wrong matches and a "
-        "2 px threshold; best of "
-        f"{args.repeats} calls after the first. Peak memory: the process's maximum resident "
-        "size (JAX and the compiled programs included). PoseLib: "
+        f"2 px threshold; the best of {args.repeats} calls after the first (the page's "
+        "protocol). Peak memory: the process's maximum resident size (JAX and the compiled "
+        "programs included). PoseLib: "
         "`refine_generalized_relative_pose` from the constrained start (the pipeline's "
         "refinement stage; '—' where a ray lies behind its camera, which its pinhole input "
         "cannot represent) and `estimate_generalized_relative_pose` on the same problem, "
@@ -236,7 +238,7 @@ def main(argv=None):
     for h, body in sections:
         print(f"\n## {h}\n\n{body}")
     intro = ("How the cost grows with the work: more processes, more correspondences, and "
-             "a frame pair that has no pose.")
+             "a frame pair that has no pose. " + T.protocol(args.repeats))
     write_page("scaling", "Scaling", intro, sections, results, page_dir=args.page_dir,
                argv=[__file__, *args.argv])
 

@@ -155,6 +155,52 @@ def test_benchmark_small(tmp_path):
         assert r["per_problem_us"] > 0 and np.isfinite(r["problems_per_s"])
 
 
+def test_timing_protocol(monkeypatch):
+    """``_timing`` on calls of known durations (a fake clock that each call advances):
+    the warm-up call is made first and is not timed, ``best_of`` is the least of the
+    ``repeat`` calls after it, ``per_call`` makes its calls round-robin (a warm-up round,
+    then forwards and backwards in turn) and returns one figure per call, with the
+    warm-up's output; ``protocol`` names k and the statistic."""
+    import types
+
+    import jax.numpy as jnp
+
+    import _timing as T
+
+    now, order = [0.0], []
+    monkeypatch.setattr(T, "time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+
+    def call(name, durations):
+        durations = iter(durations)
+
+        def f():
+            order.append(name)
+            now[0] += next(durations)
+            return f"{name}{len(order)}"
+        return f
+
+    # The warm-up is the shortest call: were it timed, best would be 0.5.
+    x = T.best_of(call("a", [0.5, 3.0, 1.0, 2.0]), 3)
+    assert (x.best, x.first, x.out) == (1.0, 0.5, "a1") and order == ["a"] * 4
+    order.clear()
+    xs = T.per_call([call("a", [9.0, 4.0, 2.0]), call("b", [1.0, 5.0, 6.0]),
+                     call("c", [0.0, 7.0, 3.0])], 2)
+    assert order == ["a", "b", "c", "a", "b", "c", "c", "b", "a"]
+    assert [t.best for t in xs] == [2.0, 5.0, 3.0] and [t.first for t in xs] == [9.0, 1.0, 0.0]
+    assert [t.out for t in xs] == ["a1", "b2", "c3"]
+    with pytest.raises(ValueError):
+        T.best_of(call("a", [1.0]), 0)
+    monkeypatch.undo()
+    y = T.best_of(lambda: jnp.ones(3) * 2, 1)  # a JAX output, waited for
+    assert y.best > 0 and float(y.out.sum()) == 6.0
+    host = T.Host(("pose", {"inliers": [True] * 100}))  # one opaque leaf
+    assert T.best_of(lambda: host, 1).out is host
+    assert "then 4 more times" in T.protocol(4) and "warm up" in T.protocol(4)
+    assert "median" in T.protocol(3, "median")
+    assert "k = 3 for the peers; 300 for the latency" in T.protocol({"the peers": 3,
+                                                                   "the latency": 300})
+
+
 def test_poselib_conventions_noise_free():
     """PoseLib's refinement (``_common.poselib_refine``) on a noise-free problem, started
     about 2° and 1.7 cm off the true pose, returns the true pose: its rig and pose
@@ -170,7 +216,7 @@ def test_poselib_conventions_noise_free():
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
     R0 = np.asarray(p.R) @ np.asarray(gj.so3_exp(jax.numpy.array([0.03, -0.02, 0.01])))
     assert float(sim.rotation_error_deg(jax.numpy.asarray(R0), p.R)) > 1.5
-    R, t, _ = C.poselib_refine(host, R0, np.asarray(p.t) + 0.01)
+    R, t = C.poselib_refine(host, R0, np.asarray(p.t) + 0.01)
     np.testing.assert_allclose(R, np.asarray(p.R), atol=1e-8)
     np.testing.assert_allclose(t, np.asarray(p.t), atol=1e-8)
 
@@ -288,7 +334,7 @@ def test_program_size_page_has_this_commit_only(program_size, tmp_path):
     def rows(versions):
         return [dict(version=v, estimator=n, fusions=100 + 10 * i + j, instructions=1000 + i,
                      trace_lower_s=0.5, compile_s=1.0 + j, top_lines=[(f"_m.py:{i}", 3)],
-                     latency_min_us=100.0, latency_median_us=120.0, kernels_per_call=50.0)
+                     latency_min_us=100.0, kernels_per_call=50.0)
                 for j, v in enumerate(versions) for i, n in enumerate(names)]
 
     def batched(versions):
