@@ -91,13 +91,13 @@ def direction_error_deg(t, t_true):
 
 # The two pytest-xdist workers take one file at a time, in collection order
 # (``--no-loadscope-reorder`` in pyproject.toml), each holding the next file while it
-# runs one: longest first balances them. Seconds per file in one run (development
-# venv): test_robust 130, test_estimators 130, test_experiments 109, test_refinement 85,
-# test_properties 39, test_core 39, test_paper 12, test_conventions 4. Files not
-# listed run last.
-_FILE_ORDER = ["test_robust.py", "test_estimators.py", "test_experiments.py", "test_docs.py",
-               "test_refinement.py", "test_properties.py", "test_core.py", "test_paper.py",
-               "test_conventions.py"]
+# runs one: longest first balances them. Seconds per file in one run (`--durations=0`,
+# summed): test_experiments 73, test_docs 68, test_estimators 64, test_robust 63,
+# test_refinement 53, test_core 24, test_properties 15, test_batch 14, test_paper 8,
+# test_conventions 2. Files not listed run last.
+_FILE_ORDER = ["test_experiments.py", "test_docs.py", "test_estimators.py", "test_robust.py",
+               "test_refinement.py", "test_core.py", "test_properties.py", "test_batch.py",
+               "test_paper.py", "test_conventions.py", "test_layout.py", "test_reference.py"]
 
 
 def pytest_collection_modifyitems(items):

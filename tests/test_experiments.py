@@ -14,7 +14,8 @@ sys.path.insert(0, os.path.join(ROOT, "experiments"))
 import benchmark  # noqa: E402
 import noise_sweep  # noqa: E402
 
-SWEEP_ARGS = ["--trials", "6", "--points", "30", "--noise-levels", "0", "1", "--no-progress"]
+SWEEP_ARGS = ["--trials", "6", "--points", "30", "--noise-levels", "0", "1", "--no-progress",
+              "--repeats", "1"]
 ALL = ["--methods", "linear", "constrained", "constrained_algebraic", "refined_geometric"]
 
 
@@ -273,7 +274,8 @@ def test_colmap_database_to_poses(tmp_path):
     rec.write(str(model))
     out = tmp_path / "out"
     colmap_rig.main(["--database", db_path, "--reconstruction", str(model), "--out", str(out),
-                     "--page-dir", "", "--no-poselib", "--colmap-max-trials", "0"])
+                     "--page-dir", "", "--no-poselib", "--colmap-max-trials", "0",
+                     "--repeats", "1"])
     poses = json.loads((out / "poses.json").read_text())
     assert len(poses) == 3 and all(p["result"] == "successful" for p in poses)
     for p in poses:
