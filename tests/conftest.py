@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 # The estimators' compiler options (gem_jax.COMPILER_OPTIONS) for every compilation in
 # the tests, including the tests' own jax.jit: about half the XLA compile time. And
@@ -14,6 +17,16 @@ from gem_jax._jit import XLA_FLAGS  # noqa: E402
 
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
                                     "--xla_backend_optimization_level=0"]).strip()
+
+# One persistent compilation cache for the whole run, in a new temporary folder: the
+# two workers and the processes that tests start (the docs' blocks, the sweeps killed and
+# resumed, the sweeps across processes) compile many of the same programs. The process
+# that starts pytest makes it before it starts the workers, which inherit it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="gem_jax_tests_jit_")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
 import jax  # noqa: E402
 

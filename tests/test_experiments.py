@@ -94,8 +94,9 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
            + methods + levels + ["--out", out, "--page-dir", ""])
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    # The resumed run finds the killed run's programs in JAX's persistent cache.
-    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax_cache")
+    # The resumed run finds the killed run's programs in JAX's persistent cache (the
+    # suite's own, where conftest made one).
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax_cache"))
     first = os.path.join(out, "checkpoints", "000.json")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
