@@ -53,6 +53,9 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
       ([`gem_jax.estimate_relative_pose_robust`][]) or robust loss scale
       ([`gem_jax.refine`][]) given as an array (traced or not) that is not positive and
       finite (a Python number raises ``ValueError`` instead).
+    - ``bad_sample_weights``: [`gem_jax.estimate_relative_pose_robust`][] with
+      `sample_weights` that hold NaN, inf or a negative value, or are 0 on every
+      correspondence of nonzero weight.
     - ``scale_diverged``: the iterations ran off along the scale of ``t`` (more than
       10⁶ times the size of the data): these correspondences do not determine the
       metric scale (e.g. high noise on a rig that is small against its scene).
@@ -84,6 +87,10 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
         "the matches, threshold or origins right? frames that share no scene?)."
     )
     bad_threshold = "The inlier threshold must be a positive, finite number of radians."
+    bad_sample_weights = (
+        "The sample weights must be finite and non-negative, and positive on some "
+        "correspondence of nonzero weight."
+    )
     scale_diverged = (
         "The translation ran off to more than 1e6 times the size of the data: the "
         "correspondences do not determine the metric scale of t (high noise on a rig "

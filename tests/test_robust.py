@@ -26,6 +26,15 @@ def _robust(l1, l2, o1, o2, w, key, thr):
 robust = jax.jit(gj.batched(_robust, batch_size=2))
 
 
+def _robust_guided(l1, l2, o1, o2, w, key, thr, sw):
+    return gj.estimate_relative_pose_robust(
+        l1, l2, w, threshold=thr, origins1=o1, origins2=o2, key=key, throw=False,
+        max_samples=2000, sample_weights=sw)
+
+
+robust_guided = jax.jit(gj.batched(_robust_guided, batch_size=2))
+
+
 def _problems(n, seed=0, **kw):
     keys = jax.random.split(jax.random.key(seed), n)
     return jax.vmap(lambda k: sim.make_problem(k, num_points=N, **kw))(keys)
@@ -376,17 +385,19 @@ def test_robust_bad_input():
 
 def test_robust_float32_vmapped_and_its_gradient():
     """float32 under `jax.vmap`, and the gradient through the final refinement (the
-    inlier set held fixed) in the same compilation: finite and not zero."""
+    inlier set held fixed) in the same compilation: finite and not zero; with equal
+    sample weights (uniform draws) for one problem and guided draws for the other."""
     probs = _problems(2, seed=2, outlier_fraction=0.25, noise_px=1.0, fov_deg=120.0,
                       dtype=jnp.float32)
+    sw = jnp.stack([jnp.ones(N), jnp.where(probs.inliers[1], 0.8, 0.3)]).astype(jnp.float32)
 
-    def loss(l1, l2, o1, o2):
+    def loss(l1, l2, o1, o2, sw):
         est = gj.estimate_relative_pose_robust(l1, l2, threshold=2.0 / 800, origins1=o1,
-                                               origins2=o2, throw=False)
+                                               origins2=o2, sample_weights=sw, throw=False)
         return jnp.sum(est.R * jnp.arange(9.0, dtype=l1.dtype).reshape(3, 3)), est
 
     g, est = jax.jit(jax.vmap(jax.grad(loss, has_aux=True)))(
-        probs.lines1, probs.lines2, probs.origins1, probs.origins2)
+        probs.lines1, probs.lines2, probs.origins1, probs.origins2, sw)
     assert est.R.dtype == jnp.float32 and g.dtype == jnp.float32
     assert np.all(codes(est) == "successful")
     assert _rot_err(est, probs).max() < 0.5
@@ -407,3 +418,85 @@ def test_a_frame_pair_with_no_true_match_is_rejected_early():
     assert codes(est) == "too_few_inliers"
     assert np.all(np.isnan(np.asarray(est.R))) and not np.any(est.inliers)
     assert int(est.samples) < 65536 // 2
+
+
+def _guided(probs, sw, thr=2.0 / 800, seed=1):
+    n = probs.lines1.shape[0]
+    keys = jax.random.split(jax.random.key(seed), n)
+    return robust_guided(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
+                         jnp.ones((n, N)), keys, jnp.full((n,), thr, jnp.float64), sw)
+
+
+def test_guided_sampling():
+    """Sample weights: all equal, the same samples, inliers and pose as none (the pose
+    to rounding: the two programs are compiled apart, and XLA fuses them apart); an
+    informative score (60 % wrong matches), fewer samples; a wrong prior (right matches
+    weighted 0) at 50 %, still found through the uniform share (at 70 % it would need
+    five times the uniform sampler's samples, beyond ``max_samples``); bad weights,
+    result codes."""
+    probs = _problems(B, seed=3, outlier_fraction=0.6, noise_px=0.5, fov_deg=90.0)
+    base = _run(probs, 2.0 / 800)
+    same = _guided(probs, jnp.full((B, N), 2.5))
+    assert np.array_equal(base.samples, same.samples)
+    assert np.array_equal(base.inliers, same.inliers)
+    assert np.array_equal(codes(base), codes(same))
+    np.testing.assert_allclose(same.R, base.R, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(same.t, base.t, rtol=0, atol=1e-13)
+    rng = np.random.default_rng(0)
+    inl = np.asarray(probs.inliers)
+    score = np.where(inl, rng.beta(4, 2, inl.shape), rng.beta(2, 3, inl.shape))
+    good = _guided(probs, jnp.asarray(score))
+    half = _problems(B, seed=4, outlier_fraction=0.5, noise_px=0.5, fov_deg=90.0)
+    wrong = _guided(half, ~half.inliers * 1.0)
+    for name, est, p in (("uniform", base, probs), ("guided", good, probs),
+                         ("wrong prior", wrong, half)):
+        assert np.all(codes(est) == "successful"), (name, codes(est), est.samples)
+        assert _rot_err(est, p).max() < 0.5
+    assert np.sum(good.samples) < 0.6 * np.sum(base.samples)
+    sw = jnp.asarray(score).at[0, 3].set(jnp.nan).at[1, 5].set(-1.0).at[2].set(0.0)
+    assert list(codes(_guided(probs, sw))) == ["bad_sample_weights"] * 3 + ["successful"]
+    with pytest.raises(ValueError, match="sample_weights"):
+        gj.estimate_relative_pose_robust(probs.lines1[0], probs.lines2[0], threshold=1e-3,
+                                         sample_weights=jnp.ones(N - 1))
+
+
+def test_guided_chance_is_a_lower_bound():
+    """The stopping rule's chance of a good guided sample
+    (``gem_jax._robust.sampler.good_chance``) bounds from below the share of good
+    samples among 20,000 guided draws, in each of three camera pairs; with equal
+    weights it is the uniform chance."""
+    from gem_jax._robust.sampler import DRAWS, draw, good_chance, groups, make_guide
+
+    rng = np.random.default_rng(1)
+    sizes, scales = (9, 14, 17), 2
+    n = sum(sizes)
+    o1 = jnp.asarray(np.repeat(rng.normal(size=(3, 3)), sizes, axis=0))
+    o2 = o1 + 1.0
+    valid = jnp.ones(n, bool)
+    raw = jnp.asarray(rng.uniform(0.05, 1.0, n))
+    inl = jnp.asarray(rng.uniform(size=n) < 0.6 + 0.3 * np.asarray(raw))
+    order, start, size, gid, nv = groups(o1, o2, valid, raw)
+    eligible = size >= 5
+    uniform = jnp.full(n, 1.0 / n)
+    for w in (raw / jnp.max(raw), jnp.ones(n)):
+        guide = make_guide(w[order], gid, start, valid, eligible, uniform)
+        sinl = inl[order].astype(jnp.float64)
+        bound = good_chance(sinl, gid, size, eligible, nv.astype(jnp.float64), False,
+                            scales, guide)
+        plain = good_chance(sinl, gid, size, eligible, nv.astype(jnp.float64), False,
+                            scales)
+        u = jax.random.uniform(jax.random.key(0), (20000, DRAWS + scales), jnp.float64)
+        mem, oth, _ = jax.vmap(lambda u: draw(u, jnp.cumsum(guide.anchor), start, size, nv,
+                                              guide, jnp.asarray(True)))(u)
+        good = np.all(np.asarray(sinl)[np.asarray(mem)] > 0, 1) & np.any(
+            np.asarray(sinl)[np.asarray(oth)] > 0, 1)
+        for g0 in np.unique(np.asarray(start)):
+            drawn = np.asarray(start)[np.asarray(mem[:, 0])] == g0
+            share = good[drawn].mean()
+            # the bound is for the mixture with the uniform share: its guided part
+            lo = float(bound[g0] - 0.2 * plain[g0]) / 0.8 if not guide.equal else float(bound[g0])
+            assert share >= lo - 4 * np.sqrt(share * (1 - share) / drawn.sum()) - 1e-3
+            if guide.equal:
+                np.testing.assert_allclose(bound[g0], plain[g0], rtol=1e-12)
+                np.testing.assert_allclose(share, plain[g0], atol=4 * np.sqrt(share / drawn.sum()))
+        assert np.all(np.asarray(mem[:, 1:]) != np.asarray(mem[:, :1]))  # distinct

@@ -10,7 +10,7 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 from .. import _columns as V
 from .._conditioning import condition, is_central
 from .._costs import check_cost, pivots
-from .._errors import RESULTS, maybe_throw
+from .._errors import RESULTS, check_array, maybe_throw
 from .._estimate import PoseEstimate, check_input, nan_if, no_estimate
 from .._gem import gem_matrix
 from .._jit import filter_jit
@@ -64,6 +64,7 @@ def estimate_relative_pose_robust(
     origins1: Float[Array, "n 3"] | None = None,
     origins2: Float[Array, "n 3"] | None = None,
     key: PRNGKeyArray | None = None,
+    sample_weights: Float[Array, " n"] | None = None,
     confidence: float = 0.999,
     max_samples: int = 65536,
     min_samples: int = 32,
@@ -131,6 +132,15 @@ def estimate_relative_pose_robust(
       cheirality test.
     - `key`: the sampler's PRNG key (default ``jax.random.key(0)``); the result is
       deterministic for a given key.
+    - `sample_weights`: (N,) float, non-negative, or ``None`` (default: uniform
+      sampling): a prior score per correspondence (a matcher's confidence, a
+      network's output) for guided sampling, in any scale. Four in five samples draw
+      their camera pair's exploring share, their five members and their scale
+      correspondences in proportion to it; one in five is drawn as without it, so
+      that a wrong prior costs at most five times the samples. The stopping rule uses
+      a lower bound on the chance of a good sample under these draws, so it stays
+      valid. All-equal sample weights give the same samples and the same result as
+      none. Not differentiated (held fixed, as the sampling is).
     - `confidence`: in (0, 1), the stopping rule's confidence.
     - `max_samples`: int ≥ 1, the most samples drawn (PoseLib's cap is 100,000).
     - `min_samples`: int ≥ 0, the fewest samples drawn.
@@ -160,13 +170,15 @@ def estimate_relative_pose_robust(
     frame-2 ray of its camera pair: frames that share no scene).
 
     ``ValueError`` where `lines1` or `lines2` is not an (N, 6) floating-point array,
-    their N differ or ``N < 6``, `weights` is not (N,), or only one of `origins1`,
-    `origins2` is given or either is not (N, 3); and for a Python `threshold` that is
+    their N differ or ``N < 6``, `weights` or `sample_weights` is not (N,), or only
+    one of `origins1`, `origins2` is given or either is not (N, 3); and for a Python `threshold` that is
     not positive and finite, `confidence` outside (0, 1), `max_samples`, `chunk` or
     `scales` not an int ≥ 1, `min_samples` not an int ≥ 0, `min_inliers` not an int
     ≥ 6, `min_inlier_ratio` outside [0, 1), an unknown `loss`, or a `loss_scale` that
     is not a positive number. Result codes ([`gem_jax.RESULTS`][]): ``nonfinite_input``
-    and ``degenerate_lines`` for bad input rows; ``bad_threshold`` for a `threshold`
+    and ``degenerate_lines`` for bad input rows; ``bad_sample_weights`` where
+    `sample_weights` hold NaN, inf or a negative value, or are 0 on every
+    correspondence of nonzero weight; ``bad_threshold`` for a `threshold`
     array (traced or not) that is not positive and finite; ``too_few_inliers`` where
     no camera pair has five correspondences, the best pose fails the test above, or
     (``loss="tls"``) fewer than 6 inliers end within the loss's scale;
@@ -181,8 +193,8 @@ def estimate_relative_pose_robust(
         raise ValueError(f"`threshold` must be a positive number of radians, got {threshold!r}.")
     # An array, so that a new threshold value does not compile anew.
     return _robust(lines1, lines2, weights, jnp.asarray(threshold), origins1, origins2, key,
-                   confidence=confidence, max_samples=max_samples, min_samples=min_samples,
-                   chunk=chunk, scales=scales, min_inliers=min_inliers,
+                   sample_weights, confidence=confidence, max_samples=max_samples,
+                   min_samples=min_samples, chunk=chunk, scales=scales, min_inliers=min_inliers,
                    min_inlier_ratio=min_inlier_ratio, max_steps=max_steps, loss=loss,
                    loss_scale=loss_scale, throw=throw)
 
@@ -208,7 +220,8 @@ def _check_options(confidence, max_samples, min_samples, chunk, scales, min_inli
 
 
 @filter_jit
-def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, confidence,
+def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, sample_weights, *,
+            confidence,
             max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
             max_steps, loss, loss_scale, throw):
     _check_options(confidence, max_samples, min_samples, chunk, scales, min_inliers,
@@ -222,6 +235,16 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     ok = ok & thr_ok
     c2 = jnp.where(thr_ok, thr, 1.0) ** 2
     w = jnp.where(ok, jnp.maximum(w, 0.0), 1.0)
+    guide = None
+    if sample_weights is not None:
+        s = check_array(sample_weights, "sample_weights", (l1.shape[0],)).astype(dtype)
+        s = jax.lax.stop_gradient(jnp.where(w > 0, s, 0.0))
+        top = jnp.max(s)
+        s_ok = jnp.all(jnp.isfinite(s)) & jnp.all(s >= 0) & (top > 0)
+        code = RESULTS.where(ok & ~s_ok, RESULTS.bad_sample_weights, code)
+        ok = ok & s_ok
+        # Largest 1, so that equal weights are exactly 1 (``sampler.make_guide``).
+        guide = jnp.where(s_ok, s / jnp.where(s_ok, top, 1.0), (w > 0).astype(dtype))
     key = jax.random.key(0) if key is None else key
     central = is_central(l1, l2)
     p1, p2 = pivots(l1, l2, origins)
@@ -244,7 +267,7 @@ def _robust(lines1, lines2, weights, threshold, origins1, origins2, key, *, conf
     # size): the shortest baseline of a hypothesis.
     floor = jnp.asarray(1e-6, dtype)
     Rw, tw, count, samples, sampleable, groups = ransac(
-        wl1, wl2, wp1, wp2, sw, wcols, c2, parallax, key, central, floor,
+        wl1, wl2, wp1, wp2, sw, wcols, c2, parallax, key, central, floor, guide,
         confidence=confidence, max_samples=max_samples, min_samples=min_samples,
         chunk=chunk, scales=scales, min_inliers=min_inliers,
         min_inlier_ratio=min_inlier_ratio)

@@ -9,7 +9,7 @@ from .._batch import ONE_AT_A_TIME
 from .._fivept import ROOTS
 from .._fivept import essentials as five_point_essentials
 from .hypotheses import hypotheses
-from .sampler import DRAWS, SAMPLE, draw, good_chance, groups
+from .sampler import DRAWS, SAMPLE, UNIFORM_SHARE, draw, good_chance, groups, lowest, make_guide
 from .scoring import gather, local_optimization, scores
 
 
@@ -45,9 +45,9 @@ class Search(eqx.Module):
     done: Array
 
 
-def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confidence,
-           max_samples, min_samples, chunk, scales, min_inliers, min_inlier_ratio,
-           preview=24, finalists=4, explore=0.2):
+def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_weights=None, *,
+           confidence, max_samples, min_samples, chunk, scales, min_inliers,
+           min_inlier_ratio, preview=24, finalists=4, explore=0.2):
     """The hypothesize-and-verify loop over chunks of ``chunk`` samples (conditioned
     coordinates).
 
@@ -65,6 +65,16 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     to ``P_g ** FOCUS``, ``P_g`` the chance that a sample of pair ``g`` is good for the
     best pose's inliers (``gem_jax._robust.sampler.good_chance``), the rest
     uniformly.
+
+    Guided sampling (``guide_weights``): a sample is drawn as above with probability
+    ``UNIFORM_SHARE``; otherwise its exploring anchor is drawn in proportion to the
+    sample weights instead of uniformly (the exploiting share still by ``P_g ** FOCUS``),
+    its five members one after another in proportion to the weights of the pair's
+    matches not yet drawn, and its scale correspondences in proportion to the other
+    pairs' weights. ``P_g`` is then a lower bound on the chance of a good sample under
+    that mixture, so the stopping rule below stays valid. The coins come from a stream
+    of their own, and where all weights are equal every sample is drawn uniformly: the
+    same samples and result as without weights.
 
     Stopping rule: the probability that every sample drawn so far was bad for the best
     pose's inliers, ``Π_g (1 − P_g)^m_g`` over the ``m_g`` samples drawn from each pair,
@@ -85,6 +95,8 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     - `c2`: the squared threshold (rad²); `parallax`: the cheirality margin (rad) or
       None without origins; `key`: PRNG key; `central`: bool, central data (no scale
       sampled); `floor`: the shortest baseline of a hypothesis.
+    - `guide_weights`: (N,) sample weights, largest 1 and 0 on padding, or None
+      (uniform sampling).
     - the keyword options of [`gem_jax.estimate_relative_pose_robust`][].
 
     **Returns:**
@@ -98,7 +110,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     dtype = l1.dtype
     n = l1.shape[0]
     valid = w > 0
-    order, start, size, gid, n_valid = groups(o1, o2, valid)
+    order, start, size, gid, n_valid = groups(o1, o2, valid, guide_weights)
     sl1, sl2, so1, so2 = l1[order], l2[order], o1[order], o2[order]
     scols, sw = gather(cols, order), w[order]
     vs = valid[order]
@@ -106,31 +118,46 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
     sampleable = jnp.any(eligible)
     uniform = jnp.where(sampleable, eligible, True).astype(dtype)
     uniform = uniform / jnp.sum(uniform)
+    guide = None if guide_weights is None else make_guide(guide_weights[order], gid, start, vs,
+                                                           eligible, uniform)
     log1m = jnp.log1p(-jnp.asarray(confidence, dtype))
     score_all = jax.vmap(scores, (0, 0, None, None, None, None))
     n_valid_f = n_valid.astype(dtype)
     ratio = jnp.asarray(min_inlier_ratio, dtype)
-    hopeless_chance = good_chance(jnp.where(vs, ratio, 0.0), gid, size, eligible, n_valid_f,
-                                  central, scales)
+    # With sample weights the guided part plans for the pose whose inliers are each
+    # pair's lowest weighted (the least likely to be found).
+    hopeless_chance = good_chance(
+        jnp.where(vs, ratio, 0.0), gid, size, eligible, n_valid_f, central, scales, guide,
+        None if guide is None else lowest(ratio, start, size, vs))
     hopeless_log = jnp.log1p(-jnp.minimum(hopeless_chance, 1.0 - 1e-9))
 
     def body(s):
         # Only a pose with at least `min_inliers` inliers steers the sampling.
         weight = jnp.where(jnp.sum(s.inliers) >= min_inliers, s.chance ** FOCUS, 0.0)
         total = jnp.sum(weight)
-        bias = jnp.where(total > 0, weight / jnp.where(total > 0, total, 1.0), uniform)
+        share = weight / jnp.where(total > 0, total, 1.0)
+        bias = jnp.where(total > 0, share, uniform)
         cdf = jnp.cumsum(explore * uniform + (1.0 - explore) * bias)
+        if guide is not None:
+            bias_g = jnp.where(total > 0, share, guide.anchor)
+            cdf_g = jnp.cumsum(explore * guide.anchor + (1.0 - explore) * bias_g)
 
-        def sample(u):
-            mem, j, has_other = draw(u, cdf, start, size, n_valid)
+        def sample(u, guided):
+            c = cdf if guide is None else jnp.where(guided, cdf_g, cdf)
+            mem, j, has_other = draw(u, c, start, size, n_valid, guide, guided)
             Es, real = five_point_essentials(sl1[mem, :3], sl2[mem, :3])
             return Es, real, mem, j, has_other & ~central
 
         # One call of the generator per chunk (each call is a loop of its own on CPU).
         key, kc = jax.random.split(s.key)
         u = jax.random.uniform(kc, (chunk * (DRAWS + scales) + preview,), dtype)
+        if guide is None:
+            guided = jnp.zeros((chunk,), bool)
+        else:  # a stream of its own: `u` is the same as without sample weights
+            coins = jax.random.uniform(jax.random.fold_in(kc, 1), (chunk,), dtype)
+            guided = (coins >= UNIFORM_SHARE) & ~guide.equal
         Es, real, mem, j, has_other = jax.vmap(sample)(
-            u[preview:].reshape(chunk, DRAWS + scales))
+            u[preview:].reshape(chunk, DRAWS + scales), guided)
         if max_samples % chunk:  # the last chunk draws only what is left
             live = jnp.arange(chunk) < max_samples - s.k
             real = real & live[:, None]
@@ -177,7 +204,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, *, confid
                                             lambda _: (s.R, s.t, s.score, s.inliers), None)
         k = s.k + chunk if max_samples % chunk == 0 else jnp.minimum(s.k + chunk, max_samples)
         chance = good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
-                             central, scales)
+                             central, scales, guide)
         miss = jnp.sum(drawn * jnp.log1p(-jnp.minimum(chance, 1.0 - 1e-9)))
         # No pose with `min_inlier_ratio` of the matches would have been missed.
         none = (jnp.sum(drawn * hopeless_log) <= log1m) & (
