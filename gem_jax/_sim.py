@@ -1,9 +1,15 @@
-"""Synthetic generalized-camera problems (OpenGV's non-central benchmark protocol).
+"""Synthetic generalized-camera problems (OpenGV's non-central benchmark protocol), and
+problems whose matches look like a real matcher's, for learning to weight them.
 
 Single-problem functions keyed by a PRNG key; batch with ``jax.vmap`` over keys::
 
     keys = jax.random.split(jax.random.key(0), 1000)
     probs = jax.vmap(lambda k: gem_jax.sim.make_problem(k, noise_px=1.0))(keys)
+
+``make_problem`` draws the scene, the pose and uniform wrong matches;
+``make_matched_problem`` builds on its noise-free scene a matcher's output: scores,
+structured wrong matches (``MATCH_KINDS``) and heteroscedastic noise; ``auroc`` says how
+well a per-match feature tells right from wrong.
 
 Frames: the rig frame at time 1 ("frame 1") and at time 2 ("frame 2"), with
 ``X2 = R X1 + t``; camera ``k`` sits at ``rig.centers[k]`` with orientation
@@ -407,6 +413,323 @@ def make_problem(
         lines1 = jnp.concatenate([d1, jnp.cross(o1, d1)], -1)
         lines2 = jnp.concatenate([d2, jnp.cross(o2, d2)], -1)
     return Problem(lines1, lines2, R, t, ~outlier, rig, cam1, cam2, X1, o1, o2)
+
+
+MATCH_KINDS = ("right", "random", "moving", "repeated", "body")
+"""The kinds of match of [`gem_jax.sim.make_matched_problem`][], by code: the
+``MatchedProblem.kind`` of a match indexes this tuple.
+
+- ``0``, ``"right"``: a true match of a static scene point (an inlier of the pose).
+- ``1``, ``"random"``: a wrong match: its frame-2 pixel is a random pixel of its camera.
+- ``2``, ``"moving"``: a true match of a point of a moving object, which has a rigid
+  motion of its own (``MatchedProblem.R_moving``, ``t_moving``).
+- ``3``, ``"repeated"``: repeated structure: the frame-2 pixel sees the scene point
+  shifted by one period along the structure's direction.
+- ``4``, ``"body"``: the vehicle's own body: a point fixed in the rig frame, at the same
+  pixel of the same camera in both frames (the rays of a rig at rest).
+"""
+
+
+class MatchedProblem(Problem):
+    """A synthetic relative-pose problem whose matches look like a real matcher's: a
+    [`gem_jax.sim.Problem`][] with the side information a learned filter would see.
+
+    Made by [`gem_jax.sim.make_matched_problem`][]. Every camera is a pinhole of focal
+    length ``focal`` (px) whose image is the disc of its viewing cone; pixel
+    coordinates are measured from the principal point (``u`` along the camera's ``x``,
+    ``v`` along its ``y``, ``z`` the optical axis). Match ``i`` is seen by the same
+    camera in both frames (``cam1 == cam2``). An equinox module: ``jax.vmap`` over keys
+    gives a batch, every field with a leading batch axis.
+
+    **Fields:**
+
+    - `lines1`, `lines2`, `R`, `t`, `rig`, `cam1`, `cam2`, `origins1`, `origins2`: as in
+      [`gem_jax.sim.Problem`][]; the lines carry the bearing noise.
+    - `inliers`: (n,) bool: ``kind == 0``, the matches of the true pose.
+    - `points1`: (n, 3) float, metres, frame 1: the point that the frame-1 ray sees
+      (for a body match, the body point in the rig frame).
+    - `points2`: (n, 3) float, metres, frame 2: the point that the frame-2 ray sees:
+      ``R @ points1 + t`` for a right match, ``R_moving @ points1 + t_moving`` for a
+      moving one, ``R @ (points1 + s) + t`` for repeated structure (``s`` the shift of
+      one period, ``± period`` times one unit direction of the problem),
+      ``points1`` for a body match, and a point at a random depth of `depth_range` on
+      the random ray for a random one.
+    - `kind`: (n,) int32: the kind of each match, a code of
+      [`gem_jax.sim.MATCH_KINDS`][] (0 right, 1 random, 2 moving, 3 repeated, 4 body).
+    - `score`: (n,) float in ``[0, 1]``: the matcher's confidence.
+    - `sigma`: (n,) float, radians: the standard deviation of the Gaussian noise on
+      each tangent axis of both of the match's bearings.
+    - `bearings1`, `bearings2`: (n, 3) float, unit, in the frame of the match's camera:
+      the noisy bearings of `lines1` and `lines2`.
+    - `pixels1`, `pixels2`: (n, 2) float, px: the noisy pixel ``focal * (x, y) / z``
+      of each bearing, from the principal point.
+    - `R_moving`: (3, 3) float: the moving object's rotation, frame 1 to frame 2.
+    - `t_moving`: (3,) float, metres, frame 2: the moving object's translation; its
+      points map by ``X2 = R_moving @ X1 + t_moving``.
+    """
+
+    points2: Float[Array, "n 3"]
+    kind: Int[Array, " n"]
+    score: Float[Array, " n"]
+    sigma: Float[Array, " n"]
+    bearings1: Float[Array, "n 3"]
+    bearings2: Float[Array, "n 3"]
+    pixels1: Float[Array, "n 2"]
+    pixels2: Float[Array, "n 2"]
+    R_moving: Float[Array, "3 3"]
+    t_moving: Float[Array, "3"]
+
+
+def _count(fraction, n):
+    """The number of matches of a share of ``n`` (rounded), as an int32 array."""
+    return jnp.round(jnp.asarray(fraction) * n).astype(jnp.int32)
+
+
+def make_matched_problem(
+    key: PRNGKeyArray,
+    *,
+    num_points: int = 200,
+    random_fraction: float | Float[Array, ""] = 0.35,
+    moving_fraction: float | Float[Array, ""] = 0.05,
+    repeated_fraction: float | Float[Array, ""] = 0.05,
+    body_fraction: float | Float[Array, ""] = 0.05,
+    moving_rotation: float | Float[Array, ""] = 0.2,
+    moving_translation: float | Float[Array, ""] = 0.5,
+    period: float | Float[Array, ""] = 0.5,
+    noise_px: float | Float[Array, ""] = 1.0,
+    noisy_cameras: int = 1,
+    noisy_factor: float | Float[Array, ""] = 3.0,
+    border_noise: float | Float[Array, ""] = 2.0,
+    score_logits: tuple[float, ...] | Float[Array, "5"] = (1.5, -0.5, 1.5, 1.5, 1.5),
+    score_noise_slope: float | Float[Array, ""] = 0.5,
+    score_std: float | Float[Array, ""] = 1.0,
+    focal: float = 800.0,
+    fov_deg: float = 90.0,
+    rig: RigKind | Rig = "multi",
+    num_cameras: int = 4,
+    offset: float = 0.5,
+    max_rotation: float = 0.3,
+    max_translation: float = 1.0,
+    depth_range: tuple[float, float] = (4.0, 8.0),
+    rotation: Float[Array, "3 3"] | None = None,
+    translation: Float[Array, "3"] | None = None,
+    dtype=jnp.float64,
+) -> MatchedProblem:
+    """One synthetic relative-pose problem whose matches look like a real matcher's:
+    scored, with structured wrong matches and heteroscedastic noise.
+
+    The scene, rig and pose are those of [`gem_jax.sim.make_problem`][] with
+    `fov_deg` (each point in the viewing cone of its camera, which sees it in both
+    frames: ``cam1 == cam2``), drawn noise-free from its own share of `key`. Then:
+
+    - Kinds ([`gem_jax.sim.MATCH_KINDS`][]): the moving object is the
+      ``round(moving_fraction n)`` points nearest to a random point of the scene (in
+      frame 1) that its motion keeps in view; of the others, in random order,
+      ``round(repeated_fraction n)`` see repeated structure, ``round(body_fraction n)``
+      are replaced by points of the vehicle's body (in the lower half ``v ≥ 0`` of
+      their camera's image, 0.5 to 2 m from it) and ``round(random_fraction n)`` get a
+      random frame-2 pixel (uniform in the viewing cone); the rest are right. A match
+      whose frame-2 point would leave its camera's view becomes a random match, so
+      that every noise-free pixel lies in its camera's view.
+    - The moving object turns by `moving_rotation` about a random axis through its
+      seed point and moves by `moving_translation` in a random direction (both in
+      frame 1) before the rig's motion; repeated structure shifts the point by
+      `period` along one random direction of the problem (or against it, where that
+      keeps it in view).
+    - Noise: match ``i`` has ``sigma_px = noise_px g`` with the noise factor ``g =
+      c (1 + border_noise (ρ1² + ρ2²) / 2)``: ``c`` is `noisy_factor` for the first
+      `noisy_cameras` cameras and 1 for the others, ``ρ`` each noise-free pixel's
+      distance from the principal point over the image's radius ``focal tan(fov/2)``.
+      Both bearings get Gaussian noise of ``sigma = sigma_px / focal`` radians on each
+      tangent axis.
+    - Score: ``sigmoid(score_logits[kind] − score_noise_slope log2(g) + score_std
+      z)``, ``z`` standard normal: right and wrong scores overlap, noisier matches score
+      lower, and at the defaults structured wrong matches score as high as right ones
+      (the pooled AUROC of the score, right against wrong, is about 0.8).
+
+    Every share, magnitude and noise or score parameter may be traced (so ``jax.vmap``
+    over them works; traced shares are not checked, and where they sum to more than 1
+    there are no right matches); `num_points`, `noisy_cameras`, `fov_deg`, `focal`, `rig` (as a
+    kind), `num_cameras`, `dtype` and whether `rotation` and `translation` are
+    ``None`` must be Python values. Lengths in metres, angles in radians (`fov_deg` in
+    degrees).
+
+    **Arguments:**
+
+    - `key`: a PRNG key; the same key (and arguments) gives the same problem.
+    - `num_points`: the number of matches `n` (int, default 200); match ``i`` is seen
+      by camera ``i mod k``.
+    - `random_fraction`: the share of the `n` matches that are random wrong matches
+      (default 0.35).
+    - `moving_fraction`: the share on the moving object, its size (default 0.05).
+    - `repeated_fraction`: the share of repeated structure (default 0.05).
+    - `body_fraction`: the share on the vehicle's body (default 0.05). The four shares
+      are non-negative and sum to at most 1; the rest are right matches.
+    - `moving_rotation`: the moving object's rotation angle, radians (default 0.2).
+    - `moving_translation`: the length of its translation, metres (default 0.5).
+    - `period`: the period of the repeated structure, metres (default 0.5).
+    - `noise_px`: the noise standard deviation in px of an ordinary camera at the
+      principal point (default 1).
+    - `noisy_cameras`: how many cameras (the first ones) are noisier (int, default 1).
+    - `noisy_factor`: how much noisier they are (default 3).
+    - `border_noise`: the growth of the noise toward the image border: at the border
+      ``1 + border_noise`` times the noise at the centre (default 2).
+    - `score_logits`: (5,) the mean logit of the score of each kind of match, by code
+      (default ``(1.5, -0.5, 1.5, 1.5, 1.5)``: only random matches score low).
+    - `score_noise_slope`: the fall of the logit per doubling of the noise factor
+      ``g`` (default 0.5).
+    - `score_std`: the standard deviation of the logit about its mean (default 1).
+    - `focal`: the focal length in px (default 800).
+    - `fov_deg`: the cameras' full viewing angle in degrees, in (0, 180) (default 90).
+    - `rig`: a kind of rig of [`gem_jax.sim.make_rig`][] (``"multi"``, default;
+      ``"axial"``; ``"central"``; not ``"generic"``, whose rays have no cameras) or a
+      [`gem_jax.sim.Rig`][].
+    - `num_cameras`: the number of cameras `k` of a rig made here (int, default 4).
+    - `offset`: the size of a rig made here, metres (default 0.5).
+    - `max_rotation`: the bound of roll, pitch and yaw of the pose, radians (default
+      0.3), as in [`gem_jax.sim.make_problem`][].
+    - `max_translation`: the bound of each coordinate of ``t``, metres (default 1).
+    - `depth_range`: ``(lo, hi)``, metres: each scene point's distance from its
+      camera (default ``(4, 8)``).
+    - `rotation`: a rotation (3, 3) in place of the random one (default ``None``).
+    - `translation`: a translation (3,) in metres in place of the random one
+      (default ``None``).
+    - `dtype`: the floating-point dtype of every float array (default
+      ``jnp.float64``, which needs ``jax_enable_x64``).
+
+    **Returns:**
+
+    A [`gem_jax.sim.MatchedProblem`][] of `num_points` matches (its docstring lists
+    the fields, their units and frames).
+
+    **Raises:**
+
+    ``ValueError`` if `rig` is ``"generic"`` or not a kind of rig, `fov_deg` is not
+    in (0, 180), `noisy_cameras` is not an int ≥ 0, or Python shares are negative or
+    sum to more than 1.
+    """
+    shares = dict(random_fraction=random_fraction, moving_fraction=moving_fraction,
+                  repeated_fraction=repeated_fraction, body_fraction=body_fraction)
+    for name, v in shares.items():
+        if isinstance(v, (int, float)) and not v >= 0:
+            raise ValueError(f"`{name}` must be non-negative, got {v!r}.")
+    if all(isinstance(v, (int, float)) for v in shares.values()) and sum(shares.values()) > 1:
+        raise ValueError(f"The shares {shares} must sum to at most 1.")
+    if isinstance(rig, str) and rig == "generic":
+        raise ValueError("`rig` must not be 'generic': its rays have no cameras.")
+    if not 0 < fov_deg < 180:
+        raise ValueError(f"`fov_deg` must be in (0, 180), got {fov_deg!r}.")
+    if not isinstance(noisy_cameras, int) or noisy_cameras < 0:
+        raise ValueError(f"`noisy_cameras` must be an int >= 0, got {noisy_cameras!r}.")
+    dtype = jnp.dtype(dtype)
+    n = num_points
+    (k_base, k_seed, k_axis, k_move, k_order, k_dir, k_body, k_bdepth, k_rand,
+     k_rdepth, k_noise, k_score) = jax.random.split(key, 12)
+    base = make_problem(
+        k_base, num_points=n, focal=focal, fov_deg=fov_deg, rig=rig,
+        num_cameras=num_cameras, offset=offset, max_rotation=max_rotation,
+        max_translation=max_translation, depth_range=depth_range, rotation=rotation,
+        translation=translation, dtype=dtype,
+    )
+    R, t, cams, X1 = base.R, base.t, base.cam1, base.points1
+    Rc, C = base.rig.rotations[cams], base.rig.centers[cams]
+    half = jnp.deg2rad(jnp.asarray(fov_deg, dtype)) / 2
+
+    def bearing(X):  # the unit bearing of rig-frame points in their cameras' frames
+        f = jnp.einsum("nji,nj->ni", Rc, X - C)
+        return f / jnp.linalg.norm(f, axis=-1, keepdims=True)
+
+    def in_view(X):
+        return bearing(X)[:, 2] >= jnp.cos(half)
+
+    def to_frame2(X):
+        return X @ R.T + t[None, :]
+
+    # The moving object: the points nearest to a seed that stay in view.
+    seed = X1[jax.random.randint(k_seed, (), 0, n)]
+    Q = so3_exp(moving_rotation * _unit(k_axis, (), dtype))
+    v = moving_translation * _unit(k_move, (), dtype)
+    R_moving, t_moving = R @ Q, R @ (seed - Q @ seed + v) + t
+    X2_moving = X1 @ R_moving.T + t_moving[None, :]
+    far = jnp.linalg.norm(X1 - seed[None, :], axis=-1) + jnp.where(in_view(X2_moving), 0, 1e9)
+    moving = jnp.argsort(jnp.argsort(far)) < _count(moving_fraction, n)
+    # The other kinds, in random order among the remaining points.
+    order = jnp.argsort(jnp.argsort(
+        jnp.where(moving, 2.0, jax.random.uniform(k_order, (n,), dtype))))
+    edges = jnp.cumsum(jnp.stack([_count(repeated_fraction, n), _count(body_fraction, n),
+                                  _count(random_fraction, n)]))
+    kind = jnp.where(moving, 2, jnp.select(
+        [order < edges[0], order < edges[1], order < edges[2]], [3, 4, 1], 0))
+
+    # Frame-2 points of each kind (frame 1 for the body: fixed in the rig frame).
+    shift = period * _unit(k_dir, (), dtype)[None, :]
+    X2_repeated = jnp.where(in_view(to_frame2(X1 + shift))[:, None],
+                            to_frame2(X1 + shift), to_frame2(X1 - shift))
+    b_body = _in_cone(k_body, (n,), half, dtype)
+    b_body = b_body.at[:, 1].set(jnp.abs(b_body[:, 1]))  # the lower half of the image
+    X_body = C + jax.random.uniform(k_bdepth, (n, 1), dtype, 0.5, 2.0) * jnp.einsum(
+        "nij,nj->ni", Rc, b_body)
+    depth = jax.random.uniform(k_rdepth, (n, 1), dtype, *depth_range)
+    X2_random = C + depth * jnp.einsum("nij,nj->ni", Rc, _in_cone(k_rand, (n,), half, dtype))
+    X2 = jnp.select([kind[:, None] == c for c in (0, 2, 3, 4)],
+                    [to_frame2(X1), X2_moving, X2_repeated, X_body], X2_random)
+    lost = (kind != 4) & ~in_view(X2)  # a point out of view: a random match instead
+    kind = jnp.where(lost, 1, kind).astype(jnp.int32)
+    X1 = jnp.where(kind[:, None] == 4, X_body, X1)
+    X2 = jnp.where(lost[:, None], X2_random, X2)
+
+    # Heteroscedastic noise and the score.
+    f1, f2 = bearing(X1), bearing(X2)
+    radius = jnp.tan(half)
+    rho2 = (jnp.sum(f1[:, :2] ** 2, -1) / f1[:, 2] ** 2
+            + jnp.sum(f2[:, :2] ** 2, -1) / f2[:, 2] ** 2) / (2 * radius**2)
+    factor = jnp.where(jnp.arange(base.rig.centers.shape[0]) < noisy_cameras,
+                       jnp.asarray(noisy_factor, dtype), jnp.ones((), dtype))[cams]
+    g = factor * (1 + border_noise * rho2)
+    sigma_px = noise_px * g
+    kn1, kn2 = jax.random.split(k_noise)
+    f1 = _tangent_noise(kn1, f1, sigma_px[:, None], focal, "gaussian")
+    f2 = _tangent_noise(kn2, f2, sigma_px[:, None], focal, "gaussian")
+    logit = (jnp.asarray(score_logits, dtype)[kind] - score_noise_slope * jnp.log2(g)
+             + score_std * jax.random.normal(k_score, (n,), dtype))
+    lines1, o1 = rays_from_rig(base.rig.centers, base.rig.rotations, cams, f1)
+    lines2, o2 = rays_from_rig(base.rig.centers, base.rig.rotations, cams, f2)
+    return MatchedProblem(
+        lines1=lines1, lines2=lines2, R=R, t=t, inliers=kind == 0, rig=base.rig,
+        cam1=cams, cam2=cams, points1=X1, origins1=o1, origins2=o2, points2=X2,
+        kind=kind, score=jax.nn.sigmoid(logit), sigma=(sigma_px / focal).astype(dtype),
+        bearings1=f1, bearings2=f2, pixels1=focal * f1[:, :2] / f1[:, 2:],
+        pixels2=focal * f2[:, :2] / f2[:, 2:], R_moving=R_moving, t_moving=t_moving,
+    )
+
+
+def auroc(scores: Float[Array, " n"], labels: Bool[Array, " n"]) -> Float[Array, ""]:
+    """The exact area under the ROC curve of scores for binary labels (Mann–Whitney).
+
+    The probability that the score of a random positive exceeds that of a random
+    negative, ties counting one half: ``(#{s_p > s_q} + #{s_p = s_q} / 2) / (P Q)`` over
+    the ``P`` positives ``p`` and ``Q`` negatives ``q``, by sorting (``O(n log n)``).
+    0.5 is chance; a score that ranks the negatives above is below 0.5 (use ``max(a,
+    1 − a)`` for how well a feature separates the classes either way). Jittable.
+
+    **Arguments:**
+
+    - `scores`: (n,) float or int, finite: the score of each sample.
+    - `labels`: (n,) bool: True for a positive (e.g. ``MatchedProblem.inliers``).
+
+    **Returns:**
+
+    A float scalar array in ``[0, 1]`` (the default float dtype); NaN where there is
+    no positive or no negative.
+    """
+    scores, labels = jnp.ravel(scores), jnp.ravel(labels).astype(bool)
+    negatives = jnp.sort(jnp.where(labels, jnp.inf, scores))  # positives sort last
+    below = jnp.searchsorted(negatives, scores, side="left")
+    upto = jnp.searchsorted(negatives, scores, side="right")
+    ftype = jnp.result_type(float)
+    wins = jnp.sum(jnp.where(labels, (below + upto).astype(ftype) / 2, 0))
+    pos = jnp.sum(labels).astype(ftype)
+    return wins / (pos * (labels.size - pos))
 
 
 def rotation_error_deg(R_est: Float[Array, "3 3"], R_true: Float[Array, "3 3"]):

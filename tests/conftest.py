@@ -110,7 +110,8 @@ def direction_error_deg(t, t_true):
 # test_conventions 2. Files not listed run last.
 _FILE_ORDER = ["test_experiments.py", "test_docs.py", "test_estimators.py", "test_robust.py",
                "test_refinement.py", "test_core.py", "test_properties.py", "test_batch.py",
-               "test_paper.py", "test_conventions.py", "test_layout.py", "test_reference.py"]
+               "test_paper.py", "test_sim.py", "test_conventions.py", "test_layout.py",
+               "test_reference.py"]
 
 
 def pytest_collection_modifyitems(items):
