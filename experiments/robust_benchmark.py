@@ -81,6 +81,9 @@ def parse_args(argv=None):
     ap.add_argument("--loss-scale", type=float, default=None,
                     help="their scale in thresholds (default: the estimator's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--guided", action=argparse.BooleanOptionalAction, default=True,
+                    help="also gem_jax with sample_weights: a score per match whose logit "
+                         "is normal with mean +/- SCORE_SHIFT (right / wrong matches)")
     add_out_argument(ap, "robust_benchmark")
     add_resume_argument(ap, "outlier levels")
     add_distributed_arguments(ap)
@@ -97,6 +100,19 @@ def _motion(key, args, dtype):
     a = jax.random.normal(jax.random.fold_in(key, 8), (3,), dtype)
     R = gj.so3_exp(args.rotation_rad * a / jnp.linalg.norm(a))
     return dict(rotation=R, translation=args.straight * d / jnp.linalg.norm(d))
+
+
+# The score of the guided rows: sigmoid of a normal logit, mean +SCORE_SHIFT for a right
+# match and -SCORE_SHIFT for a wrong one, standard deviation 1 (AUROC Φ(SCORE_SHIFT √2),
+# about 0.8; the page gives the measured one).
+SCORE_SHIFT = 0.6
+
+
+def level_scores(args, li, probs, dtype):
+    """A matcher-like score per match of level ``li``'s problems (``SCORE_SHIFT``)."""
+    key = jax.random.fold_in(jax.random.key(args.seed + 2), li)
+    z = jax.random.normal(key, probs.inliers.shape, dtype)
+    return jax.nn.sigmoid(z + jnp.where(probs.inliers, SCORE_SHIFT, -SCORE_SHIFT))
 
 
 def level_problems(args, li, frac, dtype):
@@ -179,6 +195,9 @@ def main(argv=None):
             a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw)))
 
     est_fns = {loss: robust_fn(loss) for loss in args.losses}
+    guided_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k, sw: gj.estimate_relative_pose_robust(
+        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, sample_weights=sw, throw=False,
+        **loss_kwargs(args.losses[0], args.loss_scale))))
     # The floor: least squares on the true inliers from the true pose.
     floor_fn = jax.jit(gj.batched(lambda a, b, o1, o2, w, R, t: gj.refine(
         a, b, R, t, w, origins1=o1, origins2=o2, throw=False)))
@@ -209,6 +228,10 @@ def main(argv=None):
         for loss, est_fn in est_fns.items():
             x = T.best_of(lambda: on_processes(est_fn, *a), args.repeats)
             ests[loss] = (x.out, x.best / args.trials, x.first)
+        if args.guided:
+            score = level_scores(args, li, probs, dtype)
+            x = T.best_of(lambda: on_processes(guided_fn, *a, score), args.repeats)
+            guided = (x.out, x.best / args.trials, x.first)
         if not lead:
             continue
         floor = floor_fn(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
@@ -244,6 +267,25 @@ def main(argv=None):
         rows[-1]["mean_samples"] = float(np.mean(est.samples))
         # Metric scale not fixed by the inliers: t is then a unit direction.
         rows[-1]["scale_observable"] = float(np.mean(np.asarray(est.scale_observable)[solved]))
+        if args.guided:
+            g, gdt, gfirst = guided
+            gsolved = gj.result_names(g.result) == "successful"
+            gre = np.asarray(angle(g.R, probs.R))
+            gte = np.asarray(jnp.linalg.norm(g.t - probs.t, axis=1))
+            gtd = np.asarray([_direction_deg(a, b) for a, b in zip(np.asarray(g.t),
+                                                                   np.asarray(probs.t))])
+            ginl = np.asarray(g.inliers)
+            rows.append(_row(f"{name}, score-guided", frac, gre[gsolved], gte[gsolved],
+                             np.asarray([inlier_f1(ginl[i], gt[i]) for i in range(args.trials)]),
+                             [gdt], args.trials, gtd[gsolved],
+                             np.asarray(angle(g.R, floor.R))[gsolved]))
+            rows[-1]["first_call_s"] = gfirst
+            rows[-1]["codes_not_successful"] = int(np.sum(~gsolved))
+            rows[-1]["success_any_code"] = float(np.mean(gre < 1.0))
+            rows[-1]["scale_observable"] = float(np.mean(np.asarray(g.scale_observable)[gsolved]))
+            rows[-1]["mean_samples"] = float(np.mean(g.samples))
+            rows[-1]["score_auroc"] = float(np.mean(jax.vmap(sim.auroc)(score, probs.inliers)))
+            rows[-1]["samples_vs_uniform"] = float(np.mean(g.samples) / np.mean(est.samples))
         # The peers on the first problems of the same set; gem_jax's figures there too.
         probs_np = camera_bearings(jax.tree_util.tree_map(lambda x: x[: args.peer_trials], probs))
         sub = slice(0, args.peer_trials)
@@ -328,7 +370,27 @@ def main(argv=None):
         "The floor: gem_jax's least-squares `refine` of the true inliers started from the "
         "true pose; `from the floor`: the angle between a method's rotation and the "
         "floor's, problem by problem.")
-    write_page("robust_benchmark", "Robust estimation", intro, [("Results", table)],
+    sections = [("Results", table)]
+    guided_rows = [r for r in rows if r["method"].endswith("score-guided")]
+    if guided_rows:
+        uniform = {r["outliers"]: r for r in rows if r["method"] == loss_name(args.losses[0])}
+        lines = ["| outliers | score AUROC (mean per problem) | mean samples, uniform | "
+                 "mean samples, guided | guided / uniform | success, uniform | "
+                 "success, guided | target: ≤ 0.5 × the samples, no lower success |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for r in guided_rows:
+            u = uniform[r["outliers"]]
+            ok = r["samples_vs_uniform"] <= 0.5 and r["success"] >= u["success"]
+            lines.append(f"| {r['outliers']:.0%} | {r['score_auroc']:.3f} | "
+                         f"{u['mean_samples']:.0f} | {r['mean_samples']:.0f} | "
+                         f"{r['samples_vs_uniform']:.3f} | {u['success']:.3f} | "
+                         f"{r['success']:.3f} | {'met' if ok else 'missed'} |")
+        sections.append(("Guided sampling", (
+            "The same problems and sampler keys with `sample_weights` = a score per match: "
+            "the sigmoid of a normal logit of standard deviation 1 and mean "
+            f"±{SCORE_SHIFT:g} for right / wrong matches (the AUROC below is measured). "
+            "The target applies at 70 % wrong matches.\n\n" + "\n".join(lines))))
+    write_page("robust_benchmark", "Robust estimation", intro, sections,
                dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
     outputs_written()
