@@ -55,15 +55,19 @@ nav:
   - Which estimator to use: estimators.md
   - Batching and devices: batching.md
   - Gradients: gradients.md
+  - Learning through the estimator: learning.md
   - Interoperability: interop.md
+  - Verify a COLMAP rig project: colmap.md
   - The paper in code: paper.md
   - Reliability: reliability.md
   - Benchmarks:
       - Overview: benchmarks/index.md
       - Noise sweep: benchmarks/noise_sweep.md
       - Robust estimation: benchmarks/robust_benchmark.md
+      - Learned weights: benchmarks/learned_weights.md
       - "COLMAP rig: 4 cameras": benchmarks/colmap_rig.md
       - "COLMAP rig: 2 cameras": benchmarks/colmap_rig_2cams.md
+      - "COLMAP verification": benchmarks/colmap_verification.md
       - Speed: benchmarks/benchmark.md
       - Fuzzing: benchmarks/fuzz.md
       - Scaling: benchmarks/scaling.md
@@ -73,4 +77,5 @@ nav:
   - API reference:
       - gem_jax: api/gem_jax.md
       - gem_jax.sim: api/sim.md
+      - gem_jax.colmap: api/colmap.md
   - Changelog: changelog.md

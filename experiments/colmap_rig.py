@@ -11,12 +11,13 @@ camera's centre and camera-to-rig rotation with :func:`gem_jax.rig_camera`;
 ``rig2_from_rig1 = rig_from_world(frame 2) · rig_from_world(frame 1)⁻¹`` is gem_jax's
 ``(R, t)`` (X2 = R X1 + t) and what both peers return. True inliers: matches whose two
 keypoints observe the same 3D point. Frame pairs have different numbers of matches:
-they are padded to one shape with weight 0 and solved in one batched call.
+they are padded to one shape with weight 0 and solved in one batched call. The project
+(the synthetic one is written to ``--out/database.db``) is read, and its rays built, by
+``gem_jax.colmap``; ``poses.json`` is ``gem_jax.colmap.write_poses``'s.
 """
 
 import argparse
 import collections
-import itertools
 import json
 import os
 import sys
@@ -36,6 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import gem_jax as gj  # noqa: E402
+import gem_jax.colmap as gcm  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
 import _timing as T  # noqa: E402
@@ -94,6 +96,8 @@ def parse_args(argv=None):
 
 
 def make_dataset(args):
+    """COLMAP's synthetic rig written into ``<--out>/database.db`` (replaced): the
+    database's path and the true reconstruction."""
     import pycolmap
 
     pycolmap.set_random_seed(args.seed)
@@ -102,109 +106,43 @@ def make_dataset(args):
         num_points3D=args.points_3d, inlier_match_ratio=args.inlier_ratio,
         sensor_from_rig_translation_stddev=args.rig_translation_stddev,
         sensor_from_rig_rotation_stddev=args.rig_rotation_stddev_deg)
-    db = pycolmap.Database.open(":memory:")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "database.db")
+    if os.path.exists(path):
+        os.remove(path)
+    db = pycolmap.Database.open(path)
     rec = pycolmap.synthesize_dataset(opt, db)
     pycolmap.synthesize_noise(pycolmap.SyntheticNoiseOptions(point2D_stddev=args.noise_px), rec, db)
-    return rec, db
+    db.close()
+    return path, rec
 
 
-class Project:
-    """A COLMAP project's rigs, read from its database: one table of cameras over all
-    rigs (index ``k``), each with its ``cam_from_rig`` (``pycolmap.Rigid3d``, the
-    reference sensor's the identity), its camera centre and camera-to-rig rotation
-    (:func:`gem_jax.rig_camera`); the frames (their image ids) and images."""
-
-    def __init__(self, db):
-        import pycolmap
-
-        self.index, self.cameras, self.cams_from_rig = {}, [], []
-        for rig in db.read_all_rigs():
-            for s in rig.sensor_ids():
-                if s.type != pycolmap.SensorType.CAMERA:
-                    continue
-                self.index[s.id] = len(self.cameras)
-                self.cameras.append(db.read_camera(s.id))
-                self.cams_from_rig.append(pycolmap.Rigid3d() if rig.is_ref_sensor(s)
-                                          else rig.sensor_from_rig(s))
-        c, Rc = zip(*(gj.rig_camera(jnp.asarray(T.rotation.matrix()), jnp.asarray(T.translation))
-                      for T in self.cams_from_rig))
-        self.centers, self.rotations = np.stack(c), np.stack(Rc)
-        self.frames = {f.frame_id: sorted(d.id for d in f.image_ids)
-                       for f in db.read_all_frames()}
-        self.images = {im.image_id: im for im in db.read_all_images()}
-
-
-def frame_pairs(db, project, rec=None):
-    """Every pair of frames with matches between their images: per pair a dict of the
-    frame ids, the pixel matches ``x1``, ``x2`` (N, 2), the camera indices ``cam1``,
-    ``cam2`` (N,), the image pair and match index of each row (``image_pairs``: a list
-    of ``(image_id1, image_id2, rows)``). With a reconstruction ``rec`` of the same
-    images also the true-inlier flags (both keypoints observe the same 3D point) and
-    the true ``rig2_from_rig1 = rig_from_world(f2) · rig_from_world(f1)⁻¹``."""
-    keypoints = {}
-
-    def kp(i):
-        if i not in keypoints:
-            keypoints[i] = db.read_keypoints(i)[:, :2].astype(np.float64)
-        return keypoints[i]
-
+def frame_pairs(fp):
+    """Every pair of distinct frames of a project read by ``gem_jax.colmap.read_database``
+    (``fp``) as a dict: its index in ``fp`` and frame ids, the pixel matches ``x1``,
+    ``x2`` (N, 2) and camera indices ``cam1``, ``cam2`` (N,); with a reconstruction
+    also the true-inlier flags (both keypoints observe the same 3D point) and the true
+    ``rig2_from_rig1`` as ``R``, ``t``."""
     out = []
-    for f1, f2 in itertools.combinations(sorted(project.frames), 2):
-        P1, P2, C1, C2, INL, groups, n = [], [], [], [], [], [], 0
-        for a in project.frames[f1]:
-            for b in project.frames[f2]:
-                if not db.exists_matches(a, b):
-                    continue
-                M = db.read_matches(a, b)
-                if len(M) == 0:
-                    continue
-                P1.append(kp(a)[M[:, 0]])
-                P2.append(kp(b)[M[:, 1]])
-                C1 += [project.index[project.images[a].camera_id]] * len(M)
-                C2 += [project.index[project.images[b].camera_id]] * len(M)
-                groups.append((a, b, np.arange(n, n + len(M))))
-                n += len(M)
-                if rec is not None:
-                    ia, ib = rec.images[a], rec.images[b]
-                    INL.append(np.array([
-                        ia.points2D[i].has_point3D() and ib.points2D[j].has_point3D()
-                        and ia.points2D[i].point3D_id == ib.points2D[j].point3D_id
-                        for i, j in M]))
-        if n == 0:
-            continue
-        pair = dict(frames=(f1, f2), x1=np.concatenate(P1), x2=np.concatenate(P2),
-                    cam1=np.array(C1), cam2=np.array(C2), image_pairs=groups)
-        if rec is not None:
-            T = rec.frames[f2].rig_from_world * rec.frames[f1].rig_from_world.inverse()
-            pair.update(inliers=np.concatenate(INL), R=np.asarray(T.rotation.matrix()),
-                        t=np.asarray(T.translation))
+    for p in np.flatnonzero(~fp.same_frame):
+        rows = slice(fp.offsets[p], fp.offsets[p + 1])
+        pair = dict(index=int(p), frames=tuple(int(f) for f in fp.frame_ids[p]),
+                    x1=fp.points1[rows], x2=fp.points2[rows], cam1=fp.camera1[rows],
+                    cam2=fp.camera2[rows])
+        if fp.true_inliers is not None:
+            pair.update(inliers=fp.true_inliers[rows], R=fp.true_poses[p][:, :3],
+                        t=fp.true_poses[p][:, 3])
         out.append(pair)
     return out
 
 
-def bearings(cameras, cam, px):
-    out = np.zeros((len(px), 3))
-    for k, c in enumerate(cameras):
-        sel = cam == k
-        if np.any(sel):
-            out[sel] = c.cam_ray_from_img(px[sel])
-    return out
-
-
-def batch_rays(project, pairs):
-    """The rays (lines and origins, rig frames) of every pair through each camera's
-    ``cam_ray_from_img``, padded with weight 0 to the largest pair: ``(L1, L2, O1, O2,
-    W)`` with a leading axis of pairs."""
-    n = max(len(p["x1"]) for p in pairs)
-    L1, L2, O1, O2, W = (np.zeros((len(pairs), n, k)) for k in (6, 6, 3, 3, 1))
-    for i, p in enumerate(pairs):
-        m = len(p["x1"])
-        for L, O, cam, x in ((L1, O1, p["cam1"], p["x1"]), (L2, O2, p["cam2"], p["x2"])):
-            l, o = gj.rays_from_rig(project.centers, project.rotations, jnp.asarray(cam),
-                                    jnp.asarray(bearings(project.cameras, cam, x)))
-            L[i, :m], O[i, :m] = l, o
-        W[i, :m] = 1.0
-    return L1, L2, O1, O2, W[..., 0]
+def batch_rays(fp, pairs):
+    """The rays (lines and origins, rig frames) of every pair, padded with weight 0 to
+    the largest pair (``FramePairs.rays``): ``(L1, L2, O1, O2, W)`` as NumPy arrays
+    with a leading axis of pairs."""
+    r = fp.rays([p["index"] for p in pairs])
+    return tuple(np.asarray(x) for x in (r.lines1, r.lines2, r.origins1, r.origins2,
+                                         r.weights))
 
 
 def estimate(rays, thr, loss=None, loss_scale=None, repeat=2):
@@ -221,27 +159,27 @@ def estimate(rays, thr, loss=None, loss_scale=None, repeat=2):
     return x.out, x.best / len(rays[0]), x.first - x.best
 
 
-def run_poselib(pair, project, thr_px):
+def run_poselib(pair, fp, thr_px):
     return poselib_robust_pairs(pair["x1"], pair["x2"], pair["cam1"], pair["cam2"],
-                                _poses(project), _poselib_cameras(project), thr_px)
+                                _poses(fp), _poselib_cameras(fp), thr_px)
 
 
-def _poses(project):
-    return [(T.rotation.matrix(), T.translation) for T in project.cams_from_rig]
+def _poses(fp):
+    return [(T.rotation.matrix(), T.translation) for T in fp.cams_from_rig]
 
 
-def _poselib_cameras(project):
+def _poselib_cameras(fp):
     return [{"model": c.model.name, "width": c.width, "height": c.height,
-             "params": list(c.params)} for c in project.cameras]
+             "params": list(c.params)} for c in fp.cameras]
 
 
-def run_colmap(pair, project, thr_px, max_trials):
+def run_colmap(pair, fp, thr_px, max_trials):
     import pycolmap
 
     opts = pycolmap.RANSACOptions(max_error=thr_px, random_seed=0,
                                   min_num_trials=min(100, max_trials), max_num_trials=max_trials)
     return pycolmap_robust_pairs(pair["x1"], pair["x2"], pair["cam1"], pair["cam2"],
-                                 project.cams_from_rig, project.cameras, opts)
+                                 fp.cams_from_rig, fp.cameras, opts)
 
 
 def _errors(R, t, Rg, tg, R_floor):
@@ -252,31 +190,24 @@ def _errors(R, t, Rg, tg, R_floor):
             float(np.linalg.norm(t - tg) / np.linalg.norm(tg)), deg(R, R_floor))
 
 
-def poses_json(pairs, est):
-    """The estimates in COLMAP's conventions: per frame pair ``rig2_from_rig1``
-    (``Rigid3d``: quaternion ``xyzw``, translation), the result code, whether the
-    metric scale is observed, and the inlier matches of each image pair (row indices
-    into ``Database.read_matches(image_id1, image_id2)``)."""
+def write_poses(path, fp, pairs, est, thr_px):
+    """The estimates in COLMAP's conventions, as ``gem_jax.colmap.write_poses`` writes
+    them: per frame pair ``rig2_from_rig1``, the result code, whether the metric scale
+    is observed, and the inlier matches of each image pair at ``thr_px`` (rows of
+    ``Database.read_matches(image_id1, image_id2)``)."""
     import pycolmap
 
     names = gj.result_names(est.result)
-    out = []
+    poses = {}
     for i, p in enumerate(pairs):
-        inl = np.asarray(est.inliers[i])[: len(p["x1"])]
-        row = dict(frame_id1=int(p["frames"][0]), frame_id2=int(p["frames"][1]),
-                   result=str(names[i]), num_inliers=int(inl.sum()))
-        if names[i] == "successful":
-            T = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(est.R[i])),
-                                 np.asarray(est.t[i]))
-            row.update(rig2_from_rig1=dict(rotation_xyzw=list(map(float, T.rotation.quat)),
-                                           translation=list(map(float, T.translation))),
-                       scale_observable=bool(est.scale_observable[i]))
-        row["inlier_matches"] = [
-            dict(image_id1=int(a), image_id2=int(b),
-                 rows=[int(k) for k in np.flatnonzero(inl[rows]).tolist()])
-            for a, b, rows in p["image_pairs"]]
-        out.append(row)
-    return out
+        T = (pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(est.R[i])), np.asarray(est.t[i]))
+             if names[i] == "successful" else None)
+        poses[p["index"]] = gcm.RigPose(*p["frames"], T, str(names[i]),
+                                        bool(est.scale_observable[i]) and T is not None,
+                                        int(est.num_inliers[i]))
+    geometries = gcm.two_view_geometries(fp, poses, threshold_px=thr_px, min_num_inliers=0)
+    gcm.write_poses(path, fp, poses, geometries)
+    return poses
 
 
 def refine_from_truth(rays, pairs, masks):
@@ -314,29 +245,25 @@ def wrong_inside(rays, pairs, thr):
 
 
 def main(argv=None):
-    import pycolmap
-
     args = parse_args(argv)
     init_distributed(args)
     lead = jax.process_index() == 0  # with several processes, process 0 writes
     if args.database is not None:
-        db = pycolmap.Database.open(args.database)
-        rec = None if args.reconstruction is None else pycolmap.Reconstruction(
-            args.reconstruction)
+        path, rec = args.database, args.reconstruction
     else:
-        rec, db = make_dataset(args)
-    project = Project(db)
-    pairs = frame_pairs(db, project, rec)
-    focal = np.mean([c.mean_focal_length() for c in project.cameras])
+        path, rec = make_dataset(args)
+    fp = gcm.read_database(path, reconstruction=rec)
+    pairs = frame_pairs(fp)
+    focal = np.mean([c.mean_focal_length() for c in fp.cameras])
     thr = args.threshold_px / focal
     sizes = [len(p["x1"]) for p in pairs]
     n = max(sizes)
     cross = float(np.mean(np.concatenate([p["cam1"] != p["cam2"] for p in pairs])))
-    print(f"{len(project.cameras)} cameras, {len(project.frames)} frames, {len(pairs)} frame "
+    print(f"{len(fp.cameras)} cameras, {len(np.unique(fp.frame_ids))} frames, {len(pairs)} frame "
           f"pairs with matches, {min(sizes)}-{n} matches per pair, cross-camera share "
           f"{cross:.3f}, threshold {args.threshold_px} px = {thr:.3g} rad (mean focal "
           f"{focal:.0f} px)")
-    rays = batch_rays(project, pairs)
+    rays = batch_rays(fp, pairs)
     rows, compile_s = {}, {}
     if rec is not None and lead:  # the floor, whose rotations the others are compared with
         floor_est = refine_from_truth(rays, pairs, [p["inliers"] for p in pairs])
@@ -347,9 +274,9 @@ def main(argv=None):
         if not lead:
             continue
         if li == 0:
-            poses = poses_json(pairs, est)
-            atomic_write(os.path.join(args.out, "poses.json"), json.dumps(poses, indent=1))
-            codes = collections.Counter(p["result"] for p in poses)
+            poses = write_poses(os.path.join(args.out, "poses.json"), fp, pairs, est,
+                                args.threshold_px)
+            codes = collections.Counter(p.result for p in poses.values())
             print(f"{name}: {dict(codes)}; {dt * 1e3:.1f} ms per pair, compile "
                   f"{compile_s[loss]:.1f} s; wrote {os.path.join(args.out, 'poses.json')}")
         if rec is None:
@@ -399,12 +326,12 @@ def main(argv=None):
         Rg, tg, gt = pair["R"], pair["t"], pair["inliers"]
         for name, run, make in (
                 ("PoseLib", args.poselib,
-                 lambda: run_poselib(pair, project, args.threshold_px)),
+                 lambda: run_poselib(pair, fp, args.threshold_px)),
                 ("pycolmap", args.colmap_max_trials > 0,
-                 lambda: run_colmap(pair, project, args.threshold_px, args.colmap_max_trials)),
+                 lambda: run_colmap(pair, fp, args.threshold_px, args.colmap_max_trials)),
                 (f"PoseLib {FLOOR}", args.poselib, lambda: poselib_refine_pairs(
                     pair["x1"][gt], pair["x2"][gt], pair["cam1"][gt], pair["cam2"][gt],
-                    _poses(project), _poselib_cameras(project), Rg, tg))):
+                    _poses(fp), _poselib_cameras(fp), Rg, tg))):
             if not run:
                 continue
             try:
@@ -485,7 +412,7 @@ def main(argv=None):
         "pose; `from the floor`: the angle between a method's rotation and the floor's, "
         "pair by pair (how far wrong matches and missed inliers pull it). Translations in "
         "the rig's units; success: rotation error < 1°.")
-    write_page(args.page_name, f"COLMAP rig: {len(project.cameras)} cameras", intro,
+    write_page(args.page_name, f"COLMAP rig: {len(fp.cameras)} cameras", intro,
                [("Results", table), ("Wrong matches inside the threshold", mechanism)],
                dict(summary=summary, sizes=sizes, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])

@@ -109,8 +109,8 @@ def direction_error_deg(t, t_true):
 # test_refinement 53, test_core 24, test_properties 15, test_batch 14, test_paper 8,
 # test_conventions 2. Files not listed run last.
 _FILE_ORDER = ["test_experiments.py", "test_docs.py", "test_estimators.py", "test_robust.py",
-               "test_refinement.py", "test_core.py", "test_properties.py", "test_batch.py",
-               "test_paper.py", "test_sim.py", "test_conventions.py", "test_layout.py",
+               "test_refinement.py", "test_core.py", "test_colmap.py", "test_properties.py",
+               "test_batch.py", "test_paper.py", "test_sim.py", "test_conventions.py", "test_layout.py",
                "test_reference.py"]
 
 

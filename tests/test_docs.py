@@ -97,7 +97,12 @@ def test_api_reference_lists_every_public_name():
     import gem_jax
     from gem_jax import sim
 
-    for mod, page in ((gem_jax, "gem_jax.md"), (sim, "sim.md")):
+    pages = [(gem_jax, "gem_jax.md"), (sim, "sim.md")]
+    if importlib.util.find_spec("pycolmap") is not None:
+        import gem_jax.colmap
+
+        pages.append((gem_jax.colmap, "colmap.md"))
+    for mod, page in pages:
         with open(os.path.join(ROOT, "docs", "api", page)) as fh:
             listed = set(re.findall(r"^::: ([\w.]+)$", fh.read(), re.M))
         public = {f"{mod.__name__}.{n}" for n in dir(mod)

@@ -372,3 +372,47 @@ def test_program_size_page_has_this_commit_only(program_size, tmp_path):
     assert sorted(os.listdir(out2)) == ["run.json", "summary.md"]
     with pytest.raises(SystemExit):
         ps.main(["--before", "abc1234", "--page-dir", str(pages)])
+
+
+def test_learned_weights_tiny_run(tmp_path):
+    """``experiments/learned_weights.py`` on its tiniest run (two steps of each training
+    stage on a handful of problems; one compiled estimator serves the training and every
+    evaluation): the page and its JSON carry every method with its exact AUC at the fine
+    and the literature's thresholds, the primary threshold, the targets and the training
+    counts."""
+    import learned_weights as lw
+
+    fine = [0.5, 2.0]
+    r = lw.main(["--points", "80", "--batch", "4", "--train-pairs", "8", "--test-pairs", "4",
+                 "--shifted-pairs", "4", "--tune-pairs", "4", "--timing-pairs", "4",
+                 "--cls-steps", "2", "--pose-steps", "2", "--seeds", "1",
+                 "--max-samples", "256", "--bootstrap", "50", "--repeats", "1",
+                 "--fine-thresholds-deg", *map(str, fine), "--out", str(tmp_path / "out"),
+                 "--page-dir", str(tmp_path)])
+    data = json.loads((tmp_path / "learned_weights.json").read_text())
+    assert data["stamp"]["command"].startswith("python experiments/learned_weights.py")
+    res = data["results"]
+    methods = res["methods"]
+    assert "learned" in methods and any("classification" in m for m in methods)
+    assert sum("oracle" in m for m in methods) == 2 and len(methods) == 7
+    keys = [f"{t:g}" for t in fine] + ["5", "10", "20"]
+    for m in methods.values():
+        for s in (m, m["shifted"]):
+            auc = [s["auc"][k] for k in keys]
+            assert all(0 <= a <= 100 for a in auc)
+            assert auc == sorted(auc)  # the integral of a CDF over x grows with x
+            assert 0 <= s["success"] <= 1 and s["problems"] == 4
+            assert set(s["kinds"]) == set(lw.sim.MATCH_KINDS)
+        assert m["ms_per_problem"] > 0
+    p = res["primary_threshold_deg"]
+    assert p in fine and res["best_hand_set"] in lw.HAND_SET
+    if any(methods[h]["auc"][f"{t:g}"] < 80 for h in lw.HAND_SET for t in fine):
+        assert methods[res["best_hand_set"]]["auc"][f"{p:g}"] < 80
+    assert len(res["targets"]) == 4 and all(isinstance(t["passed"], bool) for t in res["targets"])
+    (t,) = res["training"]
+    assert t["steps"] == 2 and t["problems"] == 8
+    assert t["usable"] + t["failed"] + t["nonfinite"] + t["not_refined"] == 8
+    assert r["primary_threshold_deg"] == p
+    page = (tmp_path / "learned_weights.md").read_text()
+    assert "## Targets" in page and data["stamp"]["command"] in page
+    assert (tmp_path / "out" / "run.json").exists()

@@ -1,5 +1,5 @@
-"""The API reference: every public function and class of ``gem_jax`` and ``gem_jax.sim``
-has a summary, documents each of its arguments (and a result type each of its fields)
+"""The API reference: every public function and class of ``gem_jax``, ``gem_jax.sim`` and
+``gem_jax.colmap`` (where pycolmap is installed) has a summary, documents each of its arguments (and a result type each of its fields)
 and its return value, and cross-references by autorefs rather than Sphinx roles."""
 
 import dataclasses
@@ -14,8 +14,16 @@ from gem_jax import sim
 ROLE = re.compile(r":(func|class|mod|data|meth|attr|obj):`")
 
 
+def _modules():
+    try:
+        import gem_jax.colmap as colmap
+    except ImportError:
+        return (gem_jax, sim)
+    return (gem_jax, sim, colmap)
+
+
 def _public():
-    for module in (gem_jax, sim):
+    for module in _modules():
         for name in dir(module):
             obj = getattr(module, name)
             if name.startswith("_") or inspect.ismodule(obj):
