@@ -162,6 +162,13 @@ FIGURES = {
         lambda r: (lambda x: x["problems"] - round(x["success"] * x["problems"]))(
             _pick(r["rows"], method="gem_jax", outliers=0.7)), "{:,}"),
     "robust_benchmark:ms_per_problem@0.5": (_robust(0.5, "ms_per_problem"), "{:.2f}"),
+    # the score-guided rows: their mean samples over the uniform sampler's, the score
+    "robust_benchmark:guided_samples_ratio@0.7": (
+        lambda r: _pick(r["rows"], method="gem_jax, score-guided", outliers=0.7)[
+            "samples_vs_uniform"], "{:.2f}"),
+    "robust_benchmark:guided_auroc@0.7": (
+        lambda r: _pick(r["rows"], method="gem_jax, score-guided", outliers=0.7)[
+            "score_auroc"], "{:.2f}"),
     # benchmark.json: the speed page
     "benchmark:latency.trace_lower_s": (_latency("gem_jax", "trace_lower_s"), "{:.2f}"),
     "benchmark:latency.compile_s": (_latency("gem_jax", "compile_s"), "{:.2f}"),

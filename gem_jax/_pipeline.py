@@ -8,16 +8,19 @@ from jaxtyping import Array, Float
 
 from ._jit import filter_jit
 from ._constrained import constrained_solve
-from ._costs import check_cost, geometric_residuals, pivots
+from ._costs import behind, check_cost, geometric_residuals, pivots
 from ._errors import RESULTS, maybe_throw
 from ._gem import gem_matrix
 from ._conditioning import is_central
+from ._linalg import eigh
 from ._linear import linear_core
 from ._estimate import check_input, finish
 from ._refine import Cost, refine_core
 from ._solve import Solver, is_builtin
+from ._robust.hypotheses import poses_from_essential
+from ._robust.sampler import groups
 from ._rotation_only import REST_RATIO, about_meeting_point, crossing_errors2, fit_rotation
-from ._so3 import rotation_angle
+from ._so3 import frame_from_direction, rotation_angle, skew
 from ._estimate import PoseEstimate, nan_if, no_estimate
 
 Method = Literal["linear", "constrained", "refined"]
@@ -42,9 +45,17 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
         con.result == RESULTS.scale_diverged)
     R0 = jnp.where(con_ok, con_raw[0], jnp.eye(3, dtype=l1.dtype))
     t0 = jnp.where(con_ok, con_raw[1], 0.0)
+    corigins = None if origins is None else tuple(system.cond.points(o) for o in origins)
+    # The conditioned lines' pivots, of the refinement's errors and of the fallback.
+    cpivots = pivots(system.lines1, system.lines2, corigins) if cost == "geometric" else None
+    # A rank-deficient linear system: the start from the minimal solvers, where the
+    # data determine the pose.
+    need = ok & ~central & (lin.result == RESULTS.rank_deficient)
+    Rm, tm, minimal = _minimal_fallback(need, system, w, corigins, cpivots)
+    R0, t0 = jnp.where(minimal, Rm, R0), jnp.where(minimal, tm, t0)
+    con_ok = con_ok | minimal
     if cost == "geometric":  # the refinement's errors, for the two tests of rest
-        corigins = None if origins is None else tuple(system.cond.points(o) for o in origins)
-        errors2 = _squared_errors(system, corigins)
+        errors2 = _squared_errors(system, cpivots)
     if origins is not None and cost == "geometric":
         R0, t0, rest = _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins)
         con_ok = con_ok | rest  # the refinement did not start from the constrained one
@@ -57,6 +68,157 @@ def pipeline_core(l1, l2, w, ok, code, central, *, method, cost, solver, max_ste
     return PoseEstimate(nan_if(bad, ref.R), nan_if(bad, ref.t), code,
                         nan_if(bad, ref.matrix), ref.scale_observable, ref.steps,
                         nan_if(bad, ref.cost))
+
+
+def _minimal_fallback(need, system, w, corigins, cpivots=None):
+    """``_minimal_start`` where ``need`` (a bool scalar), else ``(I, 0, False)``,
+    computed only where some problem needs it: a ``lax.cond`` on one problem, and under
+    ``jax.vmap`` (which would turn that into a select running both branches for every
+    problem) one ``lax.cond`` on whether any problem of the batch needs it
+    (``_minimal_if``)."""
+    # What the start reads, and only that; no derivative: the refinement's is taken
+    # at its optimum.
+    inputs = jax.lax.stop_gradient((system.cond, system.lines1, system.lines2, w,
+                                    corigins if cpivots is None else None, cpivots))
+    return _minimal_if(need, inputs)
+
+
+def _no_start(inputs):
+    """``(I, 0, False)``: no start, for ``_minimal_fallback``'s ``inputs``."""
+    dtype = inputs[1].dtype
+    return jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), jnp.zeros((), bool)
+
+
+@jax.custom_batching.custom_vmap
+def _minimal_if(need, inputs):
+    return jax.lax.cond(need, lambda a: _minimal_start(*a), _no_start, inputs)
+
+
+@_minimal_if.def_vmap
+def _minimal_if_vmap(axis_size, in_batched, need, inputs):
+    """The batched ``_minimal_if``: the start of every problem of the batch where any
+    of them needs it (kept where it does), nothing otherwise."""
+    need = need if in_batched[0] else jnp.broadcast_to(need, (axis_size,))
+    inputs = jax.tree_util.tree_map(
+        lambda x, b: x if b else jnp.broadcast_to(x, (axis_size, *x.shape)), inputs,
+        in_batched[1])
+
+    def run(a):
+        R, t, found = jax.vmap(lambda a: _minimal_start(*a))(a)
+        return R, t, found & need
+
+    out = jax.lax.cond(jnp.any(need), run, jax.vmap(_no_start), inputs)
+    return out, (True, True, True)
+
+
+def _minimal_start(cond, cl1, cl2, w, corigins, cpivots=None):
+    """A start for the refinement where the linear system is rank-deficient although
+    the data determine the pose: ``(R, t, found)`` in the input frames, a function of
+    the data alone (no key, no threshold: every correspondence is assumed right).
+    ``cond``: the conditioning (``gem_jax._conditioning.Conditioning``) of the lines
+    ``cl1``, ``cl2`` (N, 6), with weights ``w`` (N,); ``corigins``: the conditioned
+    camera centres or None; ``cpivots``: the lines' pivots where already computed.
+
+    The rays of one camera pair (one camera of frame 1 and one of frame 2, through
+    centres ``a`` and ``c``; a locally central camera is one) give at most 8
+    independent rows of the linear system, so it is rank-deficient where one pair
+    holds more rays than the others make up for (11 or 12 of 17 on one camera). That
+    pair alone is a central two-view problem, ``d2ᵀ [b]× R d1 = 0`` with its baseline
+    ``b = R a + t − c``, which its rays determine: its essential matrix is the least
+    eigenvector of their 8-point system; of its two rotations and two directions of
+    ``b`` (``gem_jax._robust.hypotheses.poses_from_essential``) the one that puts most
+    of those rays in front of both cameras is kept (the twisted pair fits the GEM too,
+    for a rig that only translates every correspondence); and the length of ``b``
+    solves the linear least squares of the other pairs' GEM residuals, which are
+    linear in ``t`` (a unit length where they do not fix it: the refinement then
+    returns the direction of ``t``). The pairs are grouped as in the robust estimator
+    (``gem_jax._robust.sampler.groups``, by the pivots: the camera centres, or the
+    points where the two lines of a locally central pair meet), the largest one used.
+
+    ``found`` is False where that pair's rays do not fix its essential matrix (fewer
+    than 8 independent ones), where the pose is not finite, and where the pattern of
+    pairs admits another pose that fits every constraint exactly. A pose that takes a
+    pair's centre ``a`` to ``c`` zeroes its baseline, so its constraints hold whatever
+    its rays; the other rays' residuals are then linear in the rotation
+    (``_fixed_pivot_rows``). Such poses form a family of three dimensions for the
+    largest pair (turns about its centre), and of one for the two largest where their
+    centres are as far apart in both frames (turns about the line through them,
+    which also keep in place every pair on that line); the pose is not determined
+    where the other rays constrain the family by at most three independent equations
+    (rank of their rows) or by at most one: e.g. locally central rays all but one of
+    which come from two cameras (a turn that fits them all besides the true pose), an
+    axial rig, or a single ray repeated."""
+    n, dtype = cl1.shape[0], cl1.dtype
+    eps = jnp.finfo(dtype).eps
+    p1, p2 = pivots(cl1, cl2, corigins) if cpivots is None else cpivots
+    order, start, size, _, n_valid = groups(p1, p2, w > 0)
+    # Everything in the sorted order (one gather), the pairs contiguous.
+    X = jnp.concatenate([cl1, cl2, p1, p2, w[:, None]], 1)[order]
+    cl1, cl2, p1, p2, w = X[:, :6], X[:, 6:12], X[:, 12:15], X[:, 15:18], X[:, 18]
+    pos = jnp.arange(n)
+    # The two largest camera pairs, by their first positions, and their centres.
+    gsize = jnp.where((pos == start) & (pos < n_valid), size, 0)
+    g1 = jnp.argmax(gsize)
+    g2 = jnp.argmax(jnp.where(pos == g1, -1, gsize))
+    member = (pos >= g1) & (pos < g1 + gsize[g1])
+    a1, c1, a2, c2 = X[jnp.stack([g1, g2]), 12:18].reshape(4, 3)
+    d1, d2 = cl1[:, :3], cl2[:, :3]
+    # The largest pair's 8-point system; poses that keep one or two pairs in place.
+    q = (d2[:, :, None] * d1[:, None, :]).reshape(n, 9)
+    G = _fixed_pivot_rows(cl1, cl2, a1, c1)
+    Q8, GG = jnp.einsum("kni,kn,knj->kij", jnp.stack([q, G]), jnp.stack([w * member, w]),
+                        jnp.stack([q, G]))
+    u, v = a2 - a1, c2 - c1
+    nu, nv = jnp.linalg.norm(u), jnp.linalg.norm(v)
+    far = jnp.sqrt(eps) * (1.0 + jnp.max(jnp.abs(jnp.concatenate([p1, p2]))))
+    line = (nu > far) & (jnp.abs(nu - nv) <= far)  # a pose takes a2 to c2 too
+    ua, uc = u / jnp.where(line, nu, 1.0), v / jnp.where(line, nv, 1.0)
+    Fa, Fc = jax.vmap(frame_from_direction)(jnp.stack([ua, uc]))
+    R0 = Fc @ Fa.T  # takes ua to uc
+    P = jnp.outer(uc, uc)
+    B = jnp.stack([(P @ R0).reshape(9), ((jnp.eye(3, dtype=dtype) - P) @ R0).reshape(9),
+                   (skew(uc) @ R0).reshape(9)], 1)  # vec Q(θ) = B (1, cos θ, sin θ)
+    lam, vec = jax.vmap(eigh)(jnp.stack([Q8, GG, jnp.pad(B.T @ GG @ B, ((0, 6), (0, 6)))]))
+    E = vec[0][:, 0].reshape(3, 3)
+    # Of E's two rotations and two directions of b, the one that puts most of the
+    # pair's rays in front of both cameras (the twisted pair fits the GEM too: for a
+    # rig that only translates it fits every correspondence).
+    Rs, b = poses_from_essential(E)
+    Rs, bs = jnp.concatenate([Rs, Rs]), jnp.stack([b, b, -b, -b])
+    front = jax.vmap(lambda R, b: jnp.sum(member & ~behind(R, c1 - R @ a1 + b, d1, d2, p1, p2,
+                                                           0.0)))(Rs, bs)
+    k = jnp.argmax(front)
+    R, b = Rs[k], bs[k]
+    # t = t0 + s b, s by least squares of the other pairs' GEM residuals, which are
+    # linear in t (1 where they do not fix it: the scale is then open).
+    t0 = c1 - R @ a1
+    g = jnp.cross(d1 @ R.T, d2)
+    h = jnp.sum(d2 * (cl1[:, 3:] @ R.T), -1) + jnp.sum(cl2[:, 3:] * (d1 @ R.T), -1)
+    wo = jnp.where(member, 0.0, w)
+    gb, r0 = g @ b, g @ t0 + h
+    den = jnp.sum(wo * gb * gb)
+    sure = den > eps * jnp.sum(wo * r0 * r0)
+    t = t0 + jnp.where(sure, -jnp.sum(wo * gb * r0) / jnp.where(sure, den, 1.0), 1.0) * b
+    tol = 10 * eps**0.75
+    fixed = lam[0, 1] > tol * jnp.trace(Q8)  # one essential matrix
+    # Of three dimensions, held by three independent rays at most; of one, by one.
+    open_ = (lam[1, 5] <= tol * jnp.sum(w)) | (line & (lam[2, 7] <= tol * jnp.sum(w)))
+    found = fixed & ~open_ & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    R, t = cond.pose_from_conditioned(R, t)
+    return R, t, found
+
+
+def _fixed_pivot_rows(l1, l2, a, b):
+    """The residuals of the GEM constraint (N,) for the poses ``(Q, b − Q a)`` that
+    take the point ``a`` of frame 1 to ``b`` of frame 2, as a linear function of
+    ``Q``: rows (N, 9) with residual ``rows @ vec(Q)`` (row-major ``vec``).
+    ``E = [b]× Q − Q [a]×`` gives ``d2ᵀ Q m1' + m2'ᵀ Q d1`` with the moments about
+    ``a`` and ``b``, ``m1' = m1 − a × d1``, ``m2' = m2 − b × d2``: zero for the rays
+    through ``a`` and ``b``, whose baseline such a pose makes vanish."""
+    d1, d2 = l1[:, :3], l2[:, :3]
+    m1 = l1[:, 3:] - jnp.cross(a[None], d1)
+    m2 = l2[:, 3:] - jnp.cross(b[None], d2)
+    return (m2[:, :, None] * d1[:, None, :] + d2[:, :, None] * m1[:, None, :]).reshape(-1, 9)
 
 
 # Cross-camera pairs (origins apart) that the start at rest needs: as many as the pose
@@ -91,13 +253,13 @@ def _start_at_rest_if_cheaper(R0, t0, w, errors2, corigins):
     return jnp.where(rest, eye, R0), jnp.where(rest, zero, t0), rest
 
 
-def _squared_errors(system, corigins):
+def _squared_errors(system, cpivots):
     """The squared geometric errors (N,) of the prepared lines as a function of the
     pose ``(R, t)`` (input frames), evaluated in the conditioned coordinates where the
-    refinement evaluates them: pivoted about the conditioned camera centres
-    ``corigins`` where given."""
+    refinement evaluates them: pivoted about ``cpivots``, the conditioned lines'
+    pivots (``gem_jax.pivots``, about the conditioned camera centres where given)."""
     cond = system.cond
-    p1, p2 = pivots(system.lines1, system.lines2, corigins)
+    p1, p2 = cpivots
     return lambda R, t: geometric_residuals(
         R, cond.pose_to_conditioned(R, t)[1], system.lines1, system.lines2, p1, p2) ** 2
 
@@ -190,6 +352,21 @@ def estimate_relative_pose(
     "At rest") give the tests. Every correspondence is assumed right: with wrong
     matches use [`gem_jax.estimate_relative_pose_robust`][].
 
+    Where the linear system is rank-deficient (one camera pair holding more rays than
+    its at most 8 independent equations count for, e.g. 11 or 12 of 17 rays on one
+    camera) but the data determine the pose, ``"refined"`` starts the refinement from
+    the minimal solvers instead: the essential matrix of the largest camera pair (by
+    the origins, or for locally central rays by the points where the two lines meet),
+    its rotation and baseline direction chosen by cheirality, the baseline's length by
+    least squares of the other pairs' constraints. That start is a deterministic
+    function of the data (no key, no threshold), computed only for the problems that
+    need it (also under ``jax.vmap``, where a batch without such a problem skips it).
+    Where the pattern of camera pairs admits a second exact pose (all rays but at most
+    one on two cameras or on one line of cameras, all but at most three on one camera,
+    with locally central rays), the result stays ``rank_deficient``. ``"linear"`` and
+    ``"constrained"`` return their stage's estimate as it is: ``rank_deficient`` there.
+    The design notes ("The minimal start") give the reasons.
+
     **Arguments:**
 
     - `lines1`: (N, 6) float Plücker lines ``(d, m)``, ``m = c × d``, in frame 1,
@@ -228,11 +405,12 @@ def estimate_relative_pose(
     `weights` is not (N,), or only one of `origins1`, `origins2` is given or either is
     not (N, 3). Result codes ([`gem_jax.RESULTS`][]): those of the stages. A failure
     of the linear stage (``nonfinite_input``, ``degenerate_lines``, ``rank_deficient``,
-    ``nonfinite_estimate``) or of the constrained one ends the pipeline; for
-    ``"refined"`` a constrained estimate out of steps or with a runaway scale still
-    starts the refinement, whose code (``nonlinear_max_steps_reached``,
-    ``rays_behind``, ...) is returned. Every failure but
-    ``nonlinear_max_steps_reached`` comes with a NaN pose.
+    ``nonfinite_estimate``) or of the constrained one ends the pipeline, except that
+    for ``"refined"`` a ``rank_deficient`` linear stage with a start from the minimal
+    solvers (above) goes on to the refinement, and a constrained estimate out of steps
+    or with a runaway scale still starts it; the refinement's code
+    (``nonlinear_max_steps_reached``, ``rays_behind``, ...) is then returned. Every
+    failure but ``nonlinear_max_steps_reached`` comes with a NaN pose.
 
     Differentiable as its last stage (implicit function theorem at the optimum for
     ``"constrained"`` and ``"refined"``).

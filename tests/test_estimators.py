@@ -1,6 +1,8 @@
 """Estimators: noise-free recovery in every observable mode, accuracy under noise,
 gradients through the solution, bad input and degenerate geometry."""
 
+import types
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -384,3 +386,37 @@ def test_batched_matches_vmap_with_padding():
         gj.batched(fn, batch_size=0)
     with pytest.raises(ValueError, match="leading"):
         gj.batched(fn)(probs.lines1, probs.lines2[:2])
+
+
+def test_rank_deficient_but_determined_is_solved_from_the_minimal_solvers():
+    """17 noise-free locally central rays of a 4-camera rig, 10-12 of them from one
+    camera: its rays give at most 8 independent equations, so the linear system is
+    rank-deficient (``rank_deficient`` from the linear and constrained stages for 11
+    and 12), although the pose is determined; the refined estimate starts from the
+    largest camera pair's essential matrix and recovers it, the same whatever the rest
+    of the batch. Where all but one ray come from two cameras (8 + 8 + 1, 12 + 4 + 1:
+    a turn about the line through their centres fits too) or all but three from one
+    (14 + 1 + 1 + 1: a turn about its centre), the data admit another pose and the
+    result stays ``rank_deficient``. Each problem's 17 rays are repeated to the
+    pipeline's N rows (its compiled program; without origins, the pivots of these
+    pairs are their camera centres): repeated rays add no equation, and the test of a
+    second pose counts them once."""
+    determined = [[10, 3, 2, 2], [11, 2, 2, 2], [11, 3, 2, 1], [12, 2, 2, 1], [12, 3, 1, 1]]
+    ambiguous = [[8, 8, 1], [12, 4, 1], [14, 1, 1, 1]]
+    rng = np.random.default_rng(11)
+    probs = [_two_camera_problem(rng, c) for c in determined + ambiguous]
+    rows = np.arange(N) % 17
+    l1, l2, _, R, t = (jnp.asarray(np.stack(x)) for x in list(zip(*probs))[:5])
+    lin, con, ref = pipeline(l1[:, rows], l2[:, rows])
+    k = len(determined)
+    for est in (lin, con):
+        assert np.all(codes(est)[1:] == "rank_deficient")
+    assert np.all(codes(ref)[:k] == "successful")
+    re, te = errors(ref, types.SimpleNamespace(R=R, t=t))
+    assert re[:k].max() < 1e-6 and te[:k].max() < 1e-9
+    assert np.all(codes(ref)[k:] == "rank_deficient") and np.all(np.isnan(ref.R[k:]))
+    # Deterministic: no key, and each problem's result does not depend on the others.
+    flip = lambda x: x[::-1]
+    again = pipeline(flip(l1)[:, rows], flip(l2)[:, rows])[2]
+    np.testing.assert_array_equal(flip(again.R), ref.R)
+    np.testing.assert_array_equal(flip(again.t), ref.t)
