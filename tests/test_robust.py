@@ -424,7 +424,8 @@ def _guided(probs, sw, thr=2.0 / 800, seed=1):
     n = probs.lines1.shape[0]
     keys = jax.random.split(jax.random.key(seed), n)
     return robust_guided(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
-                         jnp.ones((n, N)), keys, jnp.full((n,), thr, jnp.float64), sw)
+                         jnp.ones((n, N)), keys, jnp.full((n,), thr, jnp.float64),
+                         jnp.asarray(sw, jnp.float64))  # not weakly typed: one compilation
 
 
 def test_guided_sampling():

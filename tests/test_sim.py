@@ -1,6 +1,7 @@
 """The matcher-like simulator: its kinds of match are what they claim, its noise is
 heteroscedastic, its score overlaps between right and wrong matches and no single input
-feature gives the answer away; the exact AUROC; the robust estimator on its problems."""
+feature gives the answer away; the exact AUROC (the robust estimator on its problems
+runs in the learning guide's example, which the docs' test runs)."""
 
 import itertools
 
@@ -21,13 +22,6 @@ RIGHT, RANDOM, MOVING, REPEATED, BODY = range(5)
 _batch = jax.jit(jax.vmap(lambda k, noise_px: sim.make_matched_problem(k, noise_px=noise_px)))
 # Rows of scores against one row of labels: one compilation per shape.
 _aurocs = jax.jit(jax.vmap(sim.auroc, in_axes=(0, None)))
-
-
-@jax.jit
-def _estimate(p, key, threshold):
-    return gj.estimate_relative_pose_robust(
-        p.lines1, p.lines2, threshold=threshold, origins1=p.origins1,
-        origins2=p.origins2, key=key, throw=False)
 
 
 @pytest.fixture(scope="module")
@@ -169,15 +163,6 @@ def test_float32_and_traced_shares():
     assert bool(jnp.all(jnp.isfinite(p.lines2))) and bool(jnp.all(jnp.isfinite(p.score)))
     assert np.all(np.sum(np.asarray(p.kind) == MOVING, 1) <= 10)
     assert np.sum(np.asarray(p.kind) == MOVING) >= 36
-
-
-def test_robust_estimator_on_a_default_problem(noisy):
-    p = jax.tree.map(lambda a: a[0], noisy)
-    est = _estimate(p, jax.random.key(3), jnp.asarray(4 / 800))
-    assert gj.result_names(est.result) == "successful"
-    assert float(sim.rotation_error_deg(est.R, p.R)) < 0.5
-    inl, kind = np.asarray(est.inliers), np.asarray(p.kind)
-    assert inl[kind == RIGHT].mean() > 0.7 and inl[kind != RIGHT].mean() < 0.1
 
 
 @pytest.mark.parametrize("kw", [dict(rig="generic"), dict(fov_deg=180.0),
