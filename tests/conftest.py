@@ -105,13 +105,13 @@ def direction_error_deg(t, t_true):
 # The two pytest-xdist workers take one file at a time, in collection order
 # (``--no-loadscope-reorder`` in pyproject.toml), each holding the next file while it
 # runs one: longest first balances them. Seconds per file in one run (`--durations=0`,
-# summed): test_experiments 73, test_docs 68, test_estimators 64, test_robust 63,
-# test_refinement 53, test_core 24, test_properties 15, test_batch 14, test_paper 8,
-# test_conventions 2. Files not listed run last.
-_FILE_ORDER = ["test_experiments.py", "test_docs.py", "test_estimators.py", "test_robust.py",
-               "test_refinement.py", "test_core.py", "test_colmap.py", "test_properties.py",
-               "test_batch.py", "test_paper.py", "test_sim.py", "test_conventions.py", "test_layout.py",
-               "test_reference.py"]
+# summed): test_robust 128, test_docs 126, test_experiments 121, test_estimators 85,
+# test_refinement 82, test_properties 34, test_batch 19, test_core 19, test_colmap 16,
+# test_sim 15, test_paper 5. Files not listed run last.
+_FILE_ORDER = ["test_robust.py", "test_docs.py", "test_experiments.py", "test_estimators.py",
+               "test_refinement.py", "test_properties.py", "test_batch.py", "test_core.py",
+               "test_colmap.py", "test_sim.py", "test_paper.py", "test_conventions.py",
+               "test_layout.py", "test_reference.py"]
 
 
 def pytest_collection_modifyitems(items):
