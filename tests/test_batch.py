@@ -14,45 +14,43 @@ import pytest
 import gem_jax as gj
 
 # Run in a fresh interpreter: two host devices, and XLA:CPU's collective timeouts
-# lowered from 40 s to 1 s, so that a device waiting for the other's share aborts the
-# process (SIGABRT) within a second instead of after 40.
+# lowered from 40 s to 1 s: a device that waits for the other's share in a collective
+# logs that it "may be stuck" after 1 s and aborts the process (SIGABRT) a second later.
+# The slow problems sleep 1.5 s on the host (a callback), on any machine: the test fails
+# on the warning or on the abort. (A loop of ten million steps, 0.1 s here, was too short.)
 _SCRIPT = textwrap.dedent("""
-    import os
+    import os, time
     os.environ["XLA_FLAGS"] = (
         "--xla_force_host_platform_device_count=2 --xla_cpu_collective_timeout_seconds=1 "
         "--xla_cpu_collective_call_terminate_timeout_seconds=1 "
-        "--xla_cpu_collective_call_warn_stuck_timeout_seconds=1")
+        "--xla_cpu_collective_call_warn_stuck_timeout_seconds=1 "
+        "--xla_backend_optimization_level=0")
     import jax, jax.numpy as jnp, numpy as np
     import gem_jax as gj
 
+    def _sleep(v, slow):
+        time.sleep(1.5 * bool(np.any(slow)))  # once per call: a chunk's slow problems
+        return v
+
     def uneven(x):
-        # x[0] turns of a scalar loop: the slow problems take seconds.
-        def body(c):
-            return c[0] + 1, jnp.sin(c[1]) + 1e-3
-        s = jax.lax.while_loop(lambda c: c[0] < x[0], body, (jnp.int32(0), x[1]))[1]
+        s = jax.pure_callback(_sleep, jax.ShapeDtypeStruct((), x.dtype), jnp.sin(x[1]),
+                              x[0] > 0, vmap_method="expand_dims")
         return {"s": s, "x": 2 * x}
 
     def problems(n):
         slow = jnp.arange(n) >= n - 2  # the last two problems: the second device's
-        x = jnp.stack([jnp.where(slow, 10_000_000, 10), jnp.arange(n) * 0.1], 1)
-        return x.astype(jnp.float32)
+        return jnp.stack([slow, jnp.arange(n) * 0.1], 1).astype(jnp.float32)
 
-    # The reference by jax.vmap, the slow problems of both sizes in one call (a
-    # vmapped loop runs every lane to the slowest lane's count).
-    one = jax.jit(jax.vmap(uneven))
-    x126, x127 = problems(126), problems(127)
-    slow = one(jnp.concatenate([x126[-2:], x127[-1:]]))
+    one = jax.jit(jax.vmap(uneven))  # the reference
     # 126: not whole chunks of 32 per device (the padding cut off after the devices'
     # shares was a collective); 127: odd, not even shares under jit. Directly, the
     # problems are dealt round-robin; the slow ones then go to both devices.
-    for x, fs, tail in ((x126, (jax.jit(gj.batched(uneven)), gj.batched(uneven)), [0, 1]),
-                        (x127, (jax.jit(gj.batched(uneven)),), [1, 2])):
-        n = x.shape[0]
-        fast = one(x[:-2])
-        ref = {k: jnp.concatenate([fast[k], slow[k][jnp.array(tail)]]) for k in fast}
+    for x, fs in ((problems(126), (jax.jit(gj.batched(uneven)), gj.batched(uneven))),
+                  (problems(127), (jax.jit(gj.batched(uneven)),))):
+        ref = one(x)
         for f in fs:
             out = jax.block_until_ready(f(x))
-            assert all(np.array_equal(out[k], ref[k]) for k in ref), n
+            assert all(np.array_equal(out[k], ref[k]) for k in ref), x.shape[0]
     print("finished")
 """)
 
@@ -63,6 +61,7 @@ def test_batched_uneven_work_never_aborts():
                           env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "finished" in proc.stdout
+    assert "may be stuck" not in proc.stderr, proc.stderr[-3000:]
 
 
 def test_batched_equals_vmap_and_validates():
