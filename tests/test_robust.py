@@ -308,6 +308,26 @@ def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
     np.testing.assert_array_equal(again.R, est.R)
 
 
+def test_robust_on_a_matchers_problems():
+    """:func:`gem_jax.sim.make_matched_problem` at its defaults (half of the wrong
+    matches structured: a moving object, repeated structure, the vehicle's body; noise
+    three times larger in one camera and growing to the border), 4 px: the pose, most
+    right matches kept, few wrong ones, every kind of wrong match mostly rejected,
+    pooled over the problems. (The median: one of these four loses the right matches
+    of a whole camera, and its rotation is several times the true inliers' error.)"""
+    keys = jax.random.split(jax.random.key(21), B)
+    probs = jax.vmap(lambda k: sim.make_matched_problem(k, num_points=N))(keys)
+    est = _run(probs, 4.0 / 800)
+    assert np.all(codes(est) == "successful")
+    err = _rot_err(est, probs)
+    assert np.median(err) < 0.5 and err.max() < 1.5, err
+    inl, kind = np.asarray(est.inliers), np.asarray(probs.kind)
+    right = kind == sim.MATCH_KINDS.index("right")
+    assert inl[right].mean() > 0.7 and inl[~right].mean() < 0.1
+    for k in np.unique(kind[~right]):
+        assert inl[kind == k].mean() < 0.5, sim.MATCH_KINDS[k]
+
+
 def test_cheirality_tells_a_pose_from_its_twisted_pair():
     """The Sampson error is blind to the sign of depth: on a central rig the twisted
     pair (R turned by π about the baseline) fits every correspondence as well as the

@@ -1,7 +1,7 @@
 """The matcher-like simulator: its kinds of match are what they claim, its noise is
 heteroscedastic, its score overlaps between right and wrong matches and no single input
-feature gives the answer away; the exact AUROC (the robust estimator on its problems
-runs in the learning guide's example, which the docs' test runs)."""
+feature gives the answer away; the exact AUROC (the robust estimator on its problems:
+``tests/test_robust.py``, with that file's compiled estimator)."""
 
 import itertools
 
