@@ -16,8 +16,9 @@ import gem_jax as gj
 # Run in a fresh interpreter: two host devices, and XLA:CPU's collective timeouts
 # lowered from 40 s to 1 s: a device that waits for the other's share in a collective
 # logs that it "may be stuck" after 1 s and aborts the process (SIGABRT) a second later.
-# The slow problems sleep 1.5 s on the host (a callback), on any machine: the test fails
-# on the warning or on the abort. (A loop of ten million steps, 0.1 s here, was too short.)
+# The slow problems sleep 1.5 s on the host (a callback), whatever the machine's speed
+# (a compiled loop's time is not known in advance): the test fails on the warning or on
+# the abort.
 _SCRIPT = textwrap.dedent("""
     import os, time
     os.environ["XLA_FLAGS"] = (
