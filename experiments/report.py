@@ -112,6 +112,10 @@ def _robust(frac, field, method="gem_jax"):
     return lambda r: _pick(r["rows"], method=method, outliers=frac)[field]
 
 
+def _matched(method, field):  # the robust page's matcher-like problems
+    return lambda r: _pick(r["matched"], method=method)[field]
+
+
 def _fuzz(config, field):
     return lambda r: _pick(r["rows"], config=config)[field]
 
@@ -169,6 +173,13 @@ FIGURES = {
     "robust_benchmark:guided_auroc@0.7": (
         lambda r: _pick(r["rows"], method="gem_jax, score-guided", outliers=0.7)[
             "score_auroc"], "{:.2f}"),
+    # the robust page's matcher-like problems (make_matched_problem)
+    "robust_benchmark:matched.success": (_matched("gem_jax", "success"), "{:.3f}"),
+    "robust_benchmark:matched.success.poselib": (_matched("PoseLib", "success"), "{:.3f}"),
+    "robust_benchmark:matched.over_twice_floor": (_matched("gem_jax", "over_twice_floor"),
+                                                   "{:.3f}"),
+    "robust_benchmark:matched.over_twice_floor.poselib": (
+        _matched("PoseLib", "over_twice_floor"), "{:.3f}"),
     # benchmark.json: the speed page
     "benchmark:latency.trace_lower_s": (_latency("gem_jax", "trace_lower_s"), "{:.2f}"),
     "benchmark:latency.compile_s": (_latency("gem_jax", "compile_s"), "{:.2f}"),

@@ -81,6 +81,11 @@ def parse_args(argv=None):
     ap.add_argument("--loss-scale", type=float, default=None,
                     help="their scale in thresholds (default: the estimator's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--matched-trials", type=int, default=64,
+                    help="problems of gem_jax.sim.make_matched_problem (a matcher's wrong "
+                         "matches, uneven noise) for gem_jax and PoseLib; 0: none")
+    ap.add_argument("--matched-points", type=int, default=120)
+    ap.add_argument("--matched-threshold-px", type=float, default=4.0)
     ap.add_argument("--guided", action=argparse.BooleanOptionalAction, default=True,
                     help="also gem_jax with sample_weights: a score per match whose logit "
                          "is normal with mean +/- SCORE_SHIFT (right / wrong matches)")
@@ -180,6 +185,73 @@ def _row(name, frac, rerr, terr, f1, times, n_total, tdir=(), from_floor=()):
 FLOOR = "gem_jax refine of the true inliers from the truth"
 
 
+def matched_rows(args, floor_fn, est_fn, have_poselib, lead=True):
+    """gem_jax (``est_fn``, its threshold ``--matched-threshold-px``) and PoseLib on
+    ``--matched-trials`` problems of ``gem_jax.sim.make_matched_problem`` at its
+    defaults (the same camera in both frames, pinhole f = 800 px): one row each, with
+    the floor's (None on the processes but the first, which only share gem_jax's call)."""
+    keys = jax.random.split(jax.random.key(args.seed + 3), args.matched_trials)
+    probs = jax.jit(jax.vmap(lambda k: sim.make_matched_problem(
+        k, num_points=args.matched_points)))(keys)
+    skeys = jax.random.split(jax.random.key(args.seed + 4), args.matched_trials)
+    x = T.best_of(lambda: on_processes(est_fn, probs.lines1, probs.lines2, probs.origins1,
+                                       probs.origins2, skeys), args.repeats)
+    if not lead:
+        return None
+    est = x.out
+    floor = floor_fn(probs.lines1, probs.lines2, probs.origins1, probs.origins2,
+                     probs.inliers.astype(probs.lines1.dtype), probs.R, probs.t)
+    fl = np.asarray(jax.vmap(sim.rotation_error_deg)(floor.R, probs.R))
+    gt = np.asarray(probs.inliers)
+
+    def row(name, R, solved, inl, times, samples=None):
+        re = np.asarray([float(sim.rotation_error_deg(jnp.asarray(r), q))
+                         for r, q in zip(R, probs.R)])
+        ok = solved & np.isfinite(re)
+        r = dict(method=name, problems=args.matched_trials,
+                 success=float(np.mean(ok & (re < 1.0))),
+                 rot_median_deg=float(np.median(re[ok])), rot_mean_deg=float(np.mean(re[ok])),
+                 rot_p90_deg=float(np.percentile(re[ok], 90)), rot_max_deg=float(np.max(re[ok])),
+                 over_twice_floor=float(np.mean(~ok | (re > 2 * fl))),
+                 f1_median=float(np.median([inlier_f1(a, b) for a, b in zip(inl, gt)])),
+                 ms_per_problem=float(np.mean(times) * 1e3))
+        if samples is not None:
+            r["mean_samples"] = float(np.mean(samples))
+        return r
+
+    rows = [row(FLOOR, np.asarray(floor.R), np.ones(len(fl), bool), gt, [np.nan]),
+            row("gem_jax", np.asarray(est.R), gj.result_names(est.result) == "successful",
+                np.asarray(est.inliers), [x.best / args.matched_trials], est.samples)]
+    if have_poselib:
+        cam = {"model": "PINHOLE", "width": 1600, "height": 1600,
+               "params": [FOCAL, FOCAL, 0.0, 0.0]}
+        pbs = [jax.tree_util.tree_map(lambda a: np.asarray(a[i]), probs)
+               for i in range(args.matched_trials)]
+        calls = [poselib_robust_pairs(
+            pb.pixels1, pb.pixels2, pb.cam1, pb.cam2,
+            [(Rc.T, -Rc.T @ c) for c, Rc in zip(pb.rig.centers, pb.rig.rotations)],
+            [cam] * len(pb.rig.centers), args.matched_threshold_px) for pb in pbs]
+        timed = T.per_call(calls, args.repeats)
+        outs = [c.result(t.out) for c, t in zip(calls, timed)]
+        rows.append(row("PoseLib", np.stack([o[0] for o in outs]), np.ones(len(outs), bool),
+                        np.stack([o[2] for o in outs]), [t.best for t in timed]))
+    return rows
+
+
+def matched_table(rows):
+    """The matched problems' table (``matched_rows``)."""
+    fl = rows[0]["rot_median_deg"]
+    return "\n".join(
+        ["| method | success | rot. median (deg) | rot. median / floor | rot. mean (deg) | "
+         "rot. p90 (deg) | rot. max (deg) | share above twice the floor | inlier F1 median | "
+         "mean samples | ms per problem |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        + [f"| {r['method']} | {r['success']:.3f} | {r['rot_median_deg']:.4f} | "
+           f"{r['rot_median_deg'] / fl:.3f} | {r['rot_mean_deg']:.4f} | "
+           f"{r['rot_p90_deg']:.4f} | {r['rot_max_deg']:.4f} | {r['over_twice_floor']:.3f} | "
+           f"{r['f1_median']:.3f} | {r.get('mean_samples', float('nan')):.0f} | "
+           f"{r['ms_per_problem']:.3f} |" for r in rows]).replace("nan |", "– |")
+
+
 def main(argv=None):
     args = parse_args(argv)
     init_distributed(args)
@@ -195,6 +267,10 @@ def main(argv=None):
             a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **kw)))
 
     est_fns = {loss: robust_fn(loss) for loss in args.losses}
+    mthr = args.matched_threshold_px / FOCAL
+    matched_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
+        a, b, threshold=mthr, origins1=o1, origins2=o2, key=k, throw=False,
+        **loss_kwargs(args.losses[0], args.loss_scale))))
     guided_fn = jax.jit(gj.batched(lambda a, b, o1, o2, k, sw: gj.estimate_relative_pose_robust(
         a, b, threshold=thr, origins1=o1, origins2=o2, key=k, sample_weights=sw, throw=False,
         **loss_kwargs(args.losses[0], args.loss_scale))))
@@ -327,6 +403,14 @@ def main(argv=None):
                          f"counting their poses: {r['success_any_code']:.3f}), mean samples "
                          f"{r['mean_samples']:.0f}, scale observable "
                          f"{r['scale_observable']:.3f}" if "mean_samples" in r else ""), flush=True)
+    matched = []
+    if args.matched_trials > 0:
+        found, saved = ckpt.load(len(args.fractions))
+        if found:
+            matched = saved or []
+        else:
+            matched = matched_rows(args, floor_fn, matched_fn, have_poselib, lead)
+            ckpt.save(len(args.fractions), matched)
     floors = {r["outliers"]: r["rot_median_deg"] for r in rows if r["method"] == FLOOR}
     table = "\n".join(
         ["| outliers | method | success | rot. median (deg) | rot. median / floor | from the "
@@ -390,8 +474,20 @@ def main(argv=None):
             "the sigmoid of a normal logit of standard deviation 1 and mean "
             f"±{SCORE_SHIFT:g} for right / wrong matches (the AUROC below is measured). "
             "The target applies at 70 % wrong matches.\n\n" + "\n".join(lines))))
+    if matched:
+        print("\n" + matched_table(matched))
+        sections.append(("A matcher's problems", (
+            f"{args.matched_trials} problems of `gem_jax.sim.make_matched_problem` at its "
+            f"defaults, {args.matched_points} matches each: half of the wrong matches "
+            "structured (a moving object, repeated structure, the vehicle's body), the "
+            "noise three times larger in one camera and growing towards the image border. "
+            f"Threshold {args.matched_threshold_px:g} px for both (gem_jax: "
+            f"{args.matched_threshold_px:g}/800 rad); PoseLib with default options and "
+            "seed 0, the same timing protocol as above. `share above twice the floor`: "
+            "the problems whose rotation error is more than twice the floor's (or that "
+            "failed).\n\n" + matched_table(matched))))
     write_page("robust_benchmark", "Robust estimation", intro, sections,
-               dict(rows=rows, config=vars(args)), page_dir=args.page_dir,
+               dict(rows=rows, matched=matched, config=vars(args)), page_dir=args.page_dir,
                argv=[__file__, *args.argv])
     outputs_written()
 

@@ -313,14 +313,16 @@ def test_robust_on_a_matchers_problems():
     matches structured: a moving object, repeated structure, the vehicle's body; noise
     three times larger in one camera and growing to the border), 4 px: the pose, most
     right matches kept, few wrong ones, every kind of wrong match mostly rejected,
-    pooled over the problems. (The median: one of these four loses the right matches
-    of a whole camera, and its rotation is several times the true inliers' error.)"""
+    pooled over the problems. The local optimization's trigger matters here: where a
+    hypothesis was polished only when it beat the best polished pose (rather than
+    every unpolished hypothesis so far), one of these four lost the right matches of a
+    whole camera and ended several times further off."""
     keys = jax.random.split(jax.random.key(21), B)
     probs = jax.vmap(lambda k: sim.make_matched_problem(k, num_points=N))(keys)
     est = _run(probs, 4.0 / 800)
     assert np.all(codes(est) == "successful")
     err = _rot_err(est, probs)
-    assert np.median(err) < 0.5 and err.max() < 1.5, err
+    assert err.max() < 0.6, err
     inl, kind = np.asarray(est.inliers), np.asarray(probs.kind)
     right = kind == sim.MATCH_KINDS.index("right")
     assert inl[right].mean() > 0.7 and inl[~right].mean() < 0.1

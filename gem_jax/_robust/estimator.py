@@ -86,12 +86,13 @@ def estimate_relative_pose_robust(
     fixes the metric length, so a sample gives up to ``10 scales`` poses and needs only
     one of its scale correspondences right. Chunks of ``chunk`` samples are drawn and
     scored in parallel (a preview on 24 random correspondences, then the MSAC score
-    ``Σ w min(r², threshold²)`` on all for the four best); a new best pose is polished
-    at once by two rounds of Gauss-Newton. Once a pose has ``min_inliers`` inliers, four
-    in five samples come from the camera pairs in proportion to the cube of their chance
-    of a good sample for its inlier set, the rest uniformly. Sampling stops when the
-    probability that every sample so far was bad for that inlier set is below
-    ``1 − confidence``, or at ``max_samples``. The best pose gets three more rounds of
+    ``Σ w min(r², threshold²)`` on all for the four best); a hypothesis that scores
+    below every one before it is polished at once by two rounds of Gauss-Newton
+    (PoseLib's trigger) and kept where it then beats the best pose. Once a pose has
+    ``min_inliers`` inliers, four in five samples come from the camera pairs in
+    proportion to the cube of their chance of a good sample for its inlier set, the rest
+    uniformly. Sampling stops when the probability that every sample so far was bad for
+    that inlier set is below ``1 − confidence``, or at ``max_samples``. The best pose gets three more rounds of
     Gauss-Newton, and the result is [`gem_jax.refine`][] (geometric cost) on the
     inliers, recomputed at the refined pose. With origins, a correspondence whose rays
     meet behind either camera (crossing at more than four thresholds) is an outlier of

@@ -30,15 +30,17 @@ LONG_RUN = 4096
 
 class Search(eqx.Module):
     """The loop's state: samples drawn ``k``, the PRNG key, the best pose ``(R, t)``,
-    its MSAC score and inlier mask, the chance of a good sample per sorted position
-    for those inliers, the samples drawn per camera pair (at its first position), and
-    whether to stop."""
+    its MSAC score, the lowest MSAC score of an unpolished hypothesis (``raw``), the best
+    pose's inlier mask, the chance of a good sample per sorted position for those
+    inliers, the samples drawn per camera pair (at its first position), and whether to
+    stop."""
 
     k: Array
     key: Array
     R: Array
     t: Array
     score: Array
+    raw: Array
     inliers: Array
     chance: Array
     drawn: Array
@@ -53,11 +55,13 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
 
     Per chunk: the hypotheses (``gem_jax._robust.hypotheses.hypotheses``, at most
     ``ROOT_BUDGET`` real five-point roots per sample over the chunk) are scored on
-    ``preview`` random correspondences, the ``finalists`` best on all; a new best pose
-    gets two rounds of local optimization at once (on the correspondences within three
-    thresholds, then on its inliers), so that the inlier set that decides when to stop
-    is that of a polished pose. After ``LONG_RUN`` samples every chunk's best finalist
-    is polished and kept where its polished score is the better.
+    ``preview`` random correspondences, the ``finalists`` best on all. A chunk's best
+    hypothesis that scores below every hypothesis before it (unpolished, PoseLib's
+    trigger) gets two rounds of local optimization at once (on the correspondences
+    within three thresholds, then on its inliers), and replaces the best pose where its
+    polished score is the lower; so the inlier set that decides when to stop is that of
+    a polished pose. After ``LONG_RUN`` samples every chunk's best finalist is polished
+    and kept where its polished score is the better.
 
     Sampling: until a pose has ``min_inliers`` inliers the anchor of a sample is
     uniform among the correspondences whose camera pair has five; then a share
@@ -187,7 +191,7 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
         sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
         i = top[jnp.argmin(sc)]
-        better = jnp.min(sc) < s.score
+        better = jnp.min(sc) < s.raw
         long_run = s.k >= LONG_RUN
 
         def improve(_):
@@ -197,11 +201,12 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
             return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), lo,
                                           (s.R, s.t, s.score, s.inliers))
 
-        # A new best pose (or, in a long run, the chunk's best) is polished at once; a
-        # branch, so that the chunks without one (most of them) skip it (under jax.vmap
-        # both sides run, as selects).
+        # A new best hypothesis (or, in a long run, the chunk's best) is polished at
+        # once; a branch, so that the chunks without one (most of them) skip it (under
+        # jax.vmap both sides run, as selects).
         R, t, score, inliers = jax.lax.cond(better | long_run, improve,
                                             lambda _: (s.R, s.t, s.score, s.inliers), None)
+        raw = jnp.minimum(s.raw, jnp.min(sc))
         k = s.k + chunk if max_samples % chunk == 0 else jnp.minimum(s.k + chunk, max_samples)
         chance = good_chance(inliers.astype(dtype), gid, size, eligible, n_valid_f,
                              central, scales, guide)
@@ -210,14 +215,14 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
         none = (jnp.sum(drawn * hopeless_log) <= log1m) & (
             jnp.sum(inliers) < ratio * n_valid_f)
         done = (((miss <= log1m) | none) & (k >= min_samples)) | (k >= max_samples) | ~sampleable
-        return Search(k, key, R, t, score, inliers, chance, drawn, done)
+        return Search(k, key, R, t, score, raw, inliers, chance, drawn, done)
 
     # The initial state as a function of the data (a select on it), so that under
     # jax.vmap every part of the loop state is batched from the start: the while
     # loop's batching rule then batches the body once less, and the vmapped estimator
     # traces and lowers faster.
     inf = jnp.asarray(jnp.inf, dtype)
-    s0 = Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf,
+    s0 = Search(jnp.asarray(0), key, jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), inf, inf,
                 jnp.zeros((n,), bool), jnp.zeros((n,), dtype), jnp.zeros((n,), dtype),
                 jnp.asarray(False))
     s0 = jax.tree_util.tree_map(lambda x: jnp.where(n_valid >= 0, x, x), s0)
