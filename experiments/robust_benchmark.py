@@ -138,12 +138,14 @@ def _rig_poses(pb):
     return [(Rc.T, -Rc.T @ c) for c, Rc in zip(pb["centers"], pb["rotations"])]
 
 
-def poselib_robust(pb, thr_px):
+def poselib_robust(pb, thr_px, pixels=None):
     """PoseLib's robust call on the problem ``pb`` (:func:`_common.poselib_robust_pairs`:
-    a call for :mod:`_timing`, or None)."""
+    a call for :mod:`_timing`, or None): pinhole cameras of focal ``FOCAL``, the pixels
+    of the bearings ``f1``, ``f2`` or ``pixels`` = (x1, x2) where given."""
     cam = {"model": "PINHOLE", "width": 1600, "height": 1600, "params": [FOCAL, FOCAL, 0.0, 0.0]}
-    return poselib_robust_pairs(_pixels(pb["f1"]), _pixels(pb["f2"]), pb["cam1"], pb["cam2"],
-                                _rig_poses(pb), [cam] * len(pb["centers"]), thr_px)
+    x1, x2 = pixels or (_pixels(pb["f1"]), _pixels(pb["f2"]))
+    return poselib_robust_pairs(x1, x2, pb["cam1"], pb["cam2"], _rig_poses(pb),
+                                [cam] * len(pb["centers"]), thr_px)
 
 
 def colmap_robust(pb, thr_px):
@@ -205,8 +207,7 @@ def matched_rows(args, floor_fn, est_fn, have_poselib, lead=True):
     gt = np.asarray(probs.inliers)
 
     def row(name, R, solved, inl, times, samples=None):
-        re = np.asarray([float(sim.rotation_error_deg(jnp.asarray(r), q))
-                         for r, q in zip(R, probs.R)])
+        re = np.asarray(jax.vmap(sim.rotation_error_deg)(jnp.asarray(R), probs.R))
         ok = solved & np.isfinite(re)
         r = dict(method=name, problems=args.matched_trials,
                  success=float(np.mean(ok & (re < 1.0))),
@@ -223,14 +224,11 @@ def matched_rows(args, floor_fn, est_fn, have_poselib, lead=True):
             row("gem_jax", np.asarray(est.R), gj.result_names(est.result) == "successful",
                 np.asarray(est.inliers), [x.best / args.matched_trials], est.samples)]
     if have_poselib:
-        cam = {"model": "PINHOLE", "width": 1600, "height": 1600,
-               "params": [FOCAL, FOCAL, 0.0, 0.0]}
         pbs = [jax.tree_util.tree_map(lambda a: np.asarray(a[i]), probs)
                for i in range(args.matched_trials)]
-        calls = [poselib_robust_pairs(
-            pb.pixels1, pb.pixels2, pb.cam1, pb.cam2,
-            [(Rc.T, -Rc.T @ c) for c, Rc in zip(pb.rig.centers, pb.rig.rotations)],
-            [cam] * len(pb.rig.centers), args.matched_threshold_px) for pb in pbs]
+        calls = [poselib_robust(dict(cam1=pb.cam1, cam2=pb.cam2, centers=pb.rig.centers,
+                                     rotations=pb.rig.rotations), args.matched_threshold_px,
+                                (pb.pixels1, pb.pixels2)) for pb in pbs]
         timed = T.per_call(calls, args.repeats)
         outs = [c.result(t.out) for c, t in zip(calls, timed)]
         rows.append(row("PoseLib", np.stack([o[0] for o in outs]), np.ones(len(outs), bool),

@@ -313,10 +313,9 @@ def test_robust_on_a_matchers_problems():
     matches structured: a moving object, repeated structure, the vehicle's body; noise
     three times larger in one camera and growing to the border), 4 px: the pose, most
     right matches kept, few wrong ones, every kind of wrong match mostly rejected,
-    pooled over the problems. The local optimization's trigger matters here: where a
-    hypothesis was polished only when it beat the best polished pose (rather than
-    every unpolished hypothesis so far), one of these four lost the right matches of a
-    whole camera and ended several times further off."""
+    pooled over the problems. Every pose is checked, not a median: a hypothesis that is
+    polished only when it beats the best polished pose (rather than every unpolished
+    one so far) loses the right matches of a whole camera on one of these four."""
     keys = jax.random.split(jax.random.key(21), B)
     probs = jax.vmap(lambda k: sim.make_matched_problem(k, num_points=N))(keys)
     est = _run(probs, 4.0 / 800)
