@@ -20,13 +20,15 @@ os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS,
 
 # One persistent compilation cache for the whole run, in a new temporary folder: the
 # two workers and the processes that tests start (the docs' blocks, the sweeps killed and
-# resumed, the sweeps across processes) compile many of the same programs. The process
+# resumed, the sweeps across processes) compile many of the same programs. Every
+# program goes in, the small ones of eager operations too: a reader of the cache pays
+# a file read for each instead of a compilation of tens of milliseconds. The process
 # that starts pytest makes it before it starts the workers, which inherit it.
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="gem_jax_tests_jit_")
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 
