@@ -17,8 +17,6 @@ Frames: the rig frame at time 1 ("frame 1") and at time 2 ("frame 2"), with
 pixels of a camera with focal length ``focal`` (px).
 """
 
-import functools
-import inspect
 from typing import Literal
 
 import equinox as eqx
@@ -234,53 +232,6 @@ def _tangent_noise(key, f, noise_px, focal, noise):
     return g / jnp.linalg.norm(g, axis=-1, keepdims=True)
 
 
-def _is_constant(value) -> bool:
-    """Whether a generator's option is a Python value: a compile-time constant."""
-    if isinstance(value, tuple):
-        return all(map(_is_constant, value))
-    return value is None or isinstance(value, (str, int, float))
-
-
-def _compiled(*static: str, check=None):
-    """Compile a problem generator ``fn(key, **options)`` once per set of constants.
-
-    Options that are Python values (numbers, strings, ``None``, tuples of them) are
-    compile-time constants, as in ``equinox.filter_jit``; arrays are traced, so a sweep
-    over an option passes it as an array. The options named in `static` must be Python
-    values. Unpassed options take `fn`'s defaults, and ``check(options)``, if given,
-    sees them all before anything is traced. Called eagerly, the generator runs as one
-    compiled program instead of some two hundred small ones; under an outer
-    ``jax.jit`` or ``jax.vmap`` it is traced into the caller's program.
-    """
-
-    def wrap(fn):
-        signature = inspect.signature(fn)
-
-        @functools.partial(jax.jit, static_argnames="constants")
-        def run(key, traced, constants):
-            return fn(key, **traced, **dict(constants))
-
-        @functools.wraps(fn)
-        def call(key, **options):
-            bound = signature.bind(key, **options)
-            bound.apply_defaults()
-            options = dict(bound.arguments)
-            del options["key"]
-            for name in static:
-                if isinstance(options[name], (jax.Array, jax.core.Tracer)):
-                    raise ValueError(f"`{name}` must be a Python value, not an array.")
-            if check is not None:
-                check(options)
-            constants = {k: v for k, v in options.items() if k in static or _is_constant(v)}
-            traced = {k: v for k, v in options.items() if k not in constants}
-            return run(key, traced, tuple(sorted(constants.items())))
-
-        return call
-
-    return wrap
-
-
-@_compiled("num_points", "noise", "num_cameras", "mode", "dtype")
 def make_problem(
     key: PRNGKeyArray,
     *,
@@ -310,12 +261,9 @@ def make_problem(
     length `focal` (an angle of ``noise_px / focal`` radians), and a fraction of the
     correspondences are made wrong matches. Lengths are in metres, angles in radians
     (`fov_deg` in degrees). For a batch, ``jax.vmap`` over keys with the other
-    arguments closed over (see the module's example). The call is compiled once per
-    set of Python values among its arguments (they are compile-time constants) and
-    runs as one program, also eagerly; `noise_px`, `rotation`, `translation` and the
-    other numbers may instead be arrays, traced (to sweep a value without
-    recompiling, or under ``jax.vmap``), while `num_points`, `noise`, `rig` (as a
-    kind), `num_cameras`, `mode`, `dtype` and whether `fov_deg`, `rotation` and
+    arguments closed over (see the module's example); `noise_px`, `rotation` and
+    `translation` may be traced, while `num_points`, `noise`, `rig` (as a kind),
+    `num_cameras`, `mode`, `dtype` and whether `fov_deg`, `rotation` and
     `translation` are ``None`` must be Python values.
 
     **Arguments:**
@@ -376,8 +324,7 @@ def make_problem(
     **Raises:**
 
     ``ValueError`` if `rig` is a string but not a kind of rig, `mode` is not one of the
-    three above, `noise` is neither ``"uniform"`` nor ``"gaussian"``, or one of the
-    arguments that must be Python values is an array.
+    three above, or `noise` is neither ``"uniform"`` nor ``"gaussian"``.
     """
     dtype = jnp.dtype(dtype)
     k_rig, k_pose, k_t, k_cam, k_pts, k_n1, k_n2, k_out, k_cross = jax.random.split(key, 9)
@@ -538,19 +485,6 @@ def _count(fraction, n):
     return jnp.round(jnp.asarray(fraction) * n).astype(jnp.int32)
 
 
-def _check_shares(options):
-    """`make_matched_problem`'s Python shares: non-negative, summing to at most 1."""
-    shares = {k: options[k] for k in ("random_fraction", "moving_fraction",
-                                      "repeated_fraction", "body_fraction")}
-    for name, v in shares.items():
-        if isinstance(v, (int, float)) and not v >= 0:
-            raise ValueError(f"`{name}` must be non-negative, got {v!r}.")
-    if all(isinstance(v, (int, float)) for v in shares.values()) and sum(shares.values()) > 1:
-        raise ValueError(f"The shares {shares} must sum to at most 1.")
-
-
-@_compiled("num_points", "noisy_cameras", "fov_deg", "focal", "num_cameras", "dtype",
-           check=_check_shares)
 def make_matched_problem(
     key: PRNGKeyArray,
     *,
@@ -613,14 +547,11 @@ def make_matched_problem(
       lower, and at the defaults structured wrong matches score as high as right ones
       (the pooled AUROC of the score, right against wrong, is about 0.8).
 
-    The call is compiled once per set of Python values among its arguments (they are
-    compile-time constants) and runs as one program, also eagerly. Every share,
-    magnitude and noise or score parameter may instead be an array, traced (so
-    ``jax.vmap`` over them works, and a sweep does not recompile; traced shares are
-    not checked, and where they sum to more than 1 there are no right matches);
-    `num_points`, `noisy_cameras`, `fov_deg`, `focal`, `rig` (as a kind),
-    `num_cameras`, `dtype` and whether `rotation` and `translation` are ``None`` must
-    be Python values. Lengths in metres, angles in radians (`fov_deg` in
+    Every share, magnitude and noise or score parameter may be traced (so ``jax.vmap``
+    over them works; traced shares are not checked, and where they sum to more than 1
+    there are no right matches); `num_points`, `noisy_cameras`, `fov_deg`, `focal`, `rig` (as a
+    kind), `num_cameras`, `dtype` and whether `rotation` and `translation` are
+    ``None`` must be Python values. Lengths in metres, angles in radians (`fov_deg` in
     degrees).
 
     **Arguments:**
@@ -674,10 +605,16 @@ def make_matched_problem(
     **Raises:**
 
     ``ValueError`` if `rig` is ``"generic"`` or not a kind of rig, `fov_deg` is not
-    in (0, 180), `noisy_cameras` is not an int ≥ 0, Python shares are negative or
-    sum to more than 1, or one of the arguments that must be Python values is an
-    array.
+    in (0, 180), `noisy_cameras` is not an int ≥ 0, or Python shares are negative or
+    sum to more than 1.
     """
+    shares = dict(random_fraction=random_fraction, moving_fraction=moving_fraction,
+                  repeated_fraction=repeated_fraction, body_fraction=body_fraction)
+    for name, v in shares.items():
+        if isinstance(v, (int, float)) and not v >= 0:
+            raise ValueError(f"`{name}` must be non-negative, got {v!r}.")
+    if all(isinstance(v, (int, float)) for v in shares.values()) and sum(shares.values()) > 1:
+        raise ValueError(f"The shares {shares} must sum to at most 1.")
     if isinstance(rig, str) and rig == "generic":
         raise ValueError("`rig` must not be 'generic': its rays have no cameras.")
     if not 0 < fov_deg < 180:

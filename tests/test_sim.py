@@ -171,22 +171,3 @@ def test_float32_and_traced_shares():
 def test_bad_arguments(kw):
     with pytest.raises(ValueError):
         sim.make_matched_problem(jax.random.key(0), **kw)
-
-
-def test_python_values_are_constants_and_arrays_are_traced():
-    """A generator compiles once per set of Python values: an eager call with a Python
-    number, the same number as an array, and the call inside ``jax.jit`` give the same
-    problem (to rounding); a structural argument given as an array is refused by name."""
-    key = jax.random.key(4)
-    kw = dict(num_points=12, fov_deg=120.0, outlier_fraction=0.25)
-    a = sim.make_problem(key, noise_px=1.5, **kw)
-    b = sim.make_problem(key, noise_px=jnp.asarray(1.5), **kw)
-    c = jax.jit(lambda k: sim.make_problem(k, noise_px=1.5, **kw))(key)
-    for q in (b, c):
-        np.testing.assert_allclose(q.lines2, a.lines2, rtol=0, atol=1e-14)
-        np.testing.assert_array_equal(q.inliers, a.inliers)
-    assert not np.allclose(sim.make_problem(key, noise_px=3.0, **kw).lines2, a.lines2)
-    with pytest.raises(ValueError, match="`num_points`"):
-        sim.make_problem(key, num_points=jnp.asarray(12))
-    with pytest.raises(ValueError, match="`fov_deg`"):
-        sim.make_matched_problem(key, fov_deg=jnp.asarray(90.0))
