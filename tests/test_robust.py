@@ -274,13 +274,13 @@ def test_robust_straight_motion_leaves_the_scale_open():
                              "origins1": probs.origins1 + o[None, None],
                              "origins2": probs.origins2 + o[None, None]})
     est, est_far = _run(probs, 2.0 / 800), _run(far, 2.0 / 800)
-    for e in (est, est_far):
+    back = est_far.t - o[None] + jnp.einsum("bij,j->bi", est_far.R, o)
+    for e, t in ((est, est.t), (est_far, back)):
         assert np.all(codes(e) == "successful")
         assert _rot_err(e, probs).max() < 0.1
-        assert np.asarray(e.scale_observable).sum() >= B // 2
-    back = est_far.t - o[None] + jnp.einsum("bij,j->bi", est_far.R, o)
-    assert np.abs(np.asarray(back)).max() < 5e-3, back
-    assert np.abs(np.asarray(est.t)).max() < 5e-3, est.t
+        metric = np.asarray(e.scale_observable)  # elsewhere t is a unit direction
+        assert metric.sum() >= B // 2
+        assert np.abs(np.asarray(t)[metric]).max() < 5e-3, t
 
 
 def test_robust_noisy_outliers_padding_and_a_hopeless_problem():
