@@ -93,10 +93,11 @@ def estimate_relative_pose_robust(
     proportion to the cube of their chance of a good sample for its inlier set, the rest
     uniformly. Sampling stops when the probability that every sample so far was bad for
     that inlier set is below ``1 − confidence``, or at ``max_samples``. The best pose
-    gets three more rounds of Gauss-Newton, and the result is [`gem_jax.refine`][] (geometric cost) on the
-    inliers, recomputed at the refined pose. With origins, a correspondence whose rays
-    meet behind either camera (crossing at more than four thresholds) is an outlier of
-    every pose: the Sampson error alone cannot tell a pose from its twisted pair.
+    gets three more rounds of Gauss-Newton, and the result is [`gem_jax.refine`][]
+    (geometric cost) on the inliers, recomputed at the refined pose. With origins, a
+    correspondence whose rays meet behind either camera (crossing at more than four
+    thresholds) is an outlier of every pose: the Sampson error alone cannot tell a pose
+    from its twisted pair.
     The design notes ("The robust sampler") give the reasons and the measurements.
 
     Degenerate data: where the inliers leave the scale open (locally central rays of a
