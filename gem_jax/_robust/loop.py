@@ -10,7 +10,7 @@ from .._fivept import ROOTS
 from .._fivept import essentials as five_point_essentials
 from .hypotheses import hypotheses
 from .sampler import DRAWS, SAMPLE, UNIFORM_SHARE, draw, good_chance, groups, lowest, make_guide
-from .scoring import gather, local_optimization, scores
+from .scoring import gather, local_optimization, reach, scores
 
 
 ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a chunk
@@ -24,8 +24,13 @@ FOCUS = 3
 
 
 # After this many samples (the stopping rule not yet met: at 50 % outliers a few hundred
-# suffice), every chunk's best finalist is polished and competes by its polished score.
+# suffice), a chunk's best finalist is polished and competes by its polished score
+# wherever polishing could make it the best pose (``reach``), not only where it beats
+# every raw hypothesis.
 LONG_RUN = 4096
+
+# The first round of a polish fits the correspondences within this many thresholds.
+WIDEN = 3.0
 
 
 class Search(eqx.Module):
@@ -60,8 +65,10 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
     trigger) gets two rounds of local optimization at once (on the correspondences
     within three thresholds, then on its inliers), and replaces the best pose where its
     polished score is the lower; so the inlier set that decides when to stop is that of
-    a polished pose. After ``LONG_RUN`` samples every chunk's best finalist is polished
-    and kept where its polished score is the better.
+    a polished pose. After ``LONG_RUN`` samples a chunk's best finalist is also polished
+    where it could beat the best pose so polished: with every correspondence within
+    ``WIDEN`` thresholds an exact inlier its score would be below the best pose's, and
+    those are at least ``min_inliers`` (``gem_jax._robust.scoring.reach``).
 
     Sampling: until a pose has ``min_inliers`` inliers the anchor of a sample is
     uniform among the correspondences whose camera pair has five; then a share
@@ -188,22 +195,24 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
             top.append(jnp.argmin(psc))
             psc = psc.at[top[-1]].set(jnp.inf)
         top = jnp.stack(top)
-        sc, _ = score_all(Rs[top], ts[top], scols, sw, c2, parallax)
+        sc, floor_sc, near = jax.vmap(reach, (0, 0, None, None, None, None, None))(
+            Rs[top], ts[top], scols, sw, c2, parallax, WIDEN)
         sc = jnp.where(jnp.isfinite(sc), sc, jnp.inf)
-        i = top[jnp.argmin(sc)]
-        better = jnp.min(sc) < s.raw
-        long_run = s.k >= LONG_RUN
+        f = jnp.argmin(sc)
+        i = top[f]
+        better = sc[f] < s.raw
+        long_run = (s.k >= LONG_RUN) & (floor_sc[f] < s.score) & (near[f] >= min_inliers)
 
         def improve(_):
             lo = local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=2,
-                                    steps=3, widen=(3.0,))
+                                    steps=3, widen=(WIDEN,))
             keep = lo[2] < s.score
             return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), lo,
                                           (s.R, s.t, s.score, s.inliers))
 
-        # A new best hypothesis (or, in a long run, the chunk's best) is polished at
-        # once; a branch, so that the chunks without one (most of them) skip it (under
-        # jax.vmap both sides run, as selects).
+        # A new best hypothesis (or, in a long run, the chunk's best where it could
+        # win) is polished at once; a branch, so that the chunks without one (most of
+        # them) skip it (under jax.vmap both sides run, as selects).
         R, t, score, inliers = jax.lax.cond(better | long_run, improve,
                                             lambda _: (s.R, s.t, s.score, s.inliers), None)
         raw = jnp.minimum(s.raw, jnp.min(sc))

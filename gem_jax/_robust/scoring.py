@@ -40,6 +40,17 @@ def scores(R, t, cols, w, c2, parallax):
     return jnp.sum(w * jnp.minimum(r2, c2)), (w > 0) & (r2 < c2)
 
 
+def reach(R, t, cols, w, c2, parallax, widen):
+    """MSAC score of one pose (``scores``) and what local optimization could make of
+    it at best: the score were every correspondence within ``widen`` thresholds (those
+    its first round fits) an exact inlier, ``c² Σ w`` over the others, and their number
+    (the inliers it could reach)."""
+    r2 = errors2(R, t, cols, parallax)
+    near = (w > 0) & (r2 < widen**2 * c2)
+    return (jnp.sum(w * jnp.minimum(r2, c2)), c2 * jnp.sum(jnp.where(near, 0.0, w)),
+            jnp.sum(near))
+
+
 def lo_round(R, t, score, inl, cols, w, c2, parallax, fit, steps, gauge):
     """One round of LO: Gauss-Newton (at most ``steps`` steps; ``gauge``:
     ``gem_jax._lsq.minimize_pose``'s, 1 holds ``‖t‖``) on the Sampson cost of the
