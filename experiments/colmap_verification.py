@@ -16,6 +16,7 @@ same database, at one threshold in pixels and at its own default.
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -418,6 +419,21 @@ def targets(levels):
     return out
 
 
+def threshold_note(args, levels):
+    """What the thresholds alone cost in recall: the normal tail of a right match's
+    error beyond each default, and its expected count on the first level."""
+    tail = lambda px: math.erfc(px / (args.noise_px * math.sqrt(2)))  # noqa: E731
+    d = levels[0]["difficulty"]
+    right = d["right_per_pair"] * d["image_pairs"]
+    return (f"With {args.noise_px:g} px keypoint noise a right match's Sampson error is, to "
+            f"first order, normal with that deviation, so a threshold leaves out the normal "
+            f"tail beyond it: a share {tail(GEM_JAX_DEFAULT_PX):.1e} of the right matches at "
+            f"gem_jax's default {GEM_JAX_DEFAULT_PX:g} px (about "
+            f"{right * tail(GEM_JAX_DEFAULT_PX):.0f} of level 0's {right:,.0f}), "
+            f"{tail(COLMAP_DEFAULT_PX):.0e} at COLMAP's {COLMAP_DEFAULT_PX:g} px. The "
+            f"wider threshold keeps them and lets in more wrong matches.")
+
+
 def main(argv=None):
     args = parse_args(argv)
     import gem_jax.colmap  # noqa: F401  (fails early without pycolmap)
@@ -436,6 +452,7 @@ def main(argv=None):
     goals = targets(levels)
     goal_table = "\n".join(["| target | measured | pass |", "|---|---|---|"] + [
         f"| {t} | {m} | {'yes' if ok else 'no'} |" for t, m, ok in goals])
+    goal_table += "\n\n" + threshold_note(args, levels)
     print(diff, res, maps, goal_table, sep="\n\n")
     atomic_write(os.path.join(args.out, "summary.md"),
                  "\n\n".join([diff, res, maps, goal_table]) + "\n")
