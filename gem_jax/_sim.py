@@ -17,6 +17,7 @@ Frames: the rig frame at time 1 ("frame 1") and at time 2 ("frame 2"), with
 pixels of a camera with focal length ``focal`` (px).
 """
 
+import functools
 from typing import Literal
 
 import equinox as eqx
@@ -98,6 +99,32 @@ class Problem(eqx.Module):
     origins2: Float[Array, "n 3"]
 
 
+def _compiled(*values):
+    """``eqx.filter_jit`` for a generator, with the keyword arguments named in
+    ``values`` passed as arrays where they are Python numbers (or tuples of them): one
+    program per structure (sizes, kinds, ``dtype``, which arguments are ``None``),
+    whatever those values are. Called eagerly, the generator's few hundred operations
+    would each compile on their first use."""
+
+    def wrap(fn):
+        jitted = eqx.filter_jit(fn)
+
+        def as_array(v):
+            if isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v):
+                return tuple(jnp.asarray(x) for x in v)
+            return jnp.asarray(v) if isinstance(v, (int, float)) and not isinstance(
+                v, bool) else v
+
+        @functools.wraps(fn)
+        def call(*args, **kwargs):
+            return jitted(*args, **{k: as_array(v) if k in values else v
+                                    for k, v in kwargs.items()})
+
+        return call
+
+    return wrap
+
+
 def _unit(key, shape, dtype):
     v = jax.random.normal(key, shape + (3,), dtype)
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
@@ -158,6 +185,7 @@ def rotation_from_rpy(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
 RigKind = Literal["multi", "axial", "central", "generic"]
 
 
+@_compiled("offset")
 def make_rig(
     key: PRNGKeyArray,
     kind: RigKind = "multi",
@@ -232,6 +260,8 @@ def _tangent_noise(key, f, noise_px, focal, noise):
     return g / jnp.linalg.norm(g, axis=-1, keepdims=True)
 
 
+@_compiled("noise_px", "focal", "fov_deg", "offset", "outlier_fraction",
+           "max_rotation", "max_translation", "depth_range")
 def make_problem(
     key: PRNGKeyArray,
     *,

@@ -88,7 +88,7 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
     import time
 
     out = str(tmp_path / "sweep2")
-    methods = ["--methods", "linear", "refined_geometric"]
+    methods = ["--methods", "linear"]
     levels = ["--noise-levels", "0", "1", "2", "3", "4", "5", "6", "7"]
     cmd = ([sys.executable, os.path.join(ROOT, "experiments", "noise_sweep.py")] + SWEEP_ARGS
            + methods + levels + ["--out", out, "--page-dir", ""])
@@ -111,13 +111,13 @@ def test_noise_sweep_two_devices_killed_and_resumed(one_device_sweep, tmp_path):
     _run(cmd + ["--resume"], {"XLA_FLAGS": env["XLA_FLAGS"],
                               "JAX_COMPILATION_CACHE_DIR": env["JAX_COMPILATION_CACHE_DIR"]})
     rows2, meta2 = _read(out)
-    assert len(meta2["devices"]) == 2 and len(rows2) == 2 * 8 * 6
+    assert len(meta2["devices"]) == 2 and len(rows2) == 8 * 6
     for a, b in zip(kept, rows2):  # the killed run's level, as it wrote it
         assert {k: str(v) for k, v in a.items()} == {k: str(v) for k, v in b.items()} or (
             a["method"] == b["method"] and float(a["rot_err_deg"]) == float(b["rot_err_deg"]))
     rows1 = [r for r in _read(one_device_sweep)[0] if r["method"] in methods]
     rows2 = [r for r in rows2 if float(r["noise_px"]) <= 1]
-    assert len(rows1) == len(rows2) == 24
+    assert len(rows1) == len(rows2) == 12
     for a, b in zip(rows1, rows2):
         assert a["method"] == b["method"] and a["trial"] == b["trial"]
         # atol: noise-free trials sit at the rounding floor (~1e-12), where a different

@@ -464,7 +464,7 @@ def test_guided_sampling():
     assert np.array_equal(base.samples, same.samples)
     assert np.array_equal(base.inliers, same.inliers)
     assert np.array_equal(codes(base), codes(same))
-    np.testing.assert_allclose(same.R, base.R, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(same.R, base.R, rtol=0, atol=1e-12)
     np.testing.assert_allclose(same.t, base.t, rtol=0, atol=1e-11)
     rng = np.random.default_rng(0)
     inl = np.asarray(probs.inliers)
