@@ -24,6 +24,7 @@ estimators are when called directly).
 
 import argparse
 import collections
+import contextlib
 import importlib
 import os
 import re
@@ -82,6 +83,34 @@ def estimators(p, thr, g=gj, q=None):
             a, b, threshold=thr, origins1=q.origins1, origins2=q.origins2, key=k,
             throw=False), (q.lines1, q.lines2, jax.random.key(1))),
     }
+
+
+# The pipeline traced without its start for rank-deficient linear systems (the minimal
+# solvers' start, ``gem_jax._pipeline._minimal_fallback``, replaced by none): the size
+# of the common path alone.
+NO_MINIMAL = "estimate_relative_pose, without the rank-deficient start"
+
+
+@contextlib.contextmanager
+def without_minimal_start(g):
+    """Within: ``g``'s pipeline traces its rank-deficient start as none, ``(I, 0,
+    False)``, as if the linear system were never rank-deficient. Yields False where
+    ``g`` has no such start (then nothing is replaced)."""
+    mod = getattr(g, "_pipeline", None)
+    old = getattr(mod, "_minimal_fallback", None)
+    if old is None:
+        yield False
+        return
+
+    def none(need, system, w, corigins, cpivots=None):
+        dtype = system.lines1.dtype
+        return jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype), jnp.zeros((), bool)
+
+    mod._minimal_fallback = none
+    try:
+        yield True
+    finally:
+        mod._minimal_fallback = old
 
 
 def library_at(rev):
@@ -446,11 +475,21 @@ def main(argv=None):
             fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
             return compile_one(version, g, name, fn, a)
 
-        for r in least_of(args.compiles, versions, one, ("trace_lower_s", "compile_s")):
-            rows.append(r)
-            print(f"{r['version']}: {name}: {r['fusions']} fusions, {r['instructions']} "
-                  f"instructions, trace+lower {r['trace_lower_s']:.2f} s, compile "
-                  f"{r['compile_s']:.2f} s", flush=True)
+        def one_without(version, g):
+            fn, a = estimators(p, 2.0 / 800.0, g, q)[name]
+            with without_minimal_start(g):
+                return dict(compile_one(version, g, name, fn, a), estimator=NO_MINIMAL)
+
+        variants = [one]
+        if name == "estimate_relative_pose":
+            with without_minimal_start(gj) as has:
+                variants += [one_without] if has else []
+        for make in variants:
+            for r in least_of(args.compiles, versions, make, ("trace_lower_s", "compile_s")):
+                rows.append(r)
+                print(f"{r['version']}: {r['estimator']}: {r['fusions']} fusions, "
+                      f"{r['instructions']} instructions, trace+lower "
+                      f"{r['trace_lower_s']:.2f} s, compile {r['compile_s']:.2f} s", flush=True)
     # Where the time of a call goes, for this commit: the pipeline on the problem
     # above, the robust estimator (the same compiled program) on one with half of the
     # matches wrong, where sampling dominates.
@@ -466,7 +505,7 @@ def main(argv=None):
                              kernel_us=sum(total.values()), top=total.most_common(12)))
     # Kernels per call of the pipeline in every version (its latency beside them).
     for r in rows:
-        if r["estimator"] == "estimate_relative_pose":
+        if r["estimator"] in ("estimate_relative_pose", NO_MINIMAL):
             compiled, a0 = r["_call"]
             r["kernels_per_call"] = kernel_time(compiled, a0, r["_text"], calls=2,
                                                 package=versions_by[r["version"]].__name__)[1]
@@ -493,7 +532,9 @@ def programs_table(rows, peer=None, versions=False):
            f"|---|{vs}---|---|---|---|---|"]
     for r in rows:
         v = f" {r['version']} |" if versions else ""
-        out.append(f"| `{r['estimator']}` |{v} {r['fusions']} | {r['instructions']} | "
+        label = (f"`estimate_relative_pose`, without the rank-deficient start"
+                 if r["estimator"] == NO_MINIMAL else f"`{r['estimator']}`")
+        out.append(f"| {label} |{v} {r['fusions']} | {r['instructions']} | "
                    f"{r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | "
                    f"{r['latency_min_us']:.0f} |")
     if peer:
@@ -544,6 +585,14 @@ def page(args, rows, batched, peer, profiles, suite):
            f"[design notes](../design.md#the-xlacpu-cost-model) measure fewer kernels "
            f"per call running no faster, and say what sets the compile time). The "
            f"throughput figures are where the time goes below.")
+    lean = [r for r in rows if r["estimator"] == NO_MINIMAL]
+    if lean:
+        a, b = lean[0], next(r for r in rows if r["estimator"] == "estimate_relative_pose")
+        why += (f" Without its start for rank-deficient linear systems (the minimal "
+                f"solvers' start, traced as none) the pipeline has {a['fusions']} fusions "
+                f"instead of {b['fusions']} and runs {a['kernels_per_call']:.0f} kernels "
+                f"per call in {a['latency_min_us']:.0f} µs: that start sits in a branch "
+                f"that problems which do not need it skip.")
     now = {b["dtype"]: b for b in batched}
     if {"float32", "float64"} <= set(now):
         f32, f64 = now["float32"], now["float64"]
