@@ -291,10 +291,14 @@ def make_problem(
     length `focal` (an angle of ``noise_px / focal`` radians), and a fraction of the
     correspondences are made wrong matches. Lengths are in metres, angles in radians
     (`fov_deg` in degrees). For a batch, ``jax.vmap`` over keys with the other
-    arguments closed over (see the module's example); `noise_px`, `rotation` and
-    `translation` may be traced, while `num_points`, `noise`, `rig` (as a kind),
-    `num_cameras`, `mode`, `dtype` and whether `fov_deg`, `rotation` and
-    `translation` are ``None`` must be Python values.
+    arguments closed over (see the module's example); the numbers (`noise_px`,
+    `focal`, `fov_deg`, `offset`, `outlier_fraction`, `max_rotation`,
+    `max_translation`, `depth_range`), `rotation` and `translation` may be traced,
+    while `num_points`, `noise`, `rig` (as a kind), `num_cameras`, `mode`, `dtype`
+    and whether `fov_deg`, `rotation` and `translation` are ``None`` must be Python
+    values. It runs as one compiled program for each of those structures, also when
+    called eagerly: the numbers are passed to it as arrays, so that a new value does
+    not compile anew.
 
     **Arguments:**
 

@@ -155,6 +155,34 @@ def test_kinds_are_geometrically_what_they_claim(clean):
     assert np.median(true[kind == REPEATED]) > 1e-2
 
 
+def test_make_problem_is_one_program_per_structure():
+    """Called eagerly, ``make_problem`` runs as one compiled program: new values of its
+    numbers compile nothing, and the problem is the one ``jax.jit`` of it gives, bit for
+    bit."""
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event.endswith("backend_compile_duration"):
+            compiles.append(kw.get("fun_name"))
+
+    kw = dict(num_points=23, fov_deg=100.0, mode="mixed")
+    key = jax.random.key(5)
+    first = sim.make_problem(key, noise_px=0.5, outlier_fraction=0.2, **kw)
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        other = sim.make_problem(key, noise_px=2.0, outlier_fraction=0.4, max_rotation=0.3,
+                                 depth_range=(3.0, 9.0), **kw)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert not np.array_equal(first.lines2, other.lines2)
+    jitted = jax.jit(lambda k: sim.make_problem(k, noise_px=2.0, outlier_fraction=0.4,
+                                                max_rotation=0.3, depth_range=(3.0, 9.0),
+                                                **kw))(key)
+    for a, b in zip(jax.tree_util.tree_leaves(other), jax.tree_util.tree_leaves(jitted)):
+        assert np.array_equal(a, b)
+
+
 def test_float32_and_traced_shares():
     one = jax.jit(jax.vmap(lambda k, f: sim.make_matched_problem(
         k, num_points=50, moving_fraction=f, dtype=jnp.float32), in_axes=(0, None)))
