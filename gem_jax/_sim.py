@@ -18,6 +18,7 @@ pixels of a camera with focal length ``focal`` (px).
 """
 
 import functools
+import inspect
 from typing import Literal
 
 import equinox as eqx
@@ -100,14 +101,16 @@ class Problem(eqx.Module):
 
 
 def _compiled(*values):
-    """``eqx.filter_jit`` for a generator, with the keyword arguments named in
-    ``values`` passed as arrays where they are Python numbers (or tuples of them): one
+    """``eqx.filter_jit`` for a generator, with the arguments named in ``values``
+    (given or by default) passed as arrays where they are Python numbers (or tuples of
+    them): one
     program per structure (sizes, kinds, ``dtype``, which arguments are ``None``),
     whatever those values are. Called eagerly, the generator's few hundred operations
     would each compile on their first use."""
 
     def wrap(fn):
         jitted = eqx.filter_jit(fn)
+        signature = inspect.signature(fn)
 
         def as_array(v):
             if isinstance(v, tuple) and all(isinstance(x, (int, float)) for x in v):
@@ -117,8 +120,12 @@ def _compiled(*values):
 
         @functools.wraps(fn)
         def call(*args, **kwargs):
-            return jitted(*args, **{k: as_array(v) if k in values else v
-                                    for k, v in kwargs.items()})
+            # The defaults too: a value passed and the default give one program.
+            bound = signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            for k in values:
+                bound.arguments[k] = as_array(bound.arguments[k])
+            return jitted(*bound.args, **bound.kwargs)
 
         return call
 
@@ -185,7 +192,7 @@ def rotation_from_rpy(rpy: Float[Array, "3"]) -> Float[Array, "3 3"]:
 RigKind = Literal["multi", "axial", "central", "generic"]
 
 
-@_compiled("offset")
+@eqx.filter_jit
 def make_rig(
     key: PRNGKeyArray,
     kind: RigKind = "multi",
@@ -260,8 +267,8 @@ def _tangent_noise(key, f, noise_px, focal, noise):
     return g / jnp.linalg.norm(g, axis=-1, keepdims=True)
 
 
-@_compiled("noise_px", "focal", "fov_deg", "offset", "outlier_fraction",
-           "max_rotation", "max_translation", "depth_range")
+@_compiled("noise_px", "focal", "fov_deg", "outlier_fraction", "max_rotation",
+           "max_translation", "depth_range")
 def make_problem(
     key: PRNGKeyArray,
     *,
@@ -292,13 +299,13 @@ def make_problem(
     correspondences are made wrong matches. Lengths are in metres, angles in radians
     (`fov_deg` in degrees). For a batch, ``jax.vmap`` over keys with the other
     arguments closed over (see the module's example); the numbers (`noise_px`,
-    `focal`, `fov_deg`, `offset`, `outlier_fraction`, `max_rotation`,
-    `max_translation`, `depth_range`), `rotation` and `translation` may be traced,
-    while `num_points`, `noise`, `rig` (as a kind), `num_cameras`, `mode`, `dtype`
-    and whether `fov_deg`, `rotation` and `translation` are ``None`` must be Python
-    values. It runs as one compiled program for each of those structures, also when
-    called eagerly: the numbers are passed to it as arrays, so that a new value does
-    not compile anew.
+    `focal`, `fov_deg`, `outlier_fraction`, `max_rotation`, `max_translation`,
+    `depth_range`), `rotation` and `translation` may be traced, while `num_points`,
+    `noise`, `rig` (as a kind), `num_cameras`, `mode`, `dtype` and whether
+    `fov_deg`, `rotation` and `translation` are ``None`` must be Python values. It
+    runs as one compiled program for each of those structures, also when called
+    eagerly: those numbers are passed to it as arrays, so that a new value does not
+    compile anew.
 
     **Arguments:**
 

@@ -157,8 +157,8 @@ def test_kinds_are_geometrically_what_they_claim(clean):
 
 def test_make_problem_is_one_program_per_structure():
     """Called eagerly, ``make_problem`` runs as one compiled program: new values of its
-    numbers compile nothing, and the problem is the one ``jax.jit`` of it gives, bit for
-    bit."""
+    numbers (given or by default) compile nothing, and the problem is the one ``jax.jit``
+    of it gives."""
     compiles = []
 
     def listen(event, duration, **kw):
@@ -180,7 +180,8 @@ def test_make_problem_is_one_program_per_structure():
                                                 max_rotation=0.3, depth_range=(3.0, 9.0),
                                                 **kw))(key)
     for a, b in zip(jax.tree_util.tree_leaves(other), jax.tree_util.tree_leaves(jitted)):
-        assert np.array_equal(a, b)
+        # To rounding: the tests' LLVM level 0 moves a last bit that the default keeps.
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)
 
 
 def test_float32_and_traced_shares():
