@@ -94,13 +94,9 @@ NO_MINIMAL = "estimate_relative_pose, without the rank-deficient start"
 @contextlib.contextmanager
 def without_minimal_start(g):
     """Within: ``g``'s pipeline traces its rank-deficient start as none, ``(I, 0,
-    False)``, as if the linear system were never rank-deficient. Yields False where
-    ``g`` has no such start (then nothing is replaced)."""
-    mod = getattr(g, "_pipeline", None)
-    old = getattr(mod, "_minimal_fallback", None)
-    if old is None:
-        yield False
-        return
+    False)``, as if the linear system were never rank-deficient."""
+    mod = g._pipeline
+    old = mod._minimal_fallback
 
     def none(need, system, w, corigins, cpivots=None):
         dtype = system.lines1.dtype
@@ -108,7 +104,7 @@ def without_minimal_start(g):
 
     mod._minimal_fallback = none
     try:
-        yield True
+        yield
     finally:
         mod._minimal_fallback = old
 
@@ -481,9 +477,10 @@ def main(argv=None):
                 return dict(compile_one(version, g, name, fn, a), estimator=NO_MINIMAL)
 
         variants = [one]
-        if name == "estimate_relative_pose":
-            with without_minimal_start(gj) as has:
-                variants += [one_without] if has else []
+        if name == "estimate_relative_pose" and all(
+                hasattr(getattr(g, "_pipeline", None), "_minimal_fallback")
+                for _, g in versions):  # every version has the start to leave out
+            variants.append(one_without)
         for make in variants:
             for r in least_of(args.compiles, versions, make, ("trace_lower_s", "compile_s")):
                 rows.append(r)
