@@ -103,10 +103,9 @@ class Problem(eqx.Module):
 def _compiled(*values):
     """``eqx.filter_jit`` for a generator, with the arguments named in ``values``
     (given or by default) passed as arrays where they are Python numbers (or tuples of
-    them): one
-    program per structure (sizes, kinds, ``dtype``, which arguments are ``None``),
-    whatever those values are. Called eagerly, the generator's few hundred operations
-    would each compile on their first use."""
+    them): one program per structure (sizes, kinds, ``dtype``, which arguments are
+    ``None``), whatever those values are. Called eagerly, the generator's few hundred
+    operations would each compile on their first use."""
 
     def wrap(fn):
         jitted = eqx.filter_jit(fn)
