@@ -6,6 +6,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import jaxpr_as_fun
 from jax.sharding import Mesh, PartitionSpec
 
 from ._jit import COMPILER_OPTIONS
@@ -61,11 +62,24 @@ def chunk_size(fn, args, platform):
     the program `fn` traces on one problem of the batch `args`: on a CPU one problem at
     a time where it holds a loop in the scope ``ONE_AT_A_TIME`` (the robust
     estimator's search), else ``CPU_CHUNK``; on another `platform` (a GPU) the whole
-    share in one vmap (``None``)."""
+    share in one vmap (``None``).
+
+    Returns ``(size, traced_fn)``: `traced_fn` evaluates the program traced for the
+    choice, so that the batched program does not trace `fn` again (None where that
+    program closes over another trace's values, or on another platform)."""
     if platform != "cpu":
-        return None
+        return None, None
     one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), args)
-    return 1 if _has_scope(jax.make_jaxpr(fn)(*one).jaxpr, ONE_AT_A_TIME) else CPU_CHUNK
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*one)
+    size = 1 if _has_scope(closed.jaxpr, ONE_AT_A_TIME) else CPU_CHUNK
+    if _is_traced(closed.consts):
+        return size, None
+    program, tree = jaxpr_as_fun(closed), jax.tree_util.tree_structure(out_shape)
+
+    def traced_fn(*a):
+        return jax.tree_util.tree_unflatten(tree, program(*jax.tree_util.tree_leaves(a)))
+
+    return size, traced_fn
 
 
 def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Callable:
@@ -87,8 +101,10 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
     time where it holds a search loop whose length varies from problem to problem
     ([`gem_jax.estimate_relative_pose_robust`][], written inside a ``lambda`` or not),
     else chunks of 32 (the other estimators); on a GPU, where mapping one problem at a
-    time leaves the device idle, each device's whole share as one vmap. Pass an int to
-    override it. See [Batching and devices](../batching.md).
+    time leaves the device idle, each device's whole share as one vmap. On a CPU the
+    batched program is built from that traced program, so that `fn` is traced once
+    (unless it closes over another transformation's values). Pass an int to override
+    it. See [Batching and devices](../batching.md).
 
     **Devices.** No device ever waits inside a compiled program for another device's
     share (XLA:CPU aborts the process when a collective waits past its timeout, and
@@ -138,21 +154,23 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
     """
     if not (batch_size is None or (isinstance(batch_size, int) and batch_size >= 1)):
         raise ValueError(f"`batch_size` must be a positive int or None, got {batch_size!r}.")
-    chosen = {}  # the default chunk per shape and dtype of one problem's arguments
+    # Per shape and dtype of one problem's arguments: the default chunk, and the
+    # program traced to choose it.
+    chosen = {}
 
-    def sharded(args, devs, size):
+    def sharded(f, args, devs, size):
         mesh = Mesh(np.array(devs), ("batch",))
         spec = PartitionSpec("batch")
-        return jax.shard_map(functools.partial(lambda *a, s: _chunked(fn, s, a), s=size),
+        return jax.shard_map(functools.partial(lambda *a, s: _chunked(f, s, a), s=size),
                              mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
 
     # The device is the caller's `jax.default_device` (part of jit's cache key).
-    @functools.partial(jax.jit, static_argnums=(0,), compiler_options=COMPILER_OPTIONS)
-    def one_device(size, args):
-        return _chunked(fn, size, args)
+    @functools.partial(jax.jit, static_argnums=(0, 1), compiler_options=COMPILER_OPTIONS)
+    def one_device(f, size, args):
+        return _chunked(f, size, args)
 
-    @functools.partial(jax.jit, static_argnums=(0, 1, 2), compiler_options=COMPILER_OPTIONS)
-    def dealt(n, devs, size, args):
+    @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3), compiler_options=COMPILER_OPTIONS)
+    def dealt(f, n, devs, size, args):
         # Round-robin: row k * q + i of the padded batch is problem i * D + k.
         d = len(devs)
         q = -(-n // d)
@@ -161,7 +179,7 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
             x = jnp.concatenate([x, jnp.repeat(x[-1:], d * q - n, 0)]) if d * q > n else x
             return x.reshape(q, d, *x.shape[1:]).swapaxes(0, 1).reshape(x.shape)
 
-        return sharded(jax.tree_util.tree_map(deal, args), devs, size)
+        return sharded(f, jax.tree_util.tree_map(deal, args), devs, size)
 
     @functools.partial(jax.jit, static_argnums=(0, 1))
     def undeal(n, d, out):
@@ -184,29 +202,32 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
         devs = tuple(jax.local_devices() if devices is None else devices)
         if not devs:
             raise ValueError("`devices` must name at least one device.")
-        size = batch_size
+        size, f = batch_size, fn
         if size is None:
-            sig = (devs[0].platform, tuple((x.shape[1:], x.dtype) for x in leaves))
+            sig = (devs[0].platform, jax.tree_util.tree_structure(args),
+                   tuple((x.shape[1:], x.dtype) for x in leaves))
             if sig not in chosen:
                 chosen[sig] = chunk_size(fn, args, devs[0].platform)
-            size = chosen[sig] or -(-n // len(devs))  # None: the whole share
+            size, traced_fn = chosen[sig]
+            size = size or -(-n // len(devs))  # None: the whole share
+            f = traced_fn or fn
         d = min(len(devs), -(-n // size))  # no device with nothing but padding
         traced = _is_traced(leaves)
         if traced:
             d = max(k for k in range(1, d + 1) if n % k == 0)
         if d == 1:
             if traced:
-                return _chunked(fn, min(size, n), args)
+                return _chunked(f, min(size, n), args)
             with jax.default_device(devs[0]):
-                return one_device(min(size, n), args)
+                return one_device(f, min(size, n), args)
         size = min(size, -(-n // d))
         if traced:
-            return sharded(args, devs[:d], size)
+            return sharded(f, args, devs[:d], size)
         # Every input is ready before any device starts (a device must not reach the
         # dealing's transfers while another is still producing its input), and the
         # results are gathered only once every device has finished its share.
         jax.block_until_ready(args)
-        out = jax.block_until_ready(dealt(n, devs[:d], size, args))
+        out = jax.block_until_ready(dealt(f, n, devs[:d], size, args))
         return undeal(n, d, out)
 
     return run

@@ -92,8 +92,23 @@ def test_default_chunk_is_chosen_from_the_traced_program():
     keys = jax.random.split(jax.random.key(1), 2)
     robust = lambda a, b, k: gj.estimate_relative_pose_robust(a, b, threshold=1e-3, key=k)
     pipeline = lambda a, b: gj.estimate_relative_pose(a, b)
-    assert chunk_size(robust, (p.lines1, p.lines2, keys), "cpu") == 1
-    assert chunk_size(pipeline, (p.lines1, p.lines2), "cpu") == CPU_CHUNK
-    assert chunk_size(robust, (p.lines1, p.lines2, keys), "gpu") is None
+    assert chunk_size(robust, (p.lines1, p.lines2, keys), "cpu")[0] == 1
+    assert chunk_size(pipeline, (p.lines1, p.lines2), "cpu")[0] == CPU_CHUNK
+    assert chunk_size(robust, (p.lines1, p.lines2, keys), "gpu") == (None, None)
     with pytest.raises(ValueError, match="batch_size"):
         gj.batched(pipeline, batch_size=0)
+    # The batched program is the one traced for the choice: `fn` is traced once, called
+    # directly or under jit, again or not.
+    a = jnp.arange(12.0).reshape(4, 3)
+    for wrap in (lambda f: f, jax.jit):
+        calls = []
+
+        def counted(a):
+            calls.append(1)
+            return {"s": jnp.sum(a ** 2), "a": a}
+
+        f = wrap(gj.batched(counted))
+        for _ in range(2):
+            out = f(a)
+            assert np.array_equal(out["s"], jnp.sum(a ** 2, 1)) and np.array_equal(out["a"], a)
+        assert len(calls) == 1
