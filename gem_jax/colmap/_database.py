@@ -7,6 +7,7 @@ import os
 import sqlite3
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pycolmap
@@ -140,7 +141,7 @@ class FramePairs:
         for cam, f in ((self.camera1, self.bearings1), (self.camera2, self.bearings2)):
             ok = np.all(np.isfinite(f), axis=1)
             f = np.where(ok[:, None], f, [0.0, 0.0, 1.0])
-            lines, origins = gj.rays_from_rig(jnp.asarray(self.centers), jnp.asarray(
+            lines, origins = _rays_from_rig(jnp.asarray(self.centers), jnp.asarray(
                 self.rotations), jnp.asarray(cam), jnp.asarray(f))
             out.append((np.asarray(lines), np.asarray(origins), ok))
         (l1, o1, ok1), (l2, o2, ok2) = out
@@ -179,6 +180,11 @@ class FramePairs:
                 o[i, : counts[i]] = x[rows]
         l1, l2, o1, o2, w = (jnp.asarray(x) for x in out)
         return Rays(l1, l2, o1, o2, w, jnp.asarray(indices))
+
+
+# One compiled program (called eagerly, its few operations would each compile on first
+# use, 0.5 s on a 2-core CPU); the same values.
+_rays_from_rig = jax.jit(gj.rays_from_rig)
 
 
 def _open(database):

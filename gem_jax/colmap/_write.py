@@ -40,6 +40,10 @@ def _row_errors(R, t, l1, l2, o1, o2, thr):
     return jax.vmap(one)(R, t, l1, l2, o1, o2, thr)
 
 
+# One compiled program, not each operation compiled on first use; the same values.
+_essential_matrices = jax.jit(jax.vmap(gj.essential_matrix))
+
+
 def _inliers(rays, R, t, thr):
     """(n,) bool: rays ``(lines1, lines2, origins1, origins2, weights)`` of n rows
     within their threshold ``thr`` (radians) at their pose ``R``, ``t`` (per row), not
@@ -107,7 +111,7 @@ def geometries_and_reasons(fp: FramePairs, poses, threshold_px, min_num_inliers)
     if len(verified):
         Rc = np.stack([poses_c[q].rotation.matrix() for q in verified])
         tc = np.stack([poses_c[q].translation for q in verified])
-        E = np.asarray(jax.vmap(gj.essential_matrix)(
+        E = np.asarray(_essential_matrices(
             jnp.asarray(Rc), jnp.asarray(tc / np.linalg.norm(tc, axis=1, keepdims=True))))
     geometries = {}
     for q, (a, b) in enumerate(fp.image_ids):
