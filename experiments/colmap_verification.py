@@ -255,7 +255,8 @@ def relative_rotation_errors_deg(rec, truth):
 def run_mapper(kind, path, folder, truth, seed):
     """COLMAP's incremental or global mapper on ``path``: the largest model's
     registered images, median relative-rotation error (deg) against ``truth``, mean
-    reprojection error (px) and the mapper's seconds; None where it fails."""
+    reprojection error (px), 3D points and the mapper's seconds; None where it
+    fails."""
     import pycolmap
 
     out = tempfile.mkdtemp(dir=folder, prefix=f"{kind}_")
@@ -274,11 +275,12 @@ def run_mapper(kind, path, folder, truth, seed):
     seconds = time.perf_counter() - t0
     if not models:
         return dict(registered=0, rot_median_deg=float("inf"), reproj_px=float("nan"),
-                    seconds=seconds)
+                    points=0, seconds=seconds)
     rec = max(models.values(), key=lambda r: r.num_reg_images())
     return dict(registered=int(rec.num_reg_images()),
                 rot_median_deg=float(np.median(relative_rotation_errors_deg(rec, truth))),
-                reproj_px=float(rec.compute_mean_reprojection_error()), seconds=seconds)
+                reproj_px=float(rec.compute_mean_reprojection_error()),
+                points=int(rec.num_points3D()), seconds=seconds)
 
 
 # --- one level -----------------------------------------------------------------------
@@ -342,12 +344,27 @@ def run_level(args, level_index, right, wrong, folder):
 
 # --- the page --------------------------------------------------------------------------
 
+# Why the global mapper fails where the incremental one does not (COLMAP's
+# global_mapper.cc, track establishment).
+GLOBAL_NOTE = (
+    "COLMAP's global mapper joins the inlier matches of all image pairs into tracks at "
+    "once (union-find) and drops every track that holds two keypoints of one image more "
+    "than 10 px apart; the incremental mapper checks each new observation by its "
+    "reprojection. Here every image sees every point and every image pair is matched, "
+    "so wrong inliers of a fraction of a percent join most tracks into a few "
+    "inconsistent ones, which are dropped: the global model keeps few points or none "
+    "(then no model), whichever verification wrote the inliers. Its figures measure the "
+    "inliers' precision over the whole project, the incremental mapper's the poses.")
+
+
 def _fmt_mapper(m):
     if m is None:
         return "–"
     if "error" in m:
         return "fails"
-    return f"{m['registered']} · {m['rot_median_deg']:.4f}° · {m['reproj_px']:.3f} px"
+    points = f" · {m['points']}" if "points" in m else ""
+    return (f"{m['registered']} · {m['rot_median_deg']:.4f}° · {m['reproj_px']:.3f} px"
+            + points)
 
 
 def tables(args, levels):
@@ -357,7 +374,8 @@ def tables(args, levels):
            "| precision | recall | verified pairs | time (s) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     maps = ["| level | setting | method | incremental: registered · rot. median · reproj. "
-            "| global: registered · rot. median · reproj. |", "|---|---|---|---|---|"]
+            "· points | global: registered · rot. median · reproj. · points |",
+            "|---|---|---|---|---|"]
     for i, lv in enumerate(levels):
         d = lv["difficulty"]
         diff.append(f"| {i} | {d['right_per_pair']:.0f} | {d['wrong_per_pair']:.0f} | "
@@ -492,7 +510,8 @@ def main(argv=None):
     write_page("colmap_verification", "COLMAP verification: gem_jax against COLMAP", intro,
                [("Targets", goal_table), ("Difficulties", diff), ("Verification", res),
                 ("Mappers", "Registered images · median relative-rotation error · mean "
-                 "reprojection error.\n\n" + maps)],
+                 "reprojection error · 3D points of the model (the project has "
+                 f"{points_3d(args)}).\n\n" + GLOBAL_NOTE + "\n\n" + maps)],
                dict(levels=levels, targets=[dict(target=t, measured=m, passed=ok)
                                             for t, m, ok in goals]),
                page_dir=args.page_dir, argv=[__file__, *args.argv])
