@@ -222,6 +222,28 @@ def found_inliers(fp, path):
     return found, verified
 
 
+def consistent_tracks(fp, found):
+    """The connected groups of keypoints that the inlier matches ``found`` join, over
+    all image pairs, that span at least three images and hold no two keypoints of one
+    image (the tracks COLMAP's global mapper keeps, without its 10 px tolerance)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    q = np.repeat(np.arange(len(fp.image_ids)), np.diff(fp.image_pair_offsets))[found]
+    m = fp.matches[found].astype(np.int64)
+    ends = np.concatenate([np.stack([fp.image_ids[q, 0], m[:, 0]], 1),
+                           np.stack([fp.image_ids[q, 1], m[:, 1]], 1)]).astype(np.int64)
+    nodes, index = np.unique(ends, axis=0, return_inverse=True)
+    index = index.ravel()
+    e = len(q)
+    graph = coo_matrix((np.ones(e), (index[:e], index[e:])), shape=(len(nodes),) * 2)
+    _, label = connected_components(graph, directed=False)
+    size = np.bincount(label)
+    images = np.bincount(np.unique(np.stack([label, nodes[:, 0]], 1), axis=0)[:, 0],
+                         minlength=len(size))
+    return int(np.sum((size == images) & (images >= 3)))
+
+
 def scores(fp, found):
     """F1 pooled over all matches, the median over image pairs, precision, recall."""
     truth = fp.true_inliers
@@ -255,8 +277,7 @@ def relative_rotation_errors_deg(rec, truth):
 def run_mapper(kind, path, folder, truth, seed):
     """COLMAP's incremental or global mapper on ``path``: the largest model's
     registered images, median relative-rotation error (deg) against ``truth``, mean
-    reprojection error (px), 3D points and the mapper's seconds; None where it
-    fails."""
+    reprojection error (px) and the mapper's seconds; None where it fails."""
     import pycolmap
 
     out = tempfile.mkdtemp(dir=folder, prefix=f"{kind}_")
@@ -275,12 +296,11 @@ def run_mapper(kind, path, folder, truth, seed):
     seconds = time.perf_counter() - t0
     if not models:
         return dict(registered=0, rot_median_deg=float("inf"), reproj_px=float("nan"),
-                    points=0, seconds=seconds)
+                    seconds=seconds)
     rec = max(models.values(), key=lambda r: r.num_reg_images())
     return dict(registered=int(rec.num_reg_images()),
                 rot_median_deg=float(np.median(relative_rotation_errors_deg(rec, truth))),
-                reproj_px=float(rec.compute_mean_reprojection_error()),
-                points=int(rec.num_points3D()), seconds=seconds)
+                reproj_px=float(rec.compute_mean_reprojection_error()), seconds=seconds)
 
 
 # --- one level -----------------------------------------------------------------------
@@ -329,6 +349,7 @@ def run_level(args, level_index, right, wrong, folder):
                 row["seconds_warm"] = timed(warm, base, folder, name + "_warm", args.repeats)[0]
             found, row["verified"] = found_inliers(fp, path)
             row.update(scores(fp, found))
+            row["tracks"] = consistent_tracks(fp, found)
             if args.mappers:
                 for kind in ("incremental", "global"):
                     row[kind] = run_mapper(kind, path, folder, truth, args.seed)
@@ -352,8 +373,8 @@ GLOBAL_NOTE = (
     "than 10 px apart; the incremental mapper checks each new observation by its "
     "reprojection. Here every image sees every point and every image pair is matched, "
     "so wrong inliers of a fraction of a percent join most tracks into a few "
-    "inconsistent ones, which are dropped: the global model keeps few points or none "
-    "(then no model), whichever verification wrote the inliers. Its figures measure the "
+    "inconsistent ones (the tracks column), which it drops: with few tracks left, or "
+    "none (no model), whichever verification wrote the inliers. Its figures measure the "
     "inliers' precision over the whole project, the incremental mapper's the poses.")
 
 
@@ -362,9 +383,7 @@ def _fmt_mapper(m):
         return "–"
     if "error" in m:
         return "fails"
-    points = f" · {m['points']}" if "points" in m else ""
-    return (f"{m['registered']} · {m['rot_median_deg']:.4f}° · {m['reproj_px']:.3f} px"
-            + points)
+    return f"{m['registered']} · {m['rot_median_deg']:.4f}° · {m['reproj_px']:.3f} px"
 
 
 def tables(args, levels):
@@ -373,9 +392,9 @@ def tables(args, levels):
     res = ["| level | setting | method | threshold (px) | F1 pooled | F1 per-pair median "
            "| precision | recall | verified pairs | time (s) |",
            "|---|---|---|---|---|---|---|---|---|---|"]
-    maps = ["| level | setting | method | incremental: registered · rot. median · reproj. "
-            "· points | global: registered · rot. median · reproj. · points |",
-            "|---|---|---|---|---|"]
+    maps = ["| level | setting | method | tracks | incremental: registered · rot. median · "
+            "reproj. | global: registered · rot. median · reproj. |",
+            "|---|---|---|---|---|---|"]
     for i, lv in enumerate(levels):
         d = lv["difficulty"]
         diff.append(f"| {i} | {d['right_per_pair']:.0f} | {d['wrong_per_pair']:.0f} | "
@@ -388,7 +407,7 @@ def tables(args, levels):
             res.append(f"| {i} | {r['setting']} | {r['method']} | {r['threshold_px']:g} | "
                        f"{r['f1']:.3f} | {r['f1_pair_median']:.3f} | {r['precision']:.3f} | "
                        f"{r['recall']:.3f} | {r['verified']} | {t} |")
-            maps.append(f"| {i} | {r['setting']} | {r['method']} | "
+            maps.append(f"| {i} | {r['setting']} | {r['method']} | {r.get('tracks', '–')} | "
                         f"{_fmt_mapper(r.get('incremental'))} | {_fmt_mapper(r.get('global'))} |")
     return "\n".join(diff), "\n".join(res), "\n".join(maps)
 
@@ -510,8 +529,11 @@ def main(argv=None):
     write_page("colmap_verification", "COLMAP verification: gem_jax against COLMAP", intro,
                [("Targets", goal_table), ("Difficulties", diff), ("Verification", res),
                 ("Mappers", "Registered images · median relative-rotation error · mean "
-                 "reprojection error · 3D points of the model (the project has "
-                 f"{points_3d(args)}).\n\n" + GLOBAL_NOTE + "\n\n" + maps)],
+                 "reprojection error. Tracks: the groups of keypoints that the inlier "
+                 "matches of all image pairs join (each keypoint with those it is matched "
+                 "to, and theirs, ...), counted where a group spans at least three images "
+                 f"and holds no two keypoints of one image (the project has "
+                 f"{points_3d(args)} points).\n\n" + GLOBAL_NOTE + "\n\n" + maps)],
                dict(levels=levels, targets=[dict(target=t, measured=m, passed=ok)
                                             for t, m, ok in goals]),
                page_dir=args.page_dir, argv=[__file__, *args.argv])
