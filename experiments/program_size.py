@@ -362,7 +362,8 @@ def suite_time():
 
 
 def _minutes(s):
-    return f"{int(s // 60)} min {s % 60:.0f} s"
+    m, s = divmod(round(s), 60)
+    return f"{m} min {s} s"
 
 
 def _page(name):
