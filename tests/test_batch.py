@@ -52,6 +52,21 @@ _SCRIPT = textwrap.dedent("""
         for f in fs:
             out = jax.block_until_ready(f(x))
             assert all(np.array_equal(out[k], ref[k]) for k in ref), x.shape[0]
+
+    # On two devices too the function is traced once: a jit inside it (as every
+    # estimator is) is not traced again inside the devices' shard_map.
+    traces = []
+
+    @jax.jit
+    def inner(x):
+        traces.append(1)
+        return jnp.sin(x) * 2
+
+    x = jnp.arange(12.0).reshape(6, 2)
+    f = gj.batched(lambda x: {"y": inner(x) + 1})
+    for run in (f, f, jax.jit(f)):
+        assert np.allclose(run(x)["y"], jnp.sin(x) * 2 + 1)
+    assert len(traces) == 1, f"the function was traced {len(traces)} times"
     print("finished")
 """)
 

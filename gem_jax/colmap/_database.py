@@ -182,8 +182,8 @@ class FramePairs:
         return Rays(l1, l2, o1, o2, w, jnp.asarray(indices))
 
 
-# One compiled program (called eagerly, its few operations would each compile on first
-# use, 0.5 s on a 2-core CPU); the same values.
+# One compiled program (called eagerly, each of its operations would compile on first
+# use); the same values.
 _rays_from_rig = jax.jit(gj.rays_from_rig)
 
 
