@@ -6,7 +6,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.core import jaxpr_as_fun
+from jax.extend.core import find_top_trace, jaxpr_as_fun
 from jax.sharding import Mesh, PartitionSpec
 
 from ._jit import COMPILER_OPTIONS
@@ -35,6 +35,16 @@ def _chunked(fn, size, args):
 
 def _is_traced(leaves):
     return any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+# The trace of eager execution (this module is imported outside any transformation).
+_EAGER = type(find_top_trace(()))
+
+
+def _in_a_transformation():
+    """Whether JAX is tracing (``jit``, ``grad``, ``vmap``, ...) where this is called,
+    even with no traced argument (a function that closes over a traced value)."""
+    return type(find_top_trace(())) is not _EAGER
 
 
 # The named scope (``jax.named_scope``) in which a function's loop asks to be mapped one
@@ -117,10 +127,10 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
       locally, and the results are gathered back in input order. The program is
       compiled with [`gem_jax.COMPILER_OPTIONS`][] and cached by the returned
       function: keep it (a new ``batched(fn)`` compiles anew).
-    - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …), the batch is split in
-      contiguous blocks over the largest number of devices that divides ``n`` (a
-      prime ``n`` runs on one device): pad the batch to a multiple of the device count
-      to use them all. The outer ``jit`` compiles with its own options: pass
+    - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …, the arguments traced
+      or not), the batch is split in contiguous blocks over the largest number of
+      devices that divides ``n`` (a prime ``n`` runs on one device): pad the batch to
+      a multiple of the device count to use them all. The outer ``jit`` compiles with its own options: pass
       ``compiler_options=gem_jax.COMPILER_OPTIONS`` to it.
 
     ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices (its
@@ -212,7 +222,7 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
             size = size or -(-n // len(devs))  # None: the whole share
             f = traced_fn or fn
         d = min(len(devs), -(-n // size))  # no device with nothing but padding
-        traced = _is_traced(leaves)
+        traced = _is_traced(leaves) or _in_a_transformation()
         if traced:
             d = max(k for k in range(1, d + 1) if n % k == 0)
         if d == 1:

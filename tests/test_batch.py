@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -92,6 +93,9 @@ def test_batched_equals_vmap_and_validates():
         gj.batched(f, batch_size=0)
     with pytest.raises(ValueError, match="leading"):
         gj.batched(f)(a, b[:3])
+    # Under jit with untraced arguments, `fn` closing over a traced value.
+    scaled = jax.jit(lambda s: gj.batched(lambda x: {"sum": s * x.sum()})(a))
+    assert np.array_equal(scaled(2.0)["sum"], 2 * a.sum(1))
 
 
 def test_default_chunk_is_chosen_from_the_traced_program():
