@@ -232,7 +232,7 @@ def consistent_tracks(fp, found):
     q = np.repeat(np.arange(len(fp.image_ids)), np.diff(fp.image_pair_offsets))[found]
     m = fp.matches[found].astype(np.int64)
     ends = np.concatenate([np.stack([fp.image_ids[q, 0], m[:, 0]], 1),
-                           np.stack([fp.image_ids[q, 1], m[:, 1]], 1)]).astype(np.int64)
+                           np.stack([fp.image_ids[q, 1], m[:, 1]], 1)])
     nodes, index = np.unique(ends, axis=0, return_inverse=True)
     index = index.ravel()
     e = len(q)

@@ -222,7 +222,7 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
             size = size or -(-n // len(devs))  # None: the whole share
             f = traced_fn or fn
         d = min(len(devs), -(-n // size))  # no device with nothing but padding
-        traced = _is_traced(leaves) or _in_a_transformation()
+        traced = _in_a_transformation()  # traced arguments or not
         if traced:
             d = max(k for k in range(1, d + 1) if n % k == 0)
         if d == 1:
