@@ -4,17 +4,21 @@ robust page's problems at that level, its estimator, and the fixed points of "re
 the inliers of the current pose" started from the floor and from the estimate.
 
     python experiments/investigations/consensus_fixed_points.py [--trials 256]
+        [--min-samples 2048 8192]
 
 Prints, as ratios of medians over the problems the estimator solves to the floor's
 median: the estimator; the floor's set with the wrong matches within the threshold at
 the true pose added (what no estimator can tell from right ones); the fixed point
 reached from the floor and the one reached from the estimate; each problem's better of
-those two by the MSAC score (the sum of squared errors truncated at the threshold).
+those two by the MSAC score (the sum of squared errors truncated at the threshold);
+then the estimator with each ``--min-samples`` (more search): its success, its ratio,
+its median samples and its time per problem against the default's, both measured here.
 """
 
 import argparse
 import os
 import sys
+import time
 
 import jax
 
@@ -36,13 +40,18 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=256)
     ap.add_argument("--iterations", type=int, default=10, help="refits per fixed point")
+    ap.add_argument("--min-samples", type=int, nargs="*", default=[2048, 8192],
+                    help="the estimator's min_samples to try besides its default")
     args = ap.parse_args()
     bench = rb.parse_args(["--trials", str(args.trials)])
     thr = bench.threshold_px / rb.FOCAL
     probs, keys = rb.level_problems(bench, LEVEL, FRACTION, jnp.float64)
     L = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
-    robust = jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
-        a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False)))
+    def robust_with(**options):
+        return jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
+            a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **options)))
+
+    robust = robust_with()
     refit = jax.jit(gj.batched(lambda a, b, o1, o2, w, R, t: gj.refine(
         a, b, R, t, w, origins1=o1, origins2=o2, throw=False)))
 
@@ -86,6 +95,22 @@ def main():
     print(f"  the better of the two by the MSAC score        {ratio(jnp.asarray(better)):.3f}")
     print(f"  the two differ on {int(differ.sum())} problems; the floor's has the lower "
           f"score on {int(np.sum(differ & (Sa < Sb)))} of them")
+
+    def timed(fn):
+        jax.block_until_ready(fn(*L, keys))  # compiled, warm
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*L, keys))
+        return out, (time.perf_counter() - t0) / args.trials
+
+    _, t_default = timed(robust)
+    print("more search (min_samples): success, median / the floor's, median samples, "
+          "time per problem / the default's")
+    for m in args.min_samples:
+        e, t = timed(robust_with(min_samples=m))
+        ok = gj.result_names(e.result) == "successful"
+        err = np.asarray(angle(e.R, probs.R))[ok]
+        print(f"  {m:6d}  {np.mean(ok):.3f}  {np.median(err) / base:.3f}  "
+              f"{np.median(np.asarray(e.samples)):.0f}  {t / t_default:.2f}")
 
 
 if __name__ == "__main__":
