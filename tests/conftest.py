@@ -5,8 +5,12 @@ import tempfile
 
 # The estimators' compiler options (gem_jax.COMPILER_OPTIONS) for every compilation in
 # the tests, including the tests' own jax.jit: about half the XLA compile time. And
-# LLVM's optimization level 0 for the tests only: XLA's own (HLO) passes still run and
-# the arithmetic is the same, but the machine code is not optimized. Measured: the
+# LLVM's optimization level 0 for the tests only: XLA's own (HLO) passes still run, so
+# the operations are the same, but the machine code is not optimized, and a product
+# added to a sum is then rounded twice where the default level fuses it into one
+# multiply-add (``x * y + z`` differs in the last bit in a quarter of the entries): the
+# tests' figures can differ from a user's in the last bits, and their tolerances allow
+# for that. Measured: the
 # vmapped robust estimator compiles in 15.4 s instead of 32.7 s, the pipeline in 6.2 s
 # instead of 14.2 s; the pipeline then runs 4x slower (1690 against 426 us per
 # problem), which small test batches do not feel; the suite took 8 min 10 s instead
