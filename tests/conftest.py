@@ -10,11 +10,11 @@ import tempfile
 # added to a sum is then rounded twice where the default level fuses it into one
 # multiply-add (``x * y + z`` differs in the last bit in a quarter of the entries): the
 # tests' figures can differ from a user's in the last bits, and their tolerances allow
-# for that. Measured: the
-# vmapped robust estimator compiles in 15.4 s instead of 32.7 s, the pipeline in 6.2 s
-# instead of 14.2 s; the pipeline then runs 4x slower (1690 against 426 us per
-# problem), which small test batches do not feel; the suite took 8 min 10 s instead
-# of 14 min 26 s (same machine, back to back). Users keep the default level.
+# for that. Measured: the vmapped robust estimator compiles in 15.4 s instead of 32.7 s,
+# the pipeline in 6.2 s instead of 14.2 s; the pipeline then runs 4x slower (1690
+# against 426 us per problem), which small test batches do not feel; the suite took
+# 8 min 10 s instead of 14 min 26 s (same machine, back to back). Users keep the
+# default level.
 # (The first flag only where this jaxlib has it: gem_jax._jit. Importing gem_jax
 # does not start a JAX backend, which reads XLA_FLAGS when it starts.)
 from gem_jax._jit import XLA_FLAGS  # noqa: E402

@@ -47,6 +47,7 @@ def main():
     thr = bench.threshold_px / rb.FOCAL
     probs, keys = rb.level_problems(bench, LEVEL, FRACTION, jnp.float64)
     L = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
+
     def robust_with(**options):
         return jax.jit(gj.batched(lambda a, b, o1, o2, k: gj.estimate_relative_pose_robust(
             a, b, threshold=thr, origins1=o1, origins2=o2, key=k, throw=False, **options)))
