@@ -130,8 +130,8 @@ def batched(fn: Callable, *, batch_size: int | None = None, devices=None) -> Cal
     - Traced (inside ``jax.jit(batched(fn))``, ``jax.grad``, …, the arguments traced
       or not), the batch is split in contiguous blocks over the largest number of
       devices that divides ``n`` (a prime ``n`` runs on one device): pad the batch to
-      a multiple of the device count to use them all. The outer ``jit`` compiles with its own options: pass
-      ``compiler_options=gem_jax.COMPILER_OPTIONS`` to it.
+      a multiple of the device count to use them all. The outer ``jit`` compiles with
+      its own options: pass ``compiler_options=gem_jax.COMPILER_OPTIONS`` to it.
 
     ``refine(..., solver=<optimistix solver>)`` runs here too, on several devices (its
     linear solves use the LAPACK-free ``NormalEquations``). For batches over several
