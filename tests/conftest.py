@@ -90,11 +90,16 @@ def problems(n, seed=0, **kw):
     return jax.vmap(lambda k: sim.make_problem(k, **kw))(keys)
 
 
+# The error measures as compiled programs (eagerly, each of their operations would compile
+# on its own, for each batch size).
+_rotation_errors = jax.jit(jax.vmap(sim.rotation_error_deg))
+_direction_errors = jax.jit(jax.vmap(lambda t, t_true: sim.translation_errors(t, t_true)[2]))
+
+
 def errors(est, probs):
     """Rotation errors (deg) and translation errors (units of t) per problem."""
-    re = jax.vmap(sim.rotation_error_deg)(est.R, probs.R)
-    te = jnp.linalg.norm(est.t - probs.t, axis=1)
-    return np.asarray(re), np.asarray(te)
+    re = _rotation_errors(est.R, probs.R)
+    return np.asarray(re), np.linalg.norm(np.asarray(est.t) - np.asarray(probs.t), axis=1)
 
 
 def codes(est):
@@ -104,8 +109,7 @@ def codes(est):
 
 
 def direction_error_deg(t, t_true):
-    t, t_true = jnp.atleast_2d(t), jnp.atleast_2d(t_true)
-    return np.asarray(jax.vmap(sim.translation_errors)(t, t_true)[2])
+    return np.asarray(_direction_errors(jnp.atleast_2d(t), jnp.atleast_2d(t_true)))
 
 
 # The two pytest-xdist workers take one file at a time, in collection order

@@ -43,7 +43,8 @@ _SCRIPT = textwrap.dedent("""
         slow = jnp.arange(n) >= n - 2  # the last two problems: the second device's
         return jnp.stack([slow, jnp.arange(n) * 0.1], 1).astype(jnp.float32)
 
-    one = jax.jit(jax.vmap(uneven))  # the reference
+    # The reference: the same values without the callback (and its sleep).
+    one = jax.jit(jax.vmap(lambda x: {"s": jnp.sin(x[1]), "x": 2 * x}))
     # 126: not whole chunks of 32 per device (the padding cut off after the devices'
     # shares was a collective); 127: odd, not even shares under jit. Directly, the
     # problems are dealt round-robin; the slow ones then go to both devices.

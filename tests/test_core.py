@@ -95,9 +95,10 @@ def test_pose_errors_have_finite_gradients_at_zero_error():
 
     R = gj.so3_exp(jnp.array([0.3, -0.2, 0.5]))
     t = jnp.array([0.4, -1.0, 2.0])
-    at_zero = [jax.grad(gj.rotation_angle)(jnp.eye(3)),
-               jax.grad(lambda Re: sim.rotation_error_deg(Re, R))(R),
-               jax.jacrev(lambda te: jnp.stack(sim.translation_errors(te, t)))(t)]
+    at_zero = jax.jit(lambda: [
+        jax.grad(gj.rotation_angle)(jnp.eye(3)),
+        jax.grad(lambda Re: sim.rotation_error_deg(Re, R))(R),
+        jax.jacrev(lambda te: jnp.stack(sim.translation_errors(te, t)))(t)])()
     for g in at_zero:
         assert np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_allclose(at_zero[0], 0.0, atol=1e-12)
@@ -105,8 +106,9 @@ def test_pose_errors_have_finite_gradients_at_zero_error():
     rot = lambda w: sim.rotation_error_deg(gj.so3_exp(w) @ R, R)
     trans = lambda te: jnp.stack(sim.translation_errors(te, t))
     for f, x in ((rot, jnp.array([0.01, 0.02, -0.03])), (trans, t + jnp.array([0.1, -0.2, 0.05]))):
-        J = jax.jacfwd(f)(x)
+        J = jax.jit(jax.jacfwd(f))(x)
         h = 1e-6
+        f = jax.jit(f)
         fd = jnp.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in jnp.eye(3)], -1)
         np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-8)
 
@@ -115,17 +117,21 @@ def test_float32_smoke():
     R, t = make_poses(seed=4, n_random=4)
     R32, t32 = R.astype(jnp.float32), t.astype(jnp.float32)
     keep = np.linalg.norm(np.asarray(t), axis=1) < 100
-    out32 = jax.vmap(_flat_outputs)(R32, t32)
-    assert out32.dtype == jnp.float32
-    E = jax.vmap(gj.gem_matrix)(R32, t32)
-    U, S, Vt = jax.vmap(gj.gem_svd)(R32, t32)
-    err = np.abs(np.asarray((U * S[:, None]) @ Vt - E)).max((1, 2))
-    scale = 1 + np.abs(np.asarray(E)).max((1, 2))
-    assert np.all(err[keep] / scale[keep] < 1e-5)
-    sp, G, D = jax.vmap(gj.svd_params)(R32, t32)
-    err = np.abs(np.asarray(jax.vmap(gj.from_svd_params)(sp, G, D) - E)).max((1, 2))
-    assert np.all(err[keep] / scale[keep] < 1e-5)
-    g = jax.grad(lambda t: jnp.sum(gj.gem_svd(R32[0], t)[1]))(jnp.zeros(3, jnp.float32))
+
+    @jax.jit  # one program (eagerly, each operation would compile on its own)
+    def run(R32, t32):
+        E = jax.vmap(gj.gem_matrix)(R32, t32)
+        U, S, Vt = jax.vmap(gj.gem_svd)(R32, t32)
+        back = jax.vmap(gj.from_svd_params)(*jax.vmap(gj.svd_params)(R32, t32))
+        g = jax.grad(lambda t: jnp.sum(gj.gem_svd(R32[0], t)[1]))(jnp.zeros(3, jnp.float32))
+        return jax.vmap(_flat_outputs)(R32, t32), E, (U * S[:, None]) @ Vt, back, g
+
+    out32, E, usv, back, g = (np.asarray(x) for x in run(R32, t32))
+    assert out32.dtype == np.float32
+    scale = 1 + np.abs(E).max((1, 2))
+    for M in (usv, back):
+        err = np.abs(M - E).max((1, 2))
+        assert np.all(err[keep] / scale[keep] < 1e-5)
     assert g.dtype == jnp.float32 and np.all(np.isfinite(g))
 
 
@@ -199,11 +205,12 @@ def test_manifold_smooth_and_full_rank_through_zero():
     t = 0 (the first axis of Γ flips, 𝓔 does not jump)."""
     p = gj.GEMPoint.from_pose(gj.so3_exp(jnp.asarray([0.1, 0.2, 0.3])), jnp.zeros(3))
     R, t = p.to_pose()
-    J = jax.jacfwd(lambda xi: gj.gem_matrix(*gj.pose_retract(R, t, p.Gamma, xi)).reshape(-1))(
-        jnp.zeros(6))
+    J = jax.jit(jax.jacfwd(
+        lambda xi: gj.gem_matrix(*gj.pose_retract(R, t, p.Gamma, xi)).reshape(-1)))(jnp.zeros(6))
     assert np.linalg.matrix_rank(np.asarray(J), tol=1e-9) == 6
     s = jnp.linspace(-1e-3, 1e-3, 9)
-    path = jax.vmap(lambda a: gj.retract(p, jnp.asarray([1.0, 0.3, 0, 0, 0, 0]) * a).to_matrix())(s)
+    path = jax.jit(jax.vmap(
+        lambda a: gj.retract(p, jnp.asarray([1.0, 0.3, 0, 0, 0, 0]) * a).to_matrix()))(s)
     second = np.asarray(path[2:] - 2 * path[1:-1] + path[:-2])
     assert np.abs(second).max() < 1e-12  # linear in t: no kink at 0
 

@@ -206,27 +206,29 @@ def _paper_product(sp, G, D, sign):
 
 def test_theorem_3(poses):
     R, t = poses
-    sp, G, D = jax.vmap(gj.svd_params)(R, t)
+    from_params = jax.jit(jax.vmap(gj.from_svd_params))
+    sp, G, D = jax.jit(jax.vmap(gj.svd_params))(R, t)
     E = vgem(R, t)
-    assert rel(jax.vmap(gj.from_svd_params)(sp, G, D), E) < tol(E.dtype)
-    R2, t2 = jax.vmap(gj.pose_from_svd_params)(sp, G, D)
+    assert rel(from_params(sp, G, D), E) < tol(E.dtype)
+    R2, t2 = jax.jit(jax.vmap(gj.pose_from_svd_params))(sp, G, D)
     assert rel(R2, R) < 1e-14 and rel(t2, t) < 1e-14
     # Gauge φ of eq. (44): Γ Rx(φ) gives the same 𝓔.
     for phi in [0.3, np.pi / 2, 2.9]:
         Rx = gj.so3_exp(jnp.array([phi, 0.0, 0.0]))
-        assert rel(jax.vmap(gj.from_svd_params)(sp, G @ Rx, D), E) < tol(E.dtype)
+        assert rel(from_params(sp, G @ Rx, D), E) < tol(E.dtype)
     # Random (σ+, Γ, Δ), including σ+ = 1: the product is a GEM with R = Δ, t = τγ1,
     # Vᵀ from eq. (43) is orthogonal; with the printed sign of Γ̃ it is 𝓔(Δ, −t).
     rng = np.random.default_rng(2)
     n = 16
     sps = jnp.asarray(np.concatenate([[1.0], 1 + rng.exponential(1, n - 1)]))
-    Gs = jax.vmap(gj.so3_exp)(jnp.asarray(rng.normal(size=(n, 3))))
-    Ds = jax.vmap(gj.so3_exp)(jnp.asarray(rng.normal(size=(n, 3))))
+    exp = jax.jit(jax.vmap(gj.so3_exp))
+    Gs = exp(jnp.asarray(rng.normal(size=(n, 3))))
+    Ds = exp(jnp.asarray(rng.normal(size=(n, 3))))
     tt = (sps - 1 / sps)[:, None] * Gs[:, :, 0]
     Eg = vgem(Ds, tt)
-    prod, Vt = jax.vmap(lambda a, b, c: _paper_product(a, b, c, -1.0))(sps, Gs, Ds)
+    prod, Vt = jax.jit(jax.vmap(lambda a, b, c: _paper_product(a, b, c, -1.0)))(sps, Gs, Ds)
     assert rel(prod, Eg) < 1e-12
     assert rel(Vt @ jnp.swapaxes(Vt, 1, 2), jnp.broadcast_to(jnp.eye(6), Vt.shape)) < 1e-12
-    printed, _ = jax.vmap(lambda a, b, c: _paper_product(a, b, c, 1.0))(sps, Gs, Ds)
+    printed, _ = jax.jit(jax.vmap(lambda a, b, c: _paper_product(a, b, c, 1.0)))(sps, Gs, Ds)
     assert rel(printed, vgem(Ds, -tt)) < 1e-12
     assert np.all(np.abs(np.asarray(printed - Eg))[1:].max(axis=(1, 2)) > 1e-6)

@@ -9,7 +9,7 @@ import pytest
 import gem_jax as gj
 from gem_jax import sim
 
-from .conftest import codes
+from .conftest import codes, errors
 
 N = 120
 B = 4
@@ -48,7 +48,7 @@ def _run(probs, thr, w=None, seed=1):
 
 
 def _rot_err(est, probs):
-    return np.asarray(jax.vmap(sim.rotation_error_deg)(est.R, probs.R))
+    return errors(est, probs)[0]
 
 
 # refine without and with origins, 64 problems of N (one compilation, two tests)
@@ -510,8 +510,8 @@ def test_guided_chance_is_a_lower_bound():
         plain = good_chance(sinl, gid, size, eligible, nv.astype(jnp.float64), False,
                             scales)
         u = jax.random.uniform(jax.random.key(0), (20000, DRAWS + scales), jnp.float64)
-        mem, oth, _ = jax.vmap(lambda u: draw(u, jnp.cumsum(guide.anchor), start, size, nv,
-                                              guide, jnp.asarray(True)))(u)
+        mem, oth, _ = jax.jit(jax.vmap(lambda u: draw(u, jnp.cumsum(guide.anchor), start, size,
+                                                      nv, guide, jnp.asarray(True))))(u)
         good = np.all(np.asarray(sinl)[np.asarray(mem)] > 0, 1) & np.any(
             np.asarray(sinl)[np.asarray(oth)] > 0, 1)
         for g0 in np.unique(np.asarray(start)):
