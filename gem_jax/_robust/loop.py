@@ -23,10 +23,12 @@ ROOT_BUDGET = 6  # real five-point roots scored per sample, on average over a ch
 FOCUS = 3
 
 
-# After this many samples (the stopping rule not yet met: at 50 % outliers a few hundred
-# suffice), a chunk's best finalist is polished and competes by its polished score
-# wherever polishing could make it the best pose (``reach``), not only where it beats
-# every raw hypothesis.
+# Once the best pose has `min_inlier_ratio` of the matches as inliers, or after this many
+# samples (the stopping rule not yet met: at 50 % outliers a few hundred suffice), a
+# chunk's best finalist is polished and competes by its polished score wherever
+# polishing could make it the best pose (``reach``), not only where it beats every raw
+# hypothesis. Before either, a frame pair with no right match (whose chance inliers
+# pass the bound often on many matches) skips those polishes.
 LONG_RUN = 4096
 
 # The first round of a polish fits the correspondences within this many thresholds.
@@ -65,7 +67,8 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
     trigger) gets two rounds of local optimization at once (on the correspondences
     within three thresholds, then on its inliers), and replaces the best pose where its
     polished score is the lower; so the inlier set that decides when to stop is that of
-    a polished pose. After ``LONG_RUN`` samples a chunk's best finalist is also polished
+    a polished pose. Once the best pose has ``min_inlier_ratio`` of the matches as
+    inliers, or after ``LONG_RUN`` samples, a chunk's best finalist is also polished
     where it could beat the best pose so polished: with every correspondence within
     ``WIDEN`` thresholds an exact inlier its score would be below the best pose's, and
     those are at least ``min_inliers`` (``gem_jax._robust.scoring.reach``).
@@ -201,7 +204,8 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
         f = jnp.argmin(sc)
         i = top[f]
         better = sc[f] < s.raw
-        long_run = (s.k >= LONG_RUN) & (floor_sc[f] < s.score) & (near[f] >= min_inliers)
+        contender = ((s.k >= LONG_RUN) | (jnp.sum(s.inliers) >= ratio * n_valid_f)) & (
+            floor_sc[f] < s.score) & (near[f] >= min_inliers)
 
         def improve(_):
             lo = local_optimization(Rs[i], ts[i], scols, sw, c2, parallax, rounds=2,
@@ -210,10 +214,10 @@ def ransac(l1, l2, o1, o2, w, cols, c2, parallax, key, central, floor, guide_wei
             return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), lo,
                                           (s.R, s.t, s.score, s.inliers))
 
-        # A new best hypothesis (or, in a long run, the chunk's best where it could
-        # win) is polished at once; a branch, so that the chunks without one (most of
-        # them) skip it (under jax.vmap both sides run, as selects).
-        R, t, score, inliers = jax.lax.cond(better | long_run, improve,
+        # A new best hypothesis (or the chunk's best where it could win) is polished at
+        # once; a branch, so that the chunks without one (most of them) skip it (under
+        # jax.vmap both sides run, as selects).
+        R, t, score, inliers = jax.lax.cond(better | contender, improve,
                                             lambda _: (s.R, s.t, s.score, s.inliers), None)
         raw = jnp.minimum(s.raw, jnp.min(sc))
         k = s.k + chunk if max_samples % chunk == 0 else jnp.minimum(s.k + chunk, max_samples)
