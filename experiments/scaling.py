@@ -29,10 +29,11 @@ from _report import add_page_argument, parse, write_page  # noqa: E402
 
 # One problem of N correspondences through one estimator, in a fresh interpreter, by
 # the protocol (_timing.py): the compile and first call, then the best of `repeats`
-# calls; peak memory; and PoseLib's call on the same problem by the same protocol
-# (refinement from the same start for the pipeline, LO-RANSAC for the robust estimator).
+# calls; peak memory (before PoseLib runs); and PoseLib's call on the same problem by
+# the same protocol, its calls and gem_jax's taking turns (refinement from the same
+# start for the pipeline, LO-RANSAC for the robust estimator).
 _ONE = r"""
-import json, resource, sys
+import json, resource, sys, time
 sys.path.insert(0, {here!r})
 import _common as C
 import _timing as T
@@ -52,23 +53,29 @@ else:
     f = lambda: gj.estimate_relative_pose_robust(
         p.lines1, p.lines2, threshold=thr, origins1=p.origins1, origins2=p.origins2,
         key=jax.random.key(1), throw=False)
-best, first, est = T.best_of(f, repeats)
-out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=best * 1e3,
-           result=str(gj.result_names(est.result)),
-           rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
-           samples=int(getattr(est, "samples", 0)),
-           camera_pairs=len(set(zip(np.asarray(p.cam1).tolist(), np.asarray(p.cam2).tolist()))))
-out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+t0 = time.perf_counter()
+est = jax.block_until_ready(f())  # the compile and first call
+first = time.perf_counter() - t0
+peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+call = None
 if C.poselib_available():
     host = C.camera_bearings(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], p))[0]
-    call = None
     if stage == "pipeline":
         con = gj.constrained_17pt(p.lines1, p.lines2, throw=False)
         if np.all(host["f1"][:, 2] > 0) and np.all(host["f2"][:, 2] > 0):
             call = C.poselib_refine_call(host, np.asarray(con.R), np.asarray(con.t))
     else:
         call = RB.poselib_robust(host, 2.0)
-    pl = None if call is None else T.best_of(call, repeats)
+# gem_jax's calls and PoseLib's taking turns (the protocol's rounds).
+timed = T.per_call([f] + ([] if call is None else [call]), repeats)
+out = dict(stage=stage, n=n, outliers=frac, first_s=first, best_ms=timed[0].best * 1e3,
+           result=str(gj.result_names(est.result)),
+           rot_err_deg=float(gj.sim.rotation_error_deg(est.R, p.R)),
+           samples=int(getattr(est, "samples", 0)),
+           camera_pairs=len(set(zip(np.asarray(p.cam1).tolist(), np.asarray(p.cam2).tolist()))),
+           peak_mb=peak_mb)
+if C.poselib_available():
+    pl = None if call is None else timed[1]
     if pl is not None and stage != "pipeline":
         out["poselib_rot_err_deg"] = float(gj.sim.rotation_error_deg(
             jnp.asarray(call.result(pl.out)[0]), p.R))
@@ -212,7 +219,8 @@ def main(argv=None):
         f"`estimate_relative_pose_robust` with {args.outliers:.0%} wrong matches and a "
         f"2 px threshold; the best of {args.repeats} calls after the first (the page's "
         "protocol). Peak memory: the process's maximum resident size (JAX and the compiled "
-        "programs included). PoseLib: "
+        "programs included) before PoseLib runs. PoseLib, its calls and gem_jax's taking "
+        "turns: "
         "`refine_generalized_relative_pose` from the constrained start (the pipeline's "
         "refinement stage; '—' where a ray lies behind its camera, which its pinhole input "
         "cannot represent) and `estimate_generalized_relative_pose` on the same problem, "
