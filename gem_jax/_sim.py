@@ -103,9 +103,11 @@ class Problem(eqx.Module):
 def _compiled(*values):
     """``eqx.filter_jit`` for a generator, with the arguments named in ``values``
     (given or by default) passed as arrays where they are Python numbers (or tuples of
-    them): one program per structure (sizes, kinds, ``dtype``, which arguments are
-    ``None``), whatever those values are. Called eagerly, the generator's few hundred
-    operations would each compile on their first use."""
+    them), and a ``dtype`` argument as a ``numpy.dtype`` (``jnp.float64``,
+    ``np.float64`` and ``"float64"`` are one): one program per structure (sizes, kinds,
+    ``dtype``, which arguments are ``None``), whatever those values are. Called
+    eagerly, the generator's few hundred operations would each compile on their first
+    use."""
 
     def wrap(fn):
         jitted = eqx.filter_jit(fn)
@@ -124,6 +126,8 @@ def _compiled(*values):
             bound.apply_defaults()
             for k in values:
                 bound.arguments[k] = as_array(bound.arguments[k])
+            if "dtype" in bound.arguments:
+                bound.arguments["dtype"] = jnp.dtype(bound.arguments["dtype"])
             return jitted(*bound.args, **bound.kwargs)
 
         return call

@@ -157,13 +157,13 @@ def test_kinds_are_geometrically_what_they_claim(clean):
 
 def test_make_problem_is_one_program_per_structure():
     """Called eagerly, ``make_problem`` runs as one compiled program: new values of its
-    numbers (given or by default) compile nothing, and the problem is the one ``jax.jit``
-    of it gives."""
+    numbers (given or by default), or its dtype named another way, compile nothing, and
+    the problem is the one ``jax.jit`` of it gives."""
     compiles = []
 
     def listen(event, duration, **kw):
-        if event.endswith("backend_compile_duration"):
-            compiles.append(kw.get("fun_name"))
+        if event.startswith("/jax/core/compile/"):  # tracing, lowering or compiling
+            compiles.append((event, kw.get("fun_name")))
 
     kw = dict(num_points=23, fov_deg=100.0, mode="mixed")
     key = jax.random.key(5)
@@ -171,7 +171,7 @@ def test_make_problem_is_one_program_per_structure():
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         other = sim.make_problem(key, noise_px=2.0, outlier_fraction=0.4, max_rotation=0.3,
-                                 depth_range=(3.0, 9.0), **kw)
+                                 depth_range=(3.0, 9.0), dtype=np.dtype("float64"), **kw)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
