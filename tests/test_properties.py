@@ -40,8 +40,15 @@ def _estimates(l1, l2, o1, o2):
             gj.estimate_relative_pose(l1, l2, **kw))
 
 
+# The three estimators on three problems at once, as one compiled program that the
+# corrupted-input test shares (one copy of the estimators' code to compile for both).
+_ESTIMATES = jax.jit(jax.vmap(_estimates))
+
+
 @jax.jit
-def _variants(key, omega, tvec, off, log_s, noise_px, mixed):
+def _variant_inputs(key, omega, tvec, off, log_s, noise_px, mixed):
+    """The problem, its copy in coordinates ``s (X + off)`` and its frames swapped,
+    stacked for ``_ESTIMATES``; and the truth."""
     R = gj.so3_exp(omega)
     p = sim.make_problem(key, num_points=N, noise_px=noise_px, noise="gaussian",
                          fov_deg=120.0, mode="mixed", rotation=R, translation=tvec)
@@ -53,13 +60,16 @@ def _variants(key, omega, tvec, off, log_s, noise_px, mixed):
     l1s, o1s = _similar(p.lines1, p.origins1, off, s)
     l2s, o2s = _similar(p.lines2, p.origins2, off, s)
     t_s = s * (p.t + off - p.R @ off)
-    # The three problems through one vmapped copy of the estimators (one third of the
-    # code to compile).
     ins = [(p.lines1, p.lines2, p.origins1, p.origins2), (l1s, l2s, o1s, o2s),
            (p.lines2, p.lines1, p.origins2, p.origins1)]
-    ests = jax.vmap(_estimates)(*jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ins))
+    return (p.R, p.t, t_s, s), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ins)
+
+
+def _variants(key, omega, tvec, off, log_s, noise_px, mixed):
+    truth, ins = _variant_inputs(key, omega, tvec, off, log_s, noise_px, mixed)
+    ests = _ESTIMATES(*ins)
     plain, similar, swapped = (jax.tree_util.tree_map(lambda a: a[i], ests) for i in range(3))
-    return dict(truth=(p.R, p.t, t_s, s), plain=plain, similar=similar, swapped=swapped[2])
+    return dict(truth=truth, plain=plain, similar=similar, swapped=swapped[2])
 
 
 def _angle(Ra, Rb):
@@ -178,7 +188,9 @@ CORRUPTIONS = ("nan", "inf", "zero_direction", "huge", "duplicate_all", "zero_we
 
 
 @jax.jit
-def _corrupted(key, kind, row, value):
+def _corrupted_inputs(key, kind, row, value):
+    """A problem with one row of ``lines1`` corrupted by ``CORRUPTIONS[kind]``: its
+    rays, weights and true pose."""
     p = sim.make_problem(key, num_points=N, noise_px=1.0, fov_deg=120.0, mode="mixed")
     l1, w = p.lines1, jnp.ones(N)
     bad = jnp.stack([
@@ -187,8 +199,15 @@ def _corrupted(key, kind, row, value):
         jnp.broadcast_to(l1[row], l1.shape), l1])
     l1 = bad[kind]
     w = jnp.where(kind == 5, 0.0, w)
-    return _estimates(l1, p.lines2, p.origins1, p.origins2), gj.refine(
-        l1, p.lines2, p.R, p.t, w, throw=False)
+    return l1, p.lines2, p.origins1, p.origins2, w, p.R, p.t
+
+
+def _corrupted(key, kind, row, value):
+    l1, l2, o1, o2, w, R, t = _corrupted_inputs(key, kind, row, value)
+    # The properties test's program, the corrupted problem in each of its three slots.
+    ests = _ESTIMATES(*(jnp.stack([x] * 3) for x in (l1, l2, o1, o2)))
+    return (jax.tree_util.tree_map(lambda a: a[0], ests),
+            gj.refine(l1, l2, R, t, w, throw=False))
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)

@@ -318,29 +318,39 @@ def test_robust_losses_weights_are_their_derivatives():
         assert (float(w[-1]) < 0.2) == (loss != "squared"), loss
 
 
+@jax.jit
+def _plant(d, c, R, t, l1, o1, px):
+    """Ray ``(d, c)`` of frame 2 turned about its centre to ``px`` pixels (of 800) of
+    geometric error from the pose ``(R, t)`` for frame-1 ray ``l1`` (1, 6) from ``o1``
+    (3,): the new line (6,) and its error (rad). One compiled program for every ray
+    (eagerly, each operation compiled on its own)."""
+    u = jnp.cross(d, jnp.array([0.3, -0.5, 0.8]))
+    u = u / jnp.linalg.norm(u)
+
+    def line(a):
+        dd = (d + a * u) / jnp.linalg.norm(d + a * u)
+        return jnp.concatenate([dd, jnp.cross(c, dd)])
+
+    def residual(a):
+        l2 = line(a)[None]
+        return gj.geometric_residuals(R, t, l1, l2, *gj.pivots(l1, l2, (o1[None], c[None])))[0]
+
+    a = (px / 800 - residual(0.0)) / jax.grad(residual)(0.0)
+    return line(a), residual(a)
+
+
 def _planted(seed=5, num_points=60, px=1.8):
     """A 1 px problem whose first ``3`` frame-2 bearings are replaced by wrong ones at
     ``px`` pixels (of 800) of geometric error from the true pose: inside a 2 px inlier
     threshold, so no inlier test can reject them."""
     p = sim.make_problem(jax.random.key(seed), num_points=num_points, noise_px=1.0)
-    L2 = p.lines2
+    L2 = np.array(p.lines2)
+    l1, o1, o2 = np.asarray(p.lines1), np.asarray(p.origins1), np.asarray(p.origins2)
     for i in range(3):
-        d, c = L2[i, :3], p.origins2[i]
-        u = jnp.cross(d, jnp.array([0.3, -0.5, 0.8]))
-        u = u / jnp.linalg.norm(u)
-
-        def residual(a):
-            dd = (d + a * u) / jnp.linalg.norm(d + a * u)
-            l2 = jnp.concatenate([dd, jnp.cross(c, dd)])[None]
-            return gj.geometric_residuals(p.R, p.t, p.lines1[i:i + 1], l2,
-                                          *gj.pivots(p.lines1[i:i + 1], l2,
-                                                     (p.origins1[i:i + 1], c[None])))[0]
-
-        a = (px / 800 - residual(0.0)) / jax.grad(residual)(0.0)
-        dd = (d + a * u) / jnp.linalg.norm(d + a * u)
-        assert abs(float(residual(a)) * 800) < 2.0
-        L2 = L2.at[i].set(jnp.concatenate([dd, jnp.cross(c, dd)]))
-    return p, L2
+        new, err = _plant(L2[i, :3], o2[i], p.R, p.t, l1[i:i + 1], o1[i], px)
+        assert abs(float(err) * 800) < 2.0
+        L2[i] = np.asarray(new)
+    return p, jnp.asarray(L2)
 
 
 def test_robust_loss_ignores_wrong_matches_inside_the_threshold():
