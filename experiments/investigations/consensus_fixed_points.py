@@ -1,18 +1,22 @@
-"""Why the robust estimator's median rotation error at 70 % wrong matches sits above the
-floor (the least-squares refinement of the true inliers from the true pose): the
-robust page's problems at that level, its estimator, and the fixed points of "refit on
-the inliers of the current pose" started from the floor and from the estimate.
+"""Why the robust estimator's median rotation error at 70 % wrong matches (or another
+level of the robust page: ``--fraction``) sits above the floor (the least-squares
+refinement of the true inliers from the true pose): the robust page's problems at that
+level, its estimator, and the fixed points of "refit on the inliers of the current
+pose" started from the floor and from the estimate.
 
     python experiments/investigations/consensus_fixed_points.py [--trials 256]
-        [--min-samples 2048 8192]
+        [--min-samples 2048 8192] [--fraction 0.7]
 
 Prints, as ratios of medians over the problems the estimator solves to the floor's
 median: the estimator; the floor's set with the wrong matches within the threshold at
 the true pose added (what no estimator can tell from right ones); the fixed point
 reached from the floor and the one reached from the estimate; each problem's better of
 those two by the MSAC score (the sum of squared errors truncated at the threshold);
-then the estimator with each ``--min-samples`` (more search): its success, its ratio,
-its median samples and its time per problem against the default's, both measured here.
+the estimate refitted on those of its inliers whose deletion residual (the residual
+over one minus the leverage) is within the threshold, a test against a wrong match
+that pulled the pose towards itself; then the estimator with each ``--min-samples``
+(more search): its success, its ratio, its median samples and its time per problem
+against the default's, both measured here.
 """
 
 import argparse
@@ -33,7 +37,6 @@ import robust_benchmark as rb  # noqa: E402
 import gem_jax as gj  # noqa: E402
 from gem_jax import sim  # noqa: E402
 
-FRACTION, LEVEL = 0.7, 3  # the robust page's fourth level
 
 
 def main():
@@ -42,10 +45,13 @@ def main():
     ap.add_argument("--iterations", type=int, default=10, help="refits per fixed point")
     ap.add_argument("--min-samples", type=int, nargs="*", default=[2048, 8192],
                     help="the estimator's min_samples to try besides its default")
+    ap.add_argument("--fraction", type=float, default=0.7,
+                    help="the share of wrong matches: one of the robust page's levels")
     args = ap.parse_args()
     bench = rb.parse_args(["--trials", str(args.trials)])
     thr = bench.threshold_px / rb.FOCAL
-    probs, keys = rb.level_problems(bench, LEVEL, FRACTION, jnp.float64)
+    level = bench.fractions.index(args.fraction)
+    probs, keys = rb.level_problems(bench, level, args.fraction, jnp.float64)
     L = (probs.lines1, probs.lines2, probs.origins1, probs.origins2)
 
     def robust_with(**options):
@@ -80,13 +86,36 @@ def main():
         e = np.asarray(errors(*L, R, t))
         return R, np.sum(np.minimum(e, thr) ** 2, 1)
 
+    @jax.jit
+    @jax.vmap
+    def linearized(a, b, o1, o2, R, t):
+        p1, p2 = gj.pivots(a, b, (o1, o2))
+
+        def res(x):  # x = (δt, ω): t + δt, exp([ω]×) R
+            return gj.geometric_residuals(gj.so3_exp(x[3:]) @ R, t + x[:3], a, b, p1, p2)
+
+        x0 = jnp.zeros(6, R.dtype)
+        return res(x0), jax.jacfwd(res)(x0)
+
+    def screened(R, t):
+        # Each inlier's deletion residual |r| / (1 − h) (h its leverage in the linearized
+        # least squares on the inliers, from numpy: no LAPACK in a jitted batch here),
+        # about its residual at the pose fitted without it; the inliers whose deletion
+        # residual is within the threshold, refitted.
+        r, J = (np.nan_to_num(np.asarray(x)) for x in linearized(*L, R, t))
+        w = (np.abs(r) < thr).astype(float)
+        H = np.einsum("bni,bn,bnj->bij", J, w, J) + 1e-30 * np.eye(6)
+        h = np.einsum("bni,bij,bnj->bn", J, np.linalg.pinv(H), J) * w
+        keep = (w > 0) & (np.abs(r) < thr * np.maximum(1.0 - h, 1e-3))
+        return refit(*L, jnp.asarray(keep, jnp.float64), R, t).R
+
     at_truth = np.asarray(errors(*L, probs.R, probs.t)) < thr
     hidden = refit(*L, jnp.asarray(right | at_truth, jnp.float64), probs.R, probs.t)
     Ra, Sa = fixed_point(floor.R, floor.t)
     Rb, Sb = fixed_point(est.R, est.t)
     differ = np.asarray(angle(Ra, Rb)) > 1e-8
     better = np.where((Sa < Sb)[:, None, None], np.asarray(Ra), np.asarray(Rb))
-    print(f"{args.trials} problems at {FRACTION:.0%} wrong matches, {int(solved.sum())} solved; "
+    print(f"{args.trials} problems at {args.fraction:.0%} wrong matches, {int(solved.sum())} solved; "
           f"rotation error median / the floor's:")
     print(f"  the estimator                                  {ratio(est.R):.3f}")
     print(f"  true inliers + wrong ones within the threshold {ratio(hidden.R):.3f}"
@@ -96,6 +125,8 @@ def main():
     print(f"  the better of the two by the MSAC score        {ratio(jnp.asarray(better)):.3f}")
     print(f"  the two differ on {int(differ.sum())} problems; the floor's has the lower "
           f"score on {int(np.sum(differ & (Sa < Sb)))} of them")
+    Rl = screened(est.R, est.t)
+    print(f"  the estimate's inliers screened by deletion    {ratio(Rl):.3f}")
 
     def timed(fn):
         jax.block_until_ready(fn(*L, keys))  # compiled, warm
